@@ -1,0 +1,143 @@
+"""Command line: ``python -m experiments`` (also installed as ``jaxsusp``).
+
+    jaxsusp list
+    jaxsusp run NAME... [--quick] [--out DIR] [--seed N] [--set key=value ...]
+    jaxsusp run all [--quick] ...          (every experiment, then results/summary.md)
+    jaxsusp bench [--quick] [--json FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import time
+from pathlib import Path
+
+from experiments import common
+
+# experiment id -> module under experiments/
+EXPERIMENTS = {
+    "passive": "experiments.passive",
+}
+
+
+def _module(name: str):
+    try:
+        return importlib.import_module(EXPERIMENTS[name])
+    except KeyError:
+        raise SystemExit(f"unknown experiment {name!r}; valid: {', '.join(EXPERIMENTS)}") from None
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "NO"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def format_table(rows: list[dict]) -> str:
+    """Markdown table of summary rows (one per experiment x case x design)."""
+    if not rows:
+        return "(no rows)"
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        lines.append("| " + " | ".join(_fmt(r.get(c)) for c in cols) + " |")
+    return "\n".join(lines)
+
+
+def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
+                    sets: dict) -> list[dict]:
+    from tqdm.auto import tqdm
+
+    mods = [_module(n) for n in names]
+    cfgs, used = [], set()
+    for mod in mods:
+        cfg, u = common.apply_overrides(mod.default_config(quick), sets, strict=len(mods) == 1)
+        used |= u
+        cfg["quick"], cfg["seed"] = quick, seed
+        cfgs.append(cfg)
+    unused = set(sets) - used
+    if unused:
+        raise SystemExit(f"--set key(s) {sorted(unused)} match no setting of {names}")
+    rows, timings = [], {}
+    total = sum(mod.n_units(cfg) for mod, cfg in zip(mods, cfgs))
+    overall = tqdm(total=total, desc="all" if len(mods) > 1 else names[0], unit="step",
+                   position=0, disable=None)
+    for name, mod, cfg in zip(names, mods, cfgs):
+        t0 = time.perf_counter()
+        bar = tqdm(total=mod.n_units(cfg), desc=name, unit="step", position=1, leave=False,
+                   disable=None if len(mods) > 1 else True)
+
+        def progress(k=1, bar=bar):
+            bar.update(k)
+            overall.update(k)
+
+        res = mod.run(cfg, out / name, progress=progress)
+        bar.close()
+        res["wall_seconds"] = time.perf_counter() - t0
+        timings[name] = res["wall_seconds"]
+        common.write_json_atomic(out / name / "results.json", res)
+        for r in mod.summary_rows(res):
+            r["wall_s"] = res["wall_seconds"]
+            rows.append(r)
+    overall.close()
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="jaxsusp", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("list", help="list the experiments")
+    for cmd in ("run", "all"):
+        p = sub.add_parser(cmd, help="run experiments" if cmd == "run" else "run everything")
+        if cmd == "run":
+            p.add_argument("names", nargs="+", help="experiment ids, or 'all'")
+        p.add_argument("--quick", action="store_true",
+                       help=f"small batches and horizons (also {common.QUICK_ENV}=1)")
+        p.add_argument("--out", default="results", help="output folder (default results/)")
+        p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a setting, e.g. plant.ms=600 or road.speed=20")
+    b = sub.add_parser("bench", help="simulator throughput benchmark")
+    b.add_argument("--quick", action="store_true")
+    b.add_argument("--json", default=None, help="write the records to this file")
+    args = ap.parse_args(argv)
+
+    if args.cmd == "list":
+        for name in EXPERIMENTS:
+            mod = _module(name)
+            print(f"{name:28s} {mod.PAPER}")
+        return 0
+    if args.cmd == "bench":
+        from experiments import bench
+
+        return bench.main(quick=args.quick or common.quick_from_env(), json_path=args.json)
+
+    names = list(EXPERIMENTS) if args.cmd == "all" or args.names == ["all"] else args.names
+    quick = args.quick or common.quick_from_env()
+    out = Path(args.out)
+    sets = common.parse_sets(args.set)
+    t0 = time.perf_counter()
+    rows = run_experiments(names, quick=quick, out=out, seed=args.seed, sets=sets)
+    table = format_table(rows)
+    print(table)
+    if len(names) > 1:
+        common.write_json_atomic(out / "summary.json", {
+            "quick": quick, "seed": args.seed, "experiments": names, "rows": rows,
+            "wall_seconds": time.perf_counter() - t0, "versions": common.versions()})
+        md = (f"# jaxsusp results summary\n\nquick = {quick}, seed = {args.seed}, "
+              f"wall time {time.perf_counter() - t0:.1f} s\n\n{table}\n")
+        tmp = out / ".summary.md.tmp"
+        tmp.write_text(md)
+        tmp.replace(out / "summary.md")
+    print(f"\nwrote {out}/ in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

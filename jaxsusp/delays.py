@@ -1,0 +1,301 @@
+"""Delay ring buffers and delay processes.
+
+A :class:`RingBuffer` holds the last ``capacity`` values of a signal (controls for an input
+delay, states for a state delay). Its layout is *structure of arrays*: ``data`` has shape
+``(capacity,) + value_shape`` with the batch as the last axis of ``value_shape``, so reads and
+writes are contiguous vector operations over the batch.
+
+A delay process says, at every simulation step, how many steps back the actuator (or the
+delayed dynamics) reads. :meth:`DelayProcess.offsets` returns either a time-invariant array of
+shape ``batch_shape`` (or a scalar) or a per-step array of shape ``(n_steps,) + batch_shape``,
+in units of steps (float: a fractional read interpolates linearly, which makes results
+differentiable with respect to the delay). Every random draw takes an explicit
+``jax.random`` key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+# --------------------------------------------------------------------------------------
+# ring buffer
+
+
+@dataclasses.dataclass(frozen=True)
+class RingBuffer:
+    """Fixed-capacity circular buffer.
+
+    Fields: ``data`` ``(capacity,) + value_shape``; ``head`` int32 scalar, the slot of the most
+    recent push.
+    """
+
+    data: jax.Array
+    head: jax.Array
+
+    @property
+    def capacity(self) -> int:
+        return self.data.shape[0]
+
+
+jax.tree_util.register_dataclass(RingBuffer, data_fields=["data", "head"], meta_fields=[])
+
+
+def ring_buffer(capacity: int, fill) -> RingBuffer:
+    """Buffer of ``capacity`` slots, every slot equal to ``fill`` (the signal's history before
+    t = 0); ``fill`` has the value shape, e.g. ``(m, B)``."""
+    if not isinstance(capacity, (int, np.integer)) or capacity < 1:
+        raise ValueError(f"capacity must be a positive int, got {capacity!r}")
+    fill = jnp.asarray(fill)
+    data = jnp.broadcast_to(fill, (int(capacity),) + fill.shape)
+    return RingBuffer(data, jnp.asarray(capacity - 1, jnp.int32))
+
+
+def push(buf: RingBuffer, value) -> RingBuffer:
+    """Write ``value`` (value shape) into the next slot; it becomes the read at offset 0."""
+    head = (buf.head + 1) % buf.capacity
+    return RingBuffer(jax.lax.dynamic_update_index_in_dim(buf.data, value, head, 0), head)
+
+
+def read(buf: RingBuffer, k) -> jax.Array:
+    """Value pushed ``k`` pushes ago (``k = 0``: the latest).
+
+    ``k``: int scalar (one delay for all samples) or int array of shape ``(B,)`` (one delay per
+    sample; the batch is the last axis of the value). ``0 <= k < capacity`` is the caller's
+    contract: :func:`capacity_for` sizes buffers so that it holds.
+    """
+    k = jnp.asarray(k)
+    if k.ndim == 0:
+        return jax.lax.dynamic_index_in_dim(buf.data, (buf.head - k) % buf.capacity, 0,
+                                            keepdims=False)
+    idx = (buf.head - k.astype(jnp.int32)) % buf.capacity  # (B,)
+    idx = jnp.broadcast_to(idx, (1,) + buf.data.shape[1:])
+    return jnp.take_along_axis(buf.data, idx, axis=0)[0]
+
+
+def read_fractional(buf: RingBuffer, d) -> jax.Array:
+    """Linear interpolation between the reads at ``floor(d)`` and ``floor(d) + 1``.
+
+    ``d``: float scalar or ``(B,)`` delay in steps, ``0 <= d <= capacity - 2``. Differentiable
+    with respect to ``d`` (the derivative is the slope between neighbouring samples).
+    """
+    d = jnp.asarray(d)
+    k0 = jnp.floor(d)
+    frac = d - k0
+    k0 = k0.astype(jnp.int32)
+    return (1 - frac) * read(buf, k0) + frac * read(buf, k0 + 1)
+
+
+def capacity_for(max_delay_steps: float, *, fractional: bool) -> int:
+    """Smallest capacity that serves reads up to ``max_delay_steps`` back."""
+    if not math.isfinite(max_delay_steps) or max_delay_steps < 0:
+        raise ValueError(f"max delay must be finite and >= 0 steps, got {max_delay_steps!r}")
+    return int(math.floor(max_delay_steps + 1e-9)) + (2 if fractional else 1)
+
+
+def check_capacity(max_delay_steps: float, capacity: int, *, fractional: bool) -> None:
+    """Raise before tracing when a delay does not fit the buffer, with the numbers in it."""
+    need = capacity_for(max_delay_steps, fractional=fractional)
+    if need > capacity:
+        raise ValueError(
+            f"delay of {max_delay_steps:g} steps needs a ring buffer of {need} slots "
+            f"({'fractional' if fractional else 'integer'} read), but capacity is {capacity}"
+        )
+
+
+# --------------------------------------------------------------------------------------
+# delay processes
+
+
+def _concrete_max(x) -> float | None:
+    try:
+        return float(np.max(np.asarray(x)))
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
+def _check_seconds(name: str, x) -> None:
+    m = _concrete_max(x)
+    if m is None:
+        return
+    v = np.asarray(x, dtype=float)
+    if not np.all(np.isfinite(v)) or np.any(v < 0):
+        raise ValueError(f"{name} must be finite and >= 0 seconds, got {x!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Fixed:
+    """One delay ``seconds`` [s] for every sample and every step (may be traced for ``grad``,
+    then give ``max_seconds``, the static bound that sizes the buffer)."""
+
+    seconds: jax.Array | float
+    max_seconds: float | None = None
+
+    def __post_init__(self):
+        _check_seconds("seconds", self.seconds)
+
+    def max_delay(self) -> float:
+        if self.max_seconds is not None:
+            return float(self.max_seconds)
+        m = _concrete_max(self.seconds)
+        if m is None:
+            raise ValueError("a traced delay needs max_seconds (static bound, s) to size the buffer")
+        return m
+
+    def offsets(self, dt, n_steps, batch_shape, key=None):
+        return jnp.asarray(self.seconds) / dt, False
+
+
+@dataclasses.dataclass(frozen=True)
+class PerSample(Fixed):
+    """Time-invariant delay per sample: ``seconds`` of shape ``batch_shape`` [s]."""
+
+    def offsets(self, dt, n_steps, batch_shape, key=None):
+        return jnp.broadcast_to(jnp.asarray(self.seconds) / dt, batch_shape), False
+
+
+@dataclasses.dataclass(frozen=True)
+class TimeVarying:
+    """A given delay history [s]: array of shape ``(n_steps,)`` or ``(n_steps,) + batch_shape``,
+    or a function ``f(t) -> seconds`` evaluated on the step grid (``t`` in s, shape
+    ``(n_steps,)``). ``max_seconds`` sizes the buffer when values are not concrete."""
+
+    seconds: jax.Array | Callable | None = None
+    max_seconds: float | None = None
+
+    def _values(self, dt, n_steps):
+        if callable(self.seconds):
+            return jnp.asarray(self.seconds(jnp.arange(n_steps) * dt))
+        return jnp.asarray(self.seconds)
+
+    def max_delay(self) -> float:
+        if self.max_seconds is not None:
+            return float(self.max_seconds)
+        if callable(self.seconds):
+            raise ValueError("TimeVarying with a function needs max_seconds (s)")
+        m = _concrete_max(self.seconds)
+        if m is None:
+            raise ValueError("a traced delay history needs max_seconds (s)")
+        _check_seconds("seconds", self.seconds)
+        return m
+
+    def offsets(self, dt, n_steps, batch_shape, key=None):
+        v = self._values(dt, n_steps)
+        if v.shape[0] != n_steps:
+            raise ValueError(f"delay history has {v.shape[0]} steps, simulation has {n_steps}")
+        v = v.reshape(v.shape + (1,) * (1 + len(batch_shape) - v.ndim))
+        return jnp.broadcast_to(v / dt, (n_steps,) + tuple(batch_shape)), True
+
+
+@dataclasses.dataclass(frozen=True)
+class BernoulliTwoInterval:
+    """Seed 001's network delay: at each control update (every ``update_every`` steps) draw
+    ``beta_k ~ Bernoulli(beta)``; the delay is uniform in ``[0, phi_l]`` if ``beta_k = 1``,
+    else uniform in ``(phi_l, phi_u]``; it is held until the next update. Seconds."""
+
+    beta: float
+    phi_l: float
+    phi_u: float
+    update_every: int = 1
+
+    def __post_init__(self):
+        if not 0.0 <= float(self.beta) <= 1.0:
+            raise ValueError(f"beta must be in [0, 1], got {self.beta!r}")
+        if not 0.0 <= float(self.phi_l) <= float(self.phi_u) or not math.isfinite(self.phi_u):
+            raise ValueError(f"need 0 <= phi_l <= phi_u < inf seconds, got phi_l={self.phi_l!r}, "
+                             f"phi_u={self.phi_u!r}")
+        if int(self.update_every) < 1:
+            raise ValueError(f"update_every must be >= 1 step, got {self.update_every!r}")
+
+    def max_delay(self) -> float:
+        return float(self.phi_u)
+
+    def sample(self, key, n_updates, batch_shape):
+        """``(n_updates,) + batch_shape`` delays [s] and the indicator ``beta_k`` (bool)."""
+        kb, ku = jax.random.split(key)
+        shape = (n_updates,) + tuple(batch_shape)
+        low_interval = jax.random.bernoulli(kb, self.beta, shape)
+        r = jax.random.uniform(ku, shape)
+        lo = jnp.where(low_interval, 0.0, self.phi_l)
+        hi = jnp.where(low_interval, self.phi_l, self.phi_u)
+        # (phi_l, phi_u] for the upper interval: 1 - r lies in (0, 1]
+        frac = jnp.where(low_interval, r, 1.0 - r)
+        return lo + frac * (hi - lo), low_interval
+
+    def offsets(self, dt, n_steps, batch_shape, key=None):
+        if key is None:
+            raise ValueError("BernoulliTwoInterval needs a jax.random key")
+        n_upd = -(-n_steps // self.update_every)
+        sec, _ = self.sample(key, n_upd, batch_shape)
+        return jnp.repeat(sec, self.update_every, axis=0)[:n_steps] / dt, True
+
+
+@dataclasses.dataclass(frozen=True)
+class MarkovChain:
+    """Finite Markov chain over delay values ``values`` [s] (shape ``(s,)``) with row-stochastic
+    transition matrix ``transition`` ``(s, s)``, initial distribution ``initial`` ``(s,)``
+    (uniform if ``None``), one transition per control update (``update_every`` steps)."""
+
+    values: tuple[float, ...]
+    transition: tuple[tuple[float, ...], ...]
+    initial: tuple[float, ...] | None = None
+    update_every: int = 1
+
+    def __post_init__(self):
+        v = np.asarray(self.values, float)
+        P = np.asarray(self.transition, float)
+        if v.ndim != 1 or np.any(v < 0) or not np.all(np.isfinite(v)):
+            raise ValueError(f"values must be a 1-D list of delays >= 0 s, got {self.values!r}")
+        if P.shape != (v.size, v.size) or np.any(P < 0) or not np.allclose(P.sum(1), 1):
+            raise ValueError(f"transition must be a row-stochastic {v.size}x{v.size} matrix")
+        if self.initial is not None:
+            p0 = np.asarray(self.initial, float)
+            if p0.shape != v.shape or np.any(p0 < 0) or not np.isclose(p0.sum(), 1):
+                raise ValueError("initial must be a probability vector over the values")
+
+    def max_delay(self) -> float:
+        return float(max(self.values))
+
+    def sample_states(self, key, n_updates, batch_shape):
+        """Chain states (indices), ``(n_updates,) + batch_shape`` int32."""
+        logP = jnp.log(jnp.asarray(self.transition))
+        s = len(self.values)
+        p0 = jnp.full((s,), 1.0 / s) if self.initial is None else jnp.asarray(self.initial)
+        k0, kr = jax.random.split(key)
+        i0 = jax.random.categorical(k0, jnp.log(p0), shape=tuple(batch_shape))
+
+        def step(i, k):
+            j = jax.random.categorical(k, logP[i])
+            return j, j
+
+        _, path = jax.lax.scan(step, i0, jax.random.split(kr, n_updates - 1))
+        return jnp.concatenate([i0[None], path], axis=0).astype(jnp.int32)
+
+    def offsets(self, dt, n_steps, batch_shape, key=None):
+        if key is None:
+            raise ValueError("MarkovChain needs a jax.random key")
+        n_upd = -(-n_steps // self.update_every)
+        idx = self.sample_states(key, n_upd, batch_shape)
+        sec = jnp.asarray(self.values)[idx]
+        return jnp.repeat(sec, self.update_every, axis=0)[:n_steps] / dt, True
+
+
+DelayProcess = Fixed | PerSample | TimeVarying | BernoulliTwoInterval | MarkovChain
+
+
+def as_process(delay) -> DelayProcess | None:
+    """``None`` or 0 -> no delay; a float -> :class:`Fixed`; an array -> :class:`PerSample`;
+    a process is returned unchanged."""
+    if delay is None:
+        return None
+    if isinstance(delay, (Fixed, TimeVarying, BernoulliTwoInterval, MarkovChain)):
+        return delay
+    arr = jnp.asarray(delay)
+    if arr.ndim == 0:
+        return Fixed(delay)
+    return PerSample(delay)

@@ -1,0 +1,148 @@
+"""Exact discretisation of continuous-time linear systems.
+
+All functions accept leading batch axes (``S``) on the matrices and are ``jit``-, ``vmap``- and
+``grad``-compatible (``jax.scipy.linalg.expm`` is differentiable).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import expm
+
+from jaxsusp.controllers import matvec
+from jaxsusp.plants import LinearPlant
+
+
+def _batched_expm(M):
+    flat = M.reshape((-1,) + M.shape[-2:])
+    return jax.vmap(expm)(flat).reshape(M.shape)
+
+
+def zoh(A, B, dt):
+    """Zero-order-hold discretisation via ``expm`` of the augmented matrix.
+
+    ``exp([[A, B], [0, 0]] dt) = [[Phi, Gamma], [0, I]]`` with ``Phi = e^{A dt}``,
+    ``Gamma = int_0^dt e^{A s} ds B``.
+
+    Args:
+        A: ``S + (n, n)`` [1/s]; B: ``S + (n, m)``; dt: step [s] (> 0).
+
+    Returns:
+        ``(Phi, Gamma)`` of shapes ``S + (n, n)``, ``S + (n, m)``.
+    """
+    n, m = A.shape[-1], B.shape[-1]
+    S = jnp.broadcast_shapes(A.shape[:-2], B.shape[:-2])
+    A = jnp.broadcast_to(A, S + A.shape[-2:])
+    B = jnp.broadcast_to(B, S + B.shape[-2:])
+    top = jnp.concatenate([A, B], axis=-1)
+    M = jnp.concatenate([top, jnp.zeros(S + (m, n + m), A.dtype)], axis=-2) * dt
+    E = _batched_expm(M)
+    return E[..., :n, :n], E[..., :n, n:]
+
+
+def foh(A, B, dt):
+    """First-order-hold (triangle) discretisation of an input that is linear over each step.
+
+    With ``w(t_k + s) = w_k + (w_{k+1} - w_k) s / dt``:
+    ``x_{k+1} = Phi x_k + (Gamma0 - Gamma1) w_k + Gamma1 w_{k+1}``, where
+    ``Gamma0 = int_0^dt e^{A s} ds B`` and ``Gamma1 = (1/dt) int_0^dt e^{A (dt - s)} s ds B``.
+
+    Args:
+        A: ``S + (n, n)``; B: ``S + (n, q)``; dt: step [s].
+
+    Returns:
+        ``(Phi, Gamma0, Gamma1)`` of shapes ``S + (n, n)``, ``S + (n, q)``, ``S + (n, q)``.
+    """
+    n, q = A.shape[-1], B.shape[-1]
+    S = jnp.broadcast_shapes(A.shape[:-2], B.shape[:-2])
+    A = jnp.broadcast_to(A, S + A.shape[-2:])
+    B = jnp.broadcast_to(B, S + B.shape[-2:])
+    Z = lambda r, c: jnp.zeros(S + (r, c), A.dtype)  # noqa: E731
+    eye = jnp.broadcast_to(jnp.eye(q, dtype=A.dtype), S + (q, q))
+    M = jnp.concatenate(
+        [
+            jnp.concatenate([A * dt, B * dt, Z(n, q)], axis=-1),
+            jnp.concatenate([Z(q, n), Z(q, q), eye], axis=-1),
+            jnp.concatenate([Z(q, n), Z(q, q), Z(q, q)], axis=-1),
+        ],
+        axis=-2,
+    )
+    E = _batched_expm(M)
+    return E[..., :n, :n], E[..., :n, n : n + q], E[..., :n, n + q :]
+
+
+@dataclasses.dataclass(frozen=True)
+class DiscretePlant:
+    """Sampled plant ``x_{k+1} = Phi x_k + Gamma_u u_k + Gamma_w w_k (+ Gamma_w1 w_{k+1})
+    (+ Gamma_d x_{k-d})``.
+
+    Fields (leading batch axes ``S``): ``Phi (n, n)``, ``Gamma_u (n, m)``, ``Gamma_w (n, q)``,
+    ``Gamma_w1 (n, q)`` or ``None`` (zero-order hold of ``w``), ``Gamma_d (n, n)`` or ``None``
+    (state delay, the delayed state held over the step), output matrices ``C_z, D_zu, D_zw``
+    and ``bounds`` copied from the continuous plant, and ``dt`` [s] (static).
+    """
+
+    Phi: jax.Array
+    Gamma_u: jax.Array
+    Gamma_w: jax.Array
+    C_z: jax.Array
+    D_zu: jax.Array
+    D_zw: jax.Array
+    bounds: jax.Array
+    Gamma_w1: jax.Array | None = None
+    Gamma_d: jax.Array | None = None
+    dt: float = 1e-3
+    output_names: tuple[str, ...] = ()
+    event_ndims: ClassVar[dict] = {"Phi": 2, "Gamma_u": 2, "Gamma_w": 2, "C_z": 2, "D_zu": 2,
+                                   "D_zw": 2, "bounds": 1, "Gamma_w1": 2, "Gamma_d": 2}
+
+    def step(self, x, u, w, t, *, w_next=None, x_delayed=None):
+        """One step in batch-last layout: ``x (n, B)``, ``u (m, B)``, ``w (q, B)`` -> ``(n, B)``."""
+        x_next = matvec(self.Phi, x) + matvec(self.Gamma_u, u) + matvec(self.Gamma_w, w)
+        if self.Gamma_w1 is not None:
+            x_next = x_next + matvec(self.Gamma_w1, w_next)
+        if self.Gamma_d is not None:
+            x_next = x_next + matvec(self.Gamma_d, x_delayed)
+        return x_next
+
+    def outputs(self, x, u, w):
+        """``z = C_z x + D_zu u + D_zw w`` in batch-last layout -> ``(p, B)``."""
+        return matvec(self.C_z, x) + matvec(self.D_zu, u) + matvec(self.D_zw, w)
+
+
+jax.tree_util.register_dataclass(
+    DiscretePlant,
+    data_fields=["Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw", "bounds", "Gamma_w1",
+                 "Gamma_d"],
+    meta_fields=["dt", "output_names"],
+)
+
+
+def discretize(plant: LinearPlant, dt: float, *, disturbance_hold: str = "zoh") -> DiscretePlant:
+    """Exact sampled model of ``plant`` at step ``dt`` [s].
+
+    The control is always zero-order held (it comes from a sampled controller). The disturbance
+    is held (``disturbance_hold="zoh"``) or interpolated linearly between samples (``"foh"``).
+    A state delay ``A_d x(t - tau)`` (``plant.A_d``) is discretised by holding the delayed
+    state over the step, ``Gamma_d = int_0^dt e^{A s} ds A_d``.
+    """
+    if not (isinstance(dt, (int, float)) and dt > 0):
+        raise ValueError(f"dt must be a positive float in seconds, got {dt!r}")
+    if disturbance_hold not in ("zoh", "foh"):
+        raise ValueError(f"disturbance_hold must be 'zoh' or 'foh', got {disturbance_hold!r}")
+    m = plant.n_inputs
+    B = jnp.concatenate([plant.B_u, plant.B_w] + ([plant.A_d] if plant.A_d is not None else []),
+                        axis=-1)
+    Phi, Gam = zoh(plant.A, B, dt)
+    q = plant.n_disturbances
+    Gamma_u, Gamma_w = Gam[..., :m], Gam[..., m : m + q]
+    Gamma_d = Gam[..., m + q :] if plant.A_d is not None else None
+    Gamma_w1 = None
+    if disturbance_hold == "foh":
+        _, G0, G1 = foh(plant.A, plant.B_w, dt)
+        Gamma_w, Gamma_w1 = G0 - G1, G1
+    return DiscretePlant(Phi, Gamma_u, Gamma_w, plant.C_z, plant.D_zu, plant.D_zw, plant.bounds,
+                         Gamma_w1, Gamma_d, float(dt), plant.output_names)

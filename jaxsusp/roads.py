@@ -1,0 +1,813 @@
+"""Road and driver inputs of the five papers: bumps, sine roads, ISO 8608 random roads,
+half-car wheelbase lag, and the steering manoeuvres of seed 004.
+
+Conventions (``SPEC.md``):
+
+- SI units throughout: time [s], displacement [m], velocity [m/s], speed [m/s], angles [rad]
+  (degrees appear only in the docstrings' defaults, written as ``deg2rad(...)``).
+- The suspension models are driven by the road **velocity** ``w = z_r'`` [m/s]. Every road
+  function returns the pair ``(displacement, velocity)``; where the profile is given in closed
+  form the velocity is its analytic derivative.
+- Sampled signals put the time axis first: ``(n_steps, ...)``. The ISO road generator returns
+  ``(n_steps, n_wheels, *batch)``; the half-car helpers return ``(n_steps, 2, *batch)`` with
+  wheel 0 = front and wheel 1 = rear.
+- Everything is pure JAX: ``jit``-, ``vmap``- and ``grad``-compatible, with no Python control
+  flow on traced values. Called with concrete values (outside ``jit``) the functions raise
+  ``ValueError`` naming the parameter when it is NaN/inf or out of range (negative speed, height,
+  length, time step, unknown ISO class ...). Inside ``jit`` the checks are skipped.
+
+ISO 8608 random road (``SPEC.md``), per wheel track:
+
+    z_r' = -2 pi n00 v z_r + 2 pi n0 sqrt(G_q(n0) v) omega(t),
+
+``n0 = 0.1`` cycles/m, ``n00 = 0.011`` cycles/m, ``G_q(n0) = 16e-6 * 4**k`` m^3 for class
+``k = 0..7`` (A..H), ``omega`` zero-mean Gaussian white noise of **one-sided unit PSD**, so with
+a fixed step ``dt`` the samples are ``omega_k ~ N(0, 1/(2 dt))``. Its one-sided displacement
+PSD in temporal frequency is ``G(f) = G_q n0^2 v / (f^2 + (n00 v)^2)`` [m^2/Hz]
+(:func:`iso_psd`) and its stationary variance ``pi n0^2 G_q / (2 n00)`` [m^2]
+(:func:`iso_variance`, independent of the speed).
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+G = 9.81  # m/s^2, SPEC.md
+
+Array = Any
+
+# --------------------------------------------------------------------------------------
+# constants
+
+N0 = 0.1
+"""ISO 8608 reference spatial frequency ``n0`` [cycles/m]."""
+
+N00 = 0.011
+"""Low-frequency cut-off ``n00`` of the filtered-white-noise road [cycles/m] (``f0 = n00 v``)."""
+
+ISO_CLASSES = "ABCDEFGH"
+"""ISO 8608 road classes, index ``k = 0..7``."""
+
+ISO_GQ = {c: 16e-6 * 4.0**k for k, c in enumerate(ISO_CLASSES)}
+"""Geometric-mean displacement PSD ``G_q(n0)`` [m^3] of each class: A 16e-6, B 64e-6,
+C 256e-6, D 1024e-6, ... H 262144e-6 (each class up: times 4)."""
+
+_GQ_TABLE = np.array([ISO_GQ[c] for c in ISO_CLASSES])
+
+
+class BumpParams(NamedTuple):
+    """Parameters of a (1 - cos) bump: ``height`` [m], ``length`` [m], ``speed`` [m/s].
+
+    Use as ``bump(t, *PAPER_BUMPS[name])`` or ``bump(t, **PAPER_BUMPS[name]._asdict())``.
+    """
+
+    height: float
+    length: float
+    speed: float
+
+
+PAPER_BUMPS = {
+    # seed 000, eq. 55: (h_b/2)(1 - cos 5 pi t), 0 <= t <= 0.4 s, v = 45 km/h -> l = v 0.4 s = 5 m
+    "halfcar_mixed_delay": BumpParams(height=0.1, length=5.0, speed=12.5),
+    # seed 001, eq. 35: A = 0.05 m, l = 3 m, v = 15 m/s
+    "quarter_it2_nonfragile": BumpParams(height=0.05, length=3.0, speed=15.0),
+    # seed 002, eq. 54: a = 0.1 m, l = 2 m, V0 = 30 km/h
+    "iwm_reliable_fuzzy": BumpParams(height=0.1, length=2.0, speed=30.0 / 3.6),
+}
+"""The papers' bumps by experiment id (``SPEC.md``), as :class:`BumpParams` (SI units)."""
+
+PAPER_SINES = {
+    # seed 001, eq. 36 (test rig): A = 0.005 m, l = 5 m; the paper prints "v = 36 km/s",
+    # read as 36 km/h = 10 m/s (2 Hz); spec/001 omits the speed.
+    "quarter_it2_rig": dict(amplitude=0.005, wavelength=5.0, speed=10.0),
+    # seed 003, Fig. 3 stand-in (spec/003 section on the road): 0.05 sin(2 pi 1.4 t), 0..10 s
+    "quarter_adaptive_robust": dict(amplitude=0.05, frequency=1.4),
+}
+"""The papers' sine roads by experiment id, as keyword arguments of :func:`sine_road`."""
+
+STEERING_RATIO = 16.0
+"""Steering ratio ``i_s`` of seed 004 (spec/004 ambiguity 8, assumed)."""
+
+
+# --------------------------------------------------------------------------------------
+# validation helpers
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check(name: str, value, *, positive: bool = True, nonneg: bool = False) -> None:
+    """Raise ``ValueError`` naming ``name`` if a concrete ``value`` is NaN/inf or out of range.
+
+    ``positive``: require ``> 0``; ``nonneg``: require ``>= 0``; neither: only finiteness.
+    """
+    if value is None or not _is_concrete(value):
+        return
+    v = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be finite (not NaN/inf), got {value!r}")
+    if nonneg:
+        if not np.all(v >= 0):
+            raise ValueError(f"{name} must be >= 0 (SI units), got {value!r}")
+    elif positive and not np.all(v > 0):
+        raise ValueError(f"{name} must be > 0 (SI units), got {value!r}")
+
+
+def _float(x):
+    return jnp.asarray(x, dtype=jnp.result_type(float))
+
+
+# --------------------------------------------------------------------------------------
+# time grid
+
+
+def time_grid(dt: float, horizon: float) -> Array:
+    """Sample times of a fixed-step simulation.
+
+    **Arguments:**
+
+    - `dt`: time step [s], a positive Python float (or concrete scalar).
+    - `horizon`: simulated duration [s], positive.
+
+    **Returns:**
+
+    The array `t` of shape `(n_steps,)` with `n_steps = round(horizon / dt)` (half rounded up)
+    and `t[k] = k dt` [s]; the last sample is `(n_steps - 1) dt`, the step from it ends at
+    `n_steps dt ~= horizon`. `n_steps` is `t.shape[0]`.
+
+    **Raises:**
+
+    `ValueError` naming `dt` or `horizon` if either is not positive and finite, or if
+    `horizon < dt / 2` (no step). Not usable on traced values (the length is static).
+    """
+    _check("dt", dt)
+    _check("horizon", horizon)
+    dt, horizon = float(dt), float(horizon)
+    n = int(np.floor(horizon / dt + 0.5))
+    if n < 1:
+        raise ValueError(f"horizon must be at least dt/2, got horizon={horizon!r}, dt={dt!r}")
+    return jnp.arange(n, dtype=jnp.result_type(float)) * dt
+
+
+# --------------------------------------------------------------------------------------
+# closed-form profiles
+
+
+def bump(t, height, length, speed, start=0.0):
+    """Single (1 - cos) bump crossed at constant speed.
+
+    `z(t) = (h/2) (1 - cos(2 pi v (t - t0) / l))` for `t0 <= t <= t0 + l/v`, else `0`;
+    `w(t) = z'(t) = (h/2) (2 pi v / l) sin(2 pi v (t - t0) / l)` on the same support
+    (analytic; continuous, since the velocity vanishes at both ends).
+
+    **Arguments:** (scalars or arrays; all broadcast against each other)
+
+    - `t`: time [s].
+    - `height`: bump height `h` [m], `> 0` (for a pothole, negate the outputs).
+    - `length`: bump length `l` along the road [m], `> 0`.
+    - `speed`: vehicle speed `v` [m/s], `> 0`.
+    - `start`: time `t0` the wheel reaches the bump [s] (default `0`).
+
+    The papers' bumps are in :data:`PAPER_BUMPS`: `bump(t, *PAPER_BUMPS["halfcar_mixed_delay"])`
+    is seed 000's `(0.05)(1 - cos 5 pi t)` over `0..0.4 s`.
+
+    **Returns:**
+
+    `(z, w)`: road displacement [m] and road velocity [m/s], both of shape
+    `broadcast(t, height, length, speed, start)`.
+
+    **Raises:**
+
+    `ValueError` naming the parameter (concrete values only) if `height`, `length` or `speed`
+    is not positive and finite, or `t` / `start` is not finite.
+    """
+    _check("t", t, positive=False)
+    _check("height", height)
+    _check("length", length)
+    _check("speed", speed)
+    _check("start", start, positive=False)
+    return _bump_core(*(_float(x) for x in (t, height, length, speed, start)))
+
+
+@jax.jit
+def _bump_core(t, h, l, v, t0):
+    omega = 2 * jnp.pi * v / l  # rad/s
+    s = t - t0
+    inside = (s >= 0) & (s <= l / v)
+    phase = omega * s
+    z = jnp.where(inside, 0.5 * h * (1 - jnp.cos(phase)), 0.0)
+    w = jnp.where(inside, 0.5 * h * omega * jnp.sin(phase), 0.0)
+    return z, w
+
+
+def sine_road(t, amplitude, wavelength=None, speed=None, frequency=None):
+    """Sinusoidal road `z = A sin(2 pi f t)`, with `f = v / l` or given directly.
+
+    `w = z' = 2 pi f A cos(2 pi f t)` (analytic; note `w(0) = 2 pi f A != 0`: the road starts
+    at zero height with a velocity jump).
+
+    Give either `wavelength` and `speed` (seed 001's rig road `A sin(2 pi v t / l)`) or
+    `frequency` (seed 003's `0.05 sin(2 pi 1.4 t)`); see :data:`PAPER_SINES`.
+
+    **Arguments:** (scalars or arrays; all broadcast against each other)
+
+    - `t`: time [s].
+    - `amplitude`: `A` [m], `> 0`.
+    - `wavelength`: `l` [m], `> 0`; with `speed`.
+    - `speed`: `v` [m/s], `> 0`; with `wavelength`.
+    - `frequency`: `f` [Hz], `> 0`; instead of `wavelength` and `speed`.
+
+    **Returns:**
+
+    `(z, w)` [m], [m/s], each of the broadcast shape of the arguments given.
+
+    **Raises:**
+
+    `ValueError` if both or neither of `frequency` and (`wavelength`, `speed`) are given, or
+    (concrete values only) naming a parameter that is not positive and finite.
+    """
+    if frequency is not None:
+        if wavelength is not None or speed is not None:
+            raise ValueError("give either frequency or (wavelength, speed), not both")
+        _check("frequency", frequency)
+        f = _float(frequency)
+    else:
+        if wavelength is None or speed is None:
+            raise ValueError("sine_road needs frequency, or both wavelength and speed")
+        _check("wavelength", wavelength)
+        _check("speed", speed)
+        f = _float(speed) / _float(wavelength)
+    _check("t", t, positive=False)
+    _check("amplitude", amplitude)
+    t, A = _float(t), _float(amplitude)
+    phase = 2 * jnp.pi * f * t
+    return A * jnp.sin(phase), 2 * jnp.pi * f * A * jnp.cos(phase)
+
+
+# --------------------------------------------------------------------------------------
+# ISO 8608 random road
+
+
+def road_class_index(road_class):
+    """ISO 8608 class index `k` (0..7 for A..H) of letters or integers.
+
+    **Arguments:**
+
+    - `road_class`: a letter `"A"`..`"H"` (case-insensitive), an integer `0..7`, or a
+      (nested) sequence / array of either. Traced integer arrays pass through unchecked.
+
+    **Returns:**
+
+    An integer array of the same shape (a traced array is returned as is).
+
+    **Raises:**
+
+    `ValueError` naming `road_class` for an unknown letter, a non-integer or an index outside
+    `0..7`.
+    """
+    if not _is_concrete(road_class):
+        return road_class
+    arr = np.asarray(road_class)
+    if arr.dtype.kind in "USO":
+        def one(c):
+            c = str(c).strip().upper()
+            if len(c) != 1 or c not in ISO_CLASSES:
+                raise ValueError(f"road_class must be one of {tuple(ISO_CLASSES)} or 0..7, "
+                                 f"got {road_class!r}")
+            return ISO_CLASSES.index(c)
+        return np.vectorize(one, otypes=[np.int64])(arr) if arr.ndim else np.int64(one(arr[()]))
+    if arr.dtype.kind == "b":
+        raise ValueError(f"road_class must be a letter A..H or an integer 0..7, got {road_class!r}")
+    if arr.dtype.kind == "f":
+        if not np.all(np.isfinite(arr)) or not np.all(arr == np.round(arr)):
+            raise ValueError(f"road_class must be an integer 0..7 or a letter, got {road_class!r}")
+    if not np.all((arr >= 0) & (arr <= 7)):
+        raise ValueError(f"road_class index must be in 0..7 (A..H), got {road_class!r}")
+    return arr.astype(np.int64)
+
+
+def iso_gq(road_class):
+    """Displacement PSD `G_q(n0) = 16e-6 * 4**k` [m^3] of ISO 8608 class `k` (A..H = 0..7).
+
+    **Arguments:**
+
+    - `road_class`: letter(s) or index(es), see :func:`road_class_index`.
+
+    **Returns:**
+
+    `G_q(n0)` [m^3] (at `n0 = 0.1` cycles/m), same shape as `road_class`. A traced
+    out-of-range index is clamped to 0..7.
+    """
+    return jnp.asarray(_GQ_TABLE)[jnp.asarray(road_class_index(road_class))]
+
+
+def _resolve_gq(road_class, gq):
+    if gq is None:
+        if road_class is None:
+            raise ValueError("give road_class (A..H or 0..7) or gq")
+        return iso_gq(road_class)
+    if road_class is not None:
+        raise ValueError("give either road_class or gq, not both")
+    _check("gq", gq)
+    return _float(gq)
+
+
+def iso_psd(f, speed, road_class=None, *, cutoff=True, gq=None):
+    """One-sided ISO 8608 displacement PSD in temporal frequency, `G(f)` [m^2/Hz].
+
+    With `cutoff=True` (default) this is the PSD of the filtered white noise that
+    :func:`iso_road` simulates,
+    `G(f) = G_q(n0) n0^2 v / (f^2 + (n00 v)^2)`;
+    with `cutoff=False` the pure ISO law `G_q(n0) n0^2 v / f^2` (`= G_q (n/n0)^-2 / v` at
+    `n = f / v`; infinite at `f = 0`).
+
+    **Arguments:** (broadcast against each other)
+
+    - `f`: temporal frequency [Hz], `>= 0`.
+    - `speed`: vehicle speed `v` [m/s], `> 0`.
+    - `road_class`: ISO class letter(s) or index(es) (:func:`road_class_index`).
+    - `cutoff`: include the `n00 = 0.011` cycles/m low-frequency cut-off (static bool).
+    - `gq`: `G_q(n0)` [m^3] directly, instead of `road_class`.
+
+    **Returns:**
+
+    `G(f)` [m^2/Hz], shape `broadcast(f, speed, road_class)`. It integrates over
+    `0 < f < inf` to :func:`iso_variance`.
+    """
+    _check("f", f, nonneg=True)
+    _check("speed", speed)
+    gq = _resolve_gq(road_class, gq)
+    f, v = _float(f), _float(speed)
+    f0sq = (N00 * v) ** 2 if cutoff else 0.0
+    return gq * N0**2 * v / (f**2 + f0sq)
+
+
+def iso_spatial_psd(n, road_class=None, *, gq=None):
+    """ISO 8608 displacement PSD in spatial frequency, `G_d(n) = G_q(n0) (n / n0)^-2` [m^3].
+
+    **Arguments:**
+
+    - `n`: spatial frequency [cycles/m], `> 0`.
+    - `road_class`: ISO class letter(s) or index(es); or `gq`: `G_q(n0)` [m^3] directly.
+
+    **Returns:**
+
+    `G_d(n)` [m^3 = m^2 / (cycles/m)], shape `broadcast(n, road_class)`.
+    """
+    _check("n", n)
+    gq = _resolve_gq(road_class, gq)
+    return gq * (_float(n) / N0) ** -2
+
+
+def iso_variance(road_class=None, *, gq=None, speed=None, dt=None, method="euler"):
+    """Stationary variance of the ISO filtered-white-noise road displacement [m^2].
+
+    Continuous time (default, `dt=None`): `sigma_z^2 = pi n0^2 G_q(n0) / (2 n00)`, the same at
+    every speed (class A: 2.28e-5 m^2, i.e. 4.8 mm RMS; each class up multiplies it by 4).
+
+    With `dt` (and `speed`) given: the exact stationary variance of the discrete recursion
+    :func:`iso_road` runs: for `method="euler"`,
+    `sigma_z^2 / (1 - alpha dt / 2)` with `alpha = 2 pi n00 v`; for `method="exact"`,
+    `sigma_z^2` itself.
+
+    **Arguments:**
+
+    - `road_class`: ISO class letter(s) or index(es); or `gq`: `G_q(n0)` [m^3].
+    - `speed`: `v` [m/s], needed with `dt`.
+    - `dt`: simulation step [s].
+    - `method`: `"euler"` or `"exact"` (see :func:`iso_road`).
+
+    **Returns:**
+
+    The variance [m^2], shape `broadcast(road_class, speed)`.
+    """
+    gq = _resolve_gq(road_class, gq)
+    var = jnp.pi * N0**2 * gq / (2 * N00)
+    if dt is None:
+        return var
+    if method not in ("euler", "exact"):
+        raise ValueError(f"method must be 'euler' or 'exact', got {method!r}")
+    if speed is None:
+        raise ValueError("speed is needed with dt")
+    _check("dt", dt)
+    _check("speed", speed)
+    if method == "exact":
+        return var + 0.0 * _float(speed)
+    alpha = 2 * jnp.pi * N00 * _float(speed)
+    return var / (1 - 0.5 * alpha * _float(dt))
+
+
+def _as_keys(key):
+    """Typed PRNG key array of batch shape K from a typed key array or legacy uint32 keys."""
+    kdtype = getattr(key, "dtype", None)
+    if kdtype is not None and jnp.issubdtype(kdtype, jax.dtypes.prng_key):
+        return key
+    key = jnp.asarray(key)
+    if key.dtype != jnp.uint32 or key.ndim < 1 or key.shape[-1] != 2:
+        raise ValueError("key must be a jax.random.key(...) array or legacy jax.random.PRNGKey "
+                         f"data of shape (..., 2) and dtype uint32, got {key.dtype} {key.shape}")
+    return jax.random.wrap_key_data(key)
+
+
+def iso_road(key, dt, n_steps, speed, road_class, n_wheels=1, *, gq=None, method="euler",
+             init="zero", dtype=None):
+    """ISO 8608 random road: filtered white noise, sampled at a fixed step.
+
+    Each wheel track is an independent realisation of (``SPEC.md``)
+
+        z_r' = -2 pi n00 v z_r + 2 pi n0 sqrt(G_q(n0) v) omega(t),
+
+    `n0 = 0.1`, `n00 = 0.011` cycles/m, `omega` white noise of one-sided unit PSD, drawn as
+    `omega_k ~ N(0, 1 / (2 dt))`. The displacement PSD is :func:`iso_psd` (with cut-off).
+
+    **Discretisation.** The road velocity is held over each step, and the displacement is
+    exactly what a plant integrating that held velocity sees (e.g. a zero-order-hold
+    discretised plant whose state contains `z_u - z_r`):
+
+        z_{k+1} = z_k + dt w_k.
+
+    - `method="euler"` (default, the SPEC's formula sampled as is):
+      `w_k = -2 pi n00 v z_k + 2 pi n0 sqrt(G_q v) omega_k`. The stationary variance is
+      `iso_variance(...) / (1 - alpha dt / 2)`, `alpha = 2 pi n00 v` (+0.1 % at 30 m/s,
+      1 ms); the recursion is stable for `alpha dt < 2`.
+    - `method="exact"`: `z_{k+1}` is the exact Ornstein-Uhlenbeck transition
+      `z_{k+1} = e^{-alpha dt} z_k + sqrt(sigma_z^2 (1 - e^{-2 alpha dt})) xi_k` of the
+      continuous process at the sample times, and `w_k = (z_{k+1} - z_k) / dt`.
+
+    Both methods use the same standard normals `xi_k` for the same key, so they can be
+    compared sample by sample.
+
+    **Arguments:**
+
+    - `key`: a `jax.random.key` array of batch shape `K` (shape `()` for one road), or legacy
+      `jax.random.PRNGKey` data of shape `K + (2,)`.
+    - `dt`: step [s], scalar `> 0`.
+    - `n_steps`: number of steps, a static Python int `>= 1` (see :func:`time_grid`).
+    - `speed`: vehicle speed `v` [m/s], `> 0`, any shape (batch).
+    - `road_class`: ISO class letter(s) `"A".."H"` or index(es) `0..7`, any shape (batch);
+      `None` if `gq` is given.
+    - `n_wheels`: number of independent wheel tracks (static int `>= 1`). Wheel `j` is drawn
+      from `jax.random.fold_in(key, j)`, so its profile does not depend on `n_wheels`.
+      For a half car whose rear wheel follows the front, use :func:`half_car_iso_road`.
+    - `gq`: `G_q(n0)` [m^3] directly (a continuous, differentiable roughness), any shape.
+    - `method`: `"euler"` or `"exact"` (static).
+    - `init`: `"zero"` (`z_0 = 0`, the default: a transient of time constant `1/alpha`,
+      1.2 s at 12.5 m/s, on the displacement) or `"stationary"` (`z_0` drawn from the
+      stationary distribution of the recursion, from an independent stream of the same key).
+    - `dtype`: floating dtype of the outputs (default: float64 with x64 enabled).
+
+    **Returns:**
+
+    `(w, z)`: road velocity `w_k` [m/s] and displacement `z_k = z_r(k dt)` [m] at the start
+    of each step, both of shape `(n_steps, n_wheels, *B)` with
+    `B = broadcast(K, shape(speed), shape(road_class or gq))` (time first, then wheel, then
+    the batch axes in broadcasting order). With scalar arguments: `(n_steps, n_wheels)`.
+
+    Deterministic: the same key gives the same numbers, batched or not (a batch equals a loop
+    over its elements).
+
+    **Raises:**
+
+    `ValueError` naming the parameter for a bad `dt`, `n_steps`, `speed`, `road_class`,
+    `gq`, `n_wheels`, `method` or `init` (concrete values only).
+    """
+    _check("dt", dt)
+    if jnp.ndim(dt) != 0:
+        raise ValueError(f"dt must be a scalar, got shape {jnp.shape(dt)}")
+    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+        raise ValueError(f"n_steps must be a Python int >= 1, got {n_steps!r}")
+    if isinstance(n_wheels, bool) or not isinstance(n_wheels, (int, np.integer)) or n_wheels < 1:
+        raise ValueError(f"n_wheels must be a Python int >= 1, got {n_wheels!r}")
+    if method not in ("euler", "exact"):
+        raise ValueError(f"method must be 'euler' or 'exact', got {method!r}")
+    if init not in ("zero", "stationary"):
+        raise ValueError(f"init must be 'zero' or 'stationary', got {init!r}")
+    _check("speed", speed)
+    gq = _resolve_gq(road_class, gq)
+    keys = _as_keys(key)
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    n_steps, n_wheels = int(n_steps), int(n_wheels)
+
+    speed = jnp.asarray(speed, dtype=dtype)
+    gq = jnp.asarray(gq, dtype=dtype)
+    batch = jnp.broadcast_shapes(keys.shape, speed.shape, gq.shape)
+    flat = lambda a: jnp.broadcast_to(a, batch).reshape(-1)  # noqa: E731
+    w, z = _iso_core(flat(keys), flat(speed), flat(gq), jnp.asarray(dt, dtype=dtype),
+                     jnp.asarray(method == "euler"), jnp.asarray(init == "stationary"),
+                     n_steps=n_steps, n_wheels=n_wheels, dtype=jnp.dtype(dtype))
+    shape = batch + (n_steps, n_wheels)
+    nb = len(batch)
+    perm = (nb, nb + 1) + tuple(range(nb))
+    return tuple(jnp.transpose(a.reshape(shape), perm) for a in (w, z))
+
+
+@functools.partial(jax.jit, static_argnames=("n_steps", "n_wheels", "dtype"))
+def _iso_core(keys, speed, gq, dt, euler, stationary, *, n_steps, n_wheels, dtype):
+    """Flat batch ``(P,)`` of keys, speeds, G_q -> ``(w, z)`` of shape ``(P, n_steps, n_wheels)``.
+
+    ``euler`` and ``stationary`` are traced booleans (both branches are computed and selected),
+    so that switching ``method`` or ``init`` does not recompile.
+    """
+
+    def one(k, v, g):
+        alpha = 2 * jnp.pi * N00 * v
+        sigma = 2 * jnp.pi * N0 * jnp.sqrt(g * v)
+        var_c = sigma**2 / (4 * alpha)  # = pi n0^2 g / (2 n00)
+        wheel_keys = jax.vmap(lambda j: jax.random.fold_in(k, j))(jnp.arange(n_wheels))
+        xi = jax.vmap(lambda wk: jax.random.normal(jax.random.fold_in(wk, 0), (n_steps,),
+                                                   dtype))(wheel_keys).T
+        var_0 = jnp.where(euler, var_c / (1 - 0.5 * alpha * dt), var_c)
+        xi0 = jax.vmap(lambda wk: jax.random.normal(jax.random.fold_in(wk, 1), (), dtype))(
+            wheel_keys)
+        z0 = jnp.where(stationary, jnp.sqrt(var_0) * xi0, jnp.zeros((n_wheels,), dtype))
+        scale = sigma / jnp.sqrt(2 * dt)  # sigma * omega_k, omega_k ~ N(0, 1/(2 dt))
+        phi = jnp.exp(-alpha * dt)  # exact OU transition
+        s = jnp.sqrt(var_c * -jnp.expm1(-2 * alpha * dt))
+
+        def body(z, x):
+            w_e = -alpha * z + scale * x  # Euler: the SPEC's formula, held over the step
+            zn_x = phi * z + s * x  # exact OU
+            zn = jnp.where(euler, z + dt * w_e, zn_x)
+            w = jnp.where(euler, w_e, (zn_x - z) / dt)
+            return zn, (w, z)
+
+        _, (w, z) = jax.lax.scan(body, z0, xi)
+        return w, z  # (n_steps, n_wheels)
+
+    return jax.vmap(one)(keys, speed, gq)
+
+
+# --------------------------------------------------------------------------------------
+# half car: rear wheel follows the front
+
+
+def wheelbase_delay(a, b, speed):
+    """Time `(a + b) / v` [s] after which the rear wheel meets what the front wheel met.
+
+    **Arguments:** `a`, `b`: CG to front / rear axle [m] (`> 0`); `speed`: `v` [m/s] (`> 0`).
+    Broadcast against each other.
+    """
+    _check("a", a)
+    _check("b", b)
+    _check("speed", speed)
+    return (_float(a) + _float(b)) / _float(speed)
+
+
+def rear_lag(front, a, b, speed, dt=None, *, interpolate=False):
+    """The rear wheel's road input: the front input delayed by `(a + b) / v`.
+
+    **Arguments:**
+
+    - `front`: either a callable `front(t, ...)` of the front wheel's road (any closed-form
+      profile, e.g. `lambda t: bump(t, h, l, v)`), or a sampled signal of shape
+      `(n_steps, *R)` with the time axis first (velocities or displacements at `t_k = k dt`).
+    - `a`, `b`: CG to front / rear axle [m], `> 0`.
+    - `speed`: vehicle speed `v` [m/s], `> 0`.
+    - `dt`: step [s] of a sampled `front` (unused for a callable).
+    - `interpolate`: for a sampled `front`, read at the fractional delay by linear
+      interpolation between samples (differentiable with respect to `a`, `b`, `speed`)
+      instead of shifting by the rounded number of steps (static bool).
+
+    **Returns:**
+
+    - For a callable: the callable `t -> front(t - (a + b) / v, ...)`. This is exact; for a
+      bump it equals `bump(..., start=start + (a + b) / v)`. The front profile is evaluated
+      at negative times where `t < (a + b)/v` (zero for a bump that starts at `t0 >= 0`).
+    - For an array: `rear[k] = front[k - d]` with `d = round((a + b) / (v dt))` steps and
+      `rear[k] = 0` for `k < d` (zero-filled: the road before the front wheel's first sample
+      is taken flat), shape `(n_steps, *broadcast(R, S))`, `S` the broadcast shape of
+      `a, b, speed, dt` (so a batch of speeds broadcasts against the trailing axes of
+      `front`). With `interpolate=True`, `d` is fractional and
+      `rear[k] = (1 - f) front[k - i] + f front[k - i - 1]`, `i = floor(d)`, `f = d - i`.
+
+    **Raises:**
+
+    `ValueError` naming `a`, `b`, `speed` or `dt` if not positive and finite (concrete
+    values), or if `dt` is missing for a sampled `front`.
+    """
+    lag = wheelbase_delay(a, b, speed)
+    if callable(front):
+        def rear(t, *args, **kwargs):
+            return front(_float(t) - lag, *args, **kwargs)
+        return rear
+    if dt is None:
+        raise ValueError("dt is needed to lag a sampled front signal")
+    _check("dt", dt)
+    front = _float(front)
+    if front.ndim < 1:
+        raise ValueError("front must have a time axis first: shape (n_steps, ...)")
+    return _lag_core(front, lag / _float(dt), interpolate=bool(interpolate))
+
+
+@functools.partial(jax.jit, static_argnames=("interpolate",))
+def _lag_core(front, d, *, interpolate):
+    """``front`` of shape ``(n, *R)`` delayed by ``d`` steps (array of shape ``S``)."""
+    n = front.shape[0]
+    out_shape = (n,) + jnp.broadcast_shapes(front.shape[1:], jnp.shape(d))
+    fb = jnp.broadcast_to(front, out_shape)
+    k = jnp.arange(n).reshape((n,) + (1,) * (len(out_shape) - 1))
+
+    def read(i):  # front[k - i], zero before the first sample; i broadcasts against out_shape
+        idx = jnp.broadcast_to(k - i, out_shape)
+        vals = jnp.take_along_axis(fb, jnp.clip(idx, 0, n - 1), axis=0)
+        return jnp.where(idx >= 0, vals, 0.0)
+
+    if not interpolate:
+        return read(jnp.floor(d + 0.5).astype(jnp.int32))
+    i0 = jnp.floor(d)
+    frac = d - i0
+    i0 = i0.astype(jnp.int32)
+    return (1 - frac) * read(i0) + frac * read(i0 + 1)
+
+
+def half_car_road(front, a, b, speed, dt, *, interpolate=False):
+    """Two-wheel road input of a half car from a single-track (front) signal.
+
+    **Arguments:**
+
+    - `front`: sampled front-wheel signal (velocity [m/s] or displacement [m]) of shape
+      `(n_steps, *B)`, time first. From :func:`iso_road` with `n_wheels=1` pass `w[:, 0]`.
+    - `a`, `b`, `speed`, `dt`, `interpolate`: as in :func:`rear_lag`.
+
+    **Returns:**
+
+    Array of shape `(n_steps, 2, *B')`, `[:, 0]` the front and `[:, 1]` the rear wheel
+    (:func:`rear_lag`), `B'` = `broadcast(B, shape of a, b, speed)`: the disturbance
+    `w = [z_rf', z_rr']` of :func:`jaxsusp.plants.half_car` at every step.
+    """
+    rear = rear_lag(front, a, b, speed, dt, interpolate=interpolate)
+    front = jnp.broadcast_to(_float(front), rear.shape)
+    return jnp.stack([front, rear], axis=1)
+
+
+def half_car_iso_road(key, dt, n_steps, speed, road_class, a, b, *, gq=None, method="euler",
+                      init="zero", interpolate=False, dtype=None):
+    """ISO 8608 road for a half car: one track, the rear wheel lagging by `(a + b) / v`.
+
+    Runs :func:`iso_road` with one wheel and :func:`half_car_road` on both its outputs.
+    `a`, `b` must be scalars or broadcast against the batch `B` of :func:`iso_road`.
+
+    **Returns:**
+
+    `(w, z)`, each of shape `(n_steps, 2, *B)` [m/s], [m]. The rear displacement is
+    zero-filled for the first `(a + b)/v` like its velocity, so `z[:, 1]` satisfies
+    `z_{k+1} = z_k + dt w_k` at every step except a jump of `z_front(0)` where the lag ends
+    (none with the default `init="zero"`).
+    """
+    w, z = iso_road(key, dt, n_steps, speed, road_class, 1, gq=gq, method=method, init=init,
+                    dtype=dtype)
+    v = jnp.asarray(speed)
+    return tuple(half_car_road(x[:, 0], a, b, v, dt, interpolate=interpolate) for x in (w, z))
+
+
+def half_car_bump(t, height, length, speed, a, b, start=0.0):
+    """Closed-form two-wheel bump of a half car: front `bump(t)`, rear `bump(t - (a + b)/v)`.
+
+    **Arguments:** `t` [s] with its time axis first (shape `(n_steps, *T)` or scalar), the
+    :func:`bump` parameters and `a`, `b` [m] (CG to front / rear axle); all broadcast.
+
+    **Returns:**
+
+    `(z, w)` [m], [m/s], each of shape `(n_steps, 2, *rest)` where
+    `(n_steps, *rest) = broadcast(t, height, length, speed, start, a, b)` (`(2,)` for scalar
+    `t`); wheel axis 1: `[front, rear]`.
+    """
+    lag = wheelbase_delay(a, b, speed)
+    zf, wf = bump(t, height, length, speed, start)
+    zr, wr = bump(t, height, length, speed, _float(start) + lag)
+    shape = jnp.broadcast_shapes(zf.shape, zr.shape)
+    ax = 1 if len(shape) >= 1 else 0
+    return tuple(jnp.stack([jnp.broadcast_to(f, shape), jnp.broadcast_to(r, shape)], axis=ax)
+                 for f, r in ((zf, zr), (wf, wr)))
+
+
+# --------------------------------------------------------------------------------------
+# steering manoeuvres and yaw-rate reference (seed 004)
+
+
+def step_steer(t, amplitude_sw=float(np.deg2rad(15.0)), start=2.0, ramp=0.2,
+               ratio=STEERING_RATIO):
+    """Step-steer manoeuvre of seed 004 (Fig. 2/3): driver's front road-wheel angle [rad].
+
+    The steering-wheel angle ramps linearly from 0 to `amplitude_sw` over `ramp` seconds from
+    `start` and is then held; the road-wheel angle is `delta_sw / ratio`:
+    `delta(t) = (amplitude_sw / ratio) clip((t - start) / ramp, 0, 1)`.
+
+    **Arguments:** (broadcast)
+
+    - `t`: time [s].
+    - `amplitude_sw`: steering-wheel amplitude [rad] (default `deg2rad(15)`).
+    - `start`: ramp start [s] (default 2).
+    - `ramp`: ramp duration [s], `> 0` (default 0.2).
+    - `ratio`: steering ratio `i_s` (default 16), `> 0`.
+
+    **Returns:**
+
+    Road-wheel angle `delta_drv` [rad], shape `broadcast(t, ...)`.
+    """
+    _check("t", t, positive=False)
+    _check("amplitude_sw", amplitude_sw, positive=False)
+    _check("start", start, positive=False)
+    _check("ramp", ramp)
+    _check("ratio", ratio)
+    t = _float(t)
+    return _float(amplitude_sw) / _float(ratio) * jnp.clip((t - start) / _float(ramp), 0.0, 1.0)
+
+
+def single_lane_change(t, amplitude_sw=float(np.deg2rad(40.0)), start=2.0, period=4.0,
+                       ratio=STEERING_RATIO):
+    """Single lane change of seed 004 (Fig. 4/5): driver's front road-wheel angle [rad].
+
+    One full sine period of the steering wheel,
+    `delta_sw = amplitude_sw sin(2 pi (t - start) / period)` for
+    `start <= t <= start + period`, else 0; `delta = delta_sw / ratio`.
+
+    **Arguments:** (broadcast)
+
+    - `t`: time [s].
+    - `amplitude_sw`: steering-wheel amplitude [rad] (default `deg2rad(40)`).
+    - `start`: start [s] (default 2); `period`: duration [s], `> 0` (default 4).
+    - `ratio`: steering ratio `i_s` (default 16), `> 0`.
+
+    **Returns:**
+
+    Road-wheel angle `delta_drv` [rad], shape `broadcast(t, ...)`; zero from `start + period`
+    (6 s by default) on.
+    """
+    _check("t", t, positive=False)
+    _check("amplitude_sw", amplitude_sw, positive=False)
+    _check("start", start, positive=False)
+    _check("period", period)
+    _check("ratio", ratio)
+    t, T = _float(t), _float(period)
+    s = t - start
+    inside = (s >= 0) & (s <= T)
+    return jnp.where(inside, _float(amplitude_sw) / _float(ratio) * jnp.sin(2 * jnp.pi * s / T),
+                     0.0)
+
+
+def understeer_gradient(m, lf, lr, Cf, Cr):
+    """Stability factor `kus = (m / (lf + lr)^2) (lr / (2 Cf) - lf / (2 Cr))` [s^2/m^2].
+
+    **Arguments:** (broadcast) `m` vehicle mass [kg]; `lf`, `lr` CG to front / rear axle [m];
+    `Cf`, `Cr` cornering stiffness **per tyre** [N/rad] (two tyres per axle). All `> 0`.
+
+    **Returns:**
+
+    `kus` [s^2/m^2] (9.56e-4 for seed 004's Table 1: m = 1000, lf = 1.1, lr = 1.3,
+    Cf = 25325, Cr = 27280); positive means understeer.
+    """
+    for name, v in dict(m=m, lf=lf, lr=lr, Cf=Cf, Cr=Cr).items():
+        _check(name, v)
+    m, lf, lr, Cf, Cr = (_float(x) for x in (m, lf, lr, Cf, Cr))
+    return m / (lf + lr) ** 2 * (lr / (2 * Cf) - lf / (2 * Cr))
+
+
+def yaw_rate_reference(delta, vx, lf, lr, kus, mu=None):
+    """Desired yaw rate of seed 004 (Eq. 28), optionally limited by the friction.
+
+    `r_ref = vx delta / ((lf + lr) (1 + kus vx^2))`, the steady-state yaw rate of the linear
+    single-track model; with `mu`: clipped to `|r_ref| <= 0.85 mu g / vx`.
+
+    **Arguments:** (broadcast)
+
+    - `delta`: driver's front road-wheel angle [rad] (e.g. :func:`step_steer`).
+    - `vx`: longitudinal speed [m/s], `> 0`.
+    - `lf`, `lr`: CG to front / rear axle [m], `> 0`.
+    - `kus`: stability factor [s^2/m^2] (:func:`understeer_gradient`); must keep
+      `1 + kus vx^2 > 0`.
+    - `mu`: tyre-road friction coefficient (`> 0`), or `None` for no saturation.
+
+    **Returns:**
+
+    `r_ref` [rad/s], shape `broadcast(delta, vx, lf, lr, kus, mu)`.
+    """
+    _check("delta", delta, positive=False)
+    _check("vx", vx)
+    _check("lf", lf)
+    _check("lr", lr)
+    _check("kus", kus, positive=False)
+    _check("mu", mu)
+    delta, vx, lf, lr, kus = (_float(x) for x in (delta, vx, lf, lr, kus))
+    if _is_concrete(kus) and _is_concrete(vx) and not np.all(np.asarray(1 + kus * vx**2) > 0):
+        raise ValueError(f"kus must keep 1 + kus vx^2 > 0 (beyond the critical speed), got "
+                         f"kus={kus!r}")
+    r = vx * delta / ((lf + lr) * (1 + kus * vx**2))
+    if mu is None:
+        return r
+    r_max = 0.85 * _float(mu) * G / vx
+    return jnp.clip(r, -r_max, r_max)
+
+
+__all__ = [
+    "N0", "N00", "ISO_CLASSES", "ISO_GQ", "BumpParams", "PAPER_BUMPS", "PAPER_SINES",
+    "STEERING_RATIO", "time_grid", "bump", "sine_road", "road_class_index", "iso_gq",
+    "iso_psd", "iso_spatial_psd", "iso_variance", "iso_road", "wheelbase_delay", "rear_lag",
+    "half_car_road", "half_car_iso_road", "half_car_bump", "step_steer", "single_lane_change",
+    "understeer_gradient", "yaw_rate_reference",
+]
