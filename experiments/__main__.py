@@ -9,16 +9,29 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import sys
 import time
 from pathlib import Path
 
 from experiments import common
 
-# experiment id -> module under experiments/
-EXPERIMENTS = {
+# experiment id -> module under experiments/, in the order `run all` runs them. Each module
+# provides NAME, PAPER, default_config(quick) -> dict, n_units(cfg) -> int (progress steps),
+# run(cfg, out_dir, progress=callable) -> results dict (RESULTS.md), and
+# summary_rows(results) -> list of flat dicts for the summary table. A module that is not
+# written yet is left out of `list` and `all`.
+_REGISTRY = {
     "passive": "experiments.passive",
+    "iwm_reliable_fuzzy": "experiments.iwm_reliable_fuzzy",
+    "halfcar_mixed_delay": "experiments.halfcar_mixed_delay",
+    "quarter_it2_nonfragile": "experiments.quarter_it2_nonfragile",
+    "quarter_adaptive_robust": "experiments.quarter_adaptive_robust",
+    "lateral_guaranteed_cost": "experiments.lateral_guaranteed_cost",
+    "tune_vs_lmi": "experiments.tune_vs_lmi",
 }
+EXPERIMENTS = {k: v for k, v in _REGISTRY.items()
+               if importlib.util.find_spec(v) is not None}
 
 
 def _module(name: str):

@@ -39,10 +39,18 @@ def static(default=dataclasses.MISSING, **kw):
 
 
 def matvec(M, x):
-    """``M x`` over a batch: ``M`` ``(r, c)`` (shared) or ``(r, c, B)``; ``x`` ``(c, B)`` -> ``(r, B)``."""
+    """``M x`` over a batch: ``M`` ``(r, c)`` (shared) or ``(r, c, B)``; ``x`` ``(c, B)`` -> ``(r, B)``.
+
+    The per-sample product is unrolled over the (small) inner dimension: XLA on CPU fuses the
+    ``c`` multiply-adds of ``(r, B)`` slices into one vector loop, whereas a ``sum`` over a
+    middle axis or a batched ``dot`` of tiny matrices ran 5-10 times slower (docs/performance.md).
+    """
     if M.ndim == 2:
         return M @ x
-    return jnp.sum(M * x[None, :, :], axis=1)
+    acc = M[:, 0, :] * x[0][None, :]
+    for j in range(1, M.shape[1]):
+        acc = acc + M[:, j, :] * x[j][None, :]
+    return acc
 
 
 def _leaf_batch_last(leaf, event_ndim: int, batch_shape: tuple[int, ...]):
@@ -244,3 +252,283 @@ def actuator(u_max=math.inf, effectiveness=1.0) -> Actuator:
     ):
         raise ValueError(f"effectiveness must be in [0, 1], got {effectiveness!r}")
     return Actuator(um, eff)
+
+
+# --------------------------------------------------------------------------------------
+# seed 003: model-reaching adaptive (Zuo-Slotine-Nayfeh) and adaptive-robust (Burkan) laws
+#
+# Quarter car, state x = [x2 - x1, x2', x1 - x_r, x1'] (``plants.quarter_car``; x2 the sprung
+# and x1 the unsprung absolute displacement). The laws use only what a suspension can
+# measure: the gap x2 - x1 = x[0], the body's absolute velocity x2' = x[1] (geophone) and the
+# relative velocity x2' - x1' = x[1] - x[3]. The isolator's "base" x0 of spec/003 is the
+# wheel x1, so the target is skyhook damping to the inertial frame plus a spring to the wheel.
+
+
+def robust_bound(a_lo, a_hi, a0):
+    """Smallest ``rho`` with ``||a - a0|| <= rho`` for every ``a`` in the box ``[a_lo, a_hi]``.
+
+    The farthest point of a box from ``a0`` is a corner: ``rho = ||max(|a_lo - a0|,
+    |a_hi - a0|)||``. Seed 003 Table 3 (``a = [c, k, m]``, half-widths 134.5 N s/m,
+    1643.4 N/m, 50 kg about the Table 2 mid-point) gives ``rho = 1649.65``.
+
+    Args: ``a_lo``, ``a_hi``, ``a0``: ``(p,)`` parameter vectors in SI units.
+    Returns: scalar ``rho`` (same units as the vector norm of ``a``).
+    """
+    a_lo, a_hi, a0 = (jnp.asarray(v, dtype=jnp.result_type(float)) for v in (a_lo, a_hi, a0))
+    half = jnp.maximum(jnp.abs(a_lo - a0), jnp.abs(a_hi - a0))
+    return jnp.sqrt(jnp.sum(half * half))
+
+
+def _safe_norm(v, axis=0):
+    """``||v||`` along ``axis`` with a finite gradient at ``v = 0`` (double-``where`` trick)."""
+    sq = jnp.sum(v * v, axis=axis)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def _manifold(C_t, K_t, zeta, y):
+    """Manifold ``s`` ``(B,)`` [m/s] and regressor ``Y`` ``(3, B)`` from the measurements.
+
+    ``s = x2' + zeta``; ``Y = [x2' - x1', x2 - x1, C_t zeta - K_t (x2 - x1)]`` so that
+    ``Y a = c (x2' - x1') + k (x2 - x1) - m zeta'`` for ``a = [c, k, m]``.
+    """
+    rel, v2, rel_v = y[0], y[1], y[1] - y[3]
+    s = v2 + zeta
+    Y = jnp.stack([rel_v, rel, C_t * zeta - K_t * rel])
+    return s, Y
+
+
+def _filter_step(C_t, K_t, zeta, rel, dt):
+    """Exact step of ``zeta' = -C_t zeta + K_t rel`` with ``rel`` held over ``dt`` [s].
+
+    The filter is linear and its input (the gap, ``rel`` [m]) is sampled with the plant's
+    zero-order hold, so the update is exact: ``zeta+ = e^{-C_t dt} zeta + (1 - e^{-C_t dt})
+    / C_t K_t rel``; ``-expm1`` keeps ``1 - e^{-C_t dt}`` accurate for ``C_t dt << 1``.
+    """
+    e = jnp.exp(-C_t * dt)
+    return e * zeta + (-jnp.expm1(-C_t * dt)) / C_t * K_t * rel
+
+
+@_pytree
+@dataclasses.dataclass(frozen=True)
+class SkyhookTarget:
+    """Target dynamics of the model-reaching laws, ``x'' + C_t x' + K_t (x - x0) = 0``.
+
+    Unit target mass (spec/003, Eqs. 2-3): ``C_t`` [1/s] is the skyhook damping and ``K_t``
+    [1/s^2] the stiffness to the base ``x0`` per unit mass. The laws drive the sprung mass
+    onto this model (``s = 0``); :meth:`response` computes the "targeted dynamics" curves.
+
+    Fields (pytree leaves, scalars or ``S``-batched): ``C_t``, ``K_t``.
+    """
+
+    C_t: jax.Array | float = 1.67
+    K_t: jax.Array | float = 1.44
+
+    def matrices(self):
+        """``(A, B)`` of ``[x, x']' = A [x, x'] + B x0``: ``(2, 2)``, ``(2, 1)``."""
+        C_t, K_t = jnp.asarray(self.C_t, float), jnp.asarray(self.K_t, float)
+        A = jnp.stack([jnp.stack([0.0 * C_t, 1.0 + 0.0 * C_t]), jnp.stack([-K_t, -C_t])])
+        B = jnp.stack([jnp.zeros_like(K_t), K_t])[:, None]
+        return A, B
+
+    def poles(self):
+        """Complex poles ``(2,)`` [rad/s] of the target (``-0.84 +- 0.85j`` for 1.67, 1.44)."""
+        A, _ = self.matrices()
+        return jnp.linalg.eigvals(A)
+
+    def response(self, base, dt, x_init=(0.0, 0.0)):
+        """Target trajectory driven by the base displacement samples ``base`` ``(T,)`` [m].
+
+        ``base`` is taken piecewise linear between samples ``dt`` [s] apart (first-order
+        hold, exact for that input), so a closed-form road sampled finely gives the
+        continuous target to rounding. Returns ``(x, x')`` each ``(T,)`` [m], [m/s].
+        """
+        from jax.scipy.linalg import expm as _expm
+
+        A, B = self.matrices()
+        # augmented [x, x', x0, x0'] with x0 linear over the step: exact FOH propagation
+        M = jnp.zeros((4, 4)).at[:2, :2].set(A).at[:2, 2:3].set(B).at[2, 3].set(1.0)
+        E = _expm(M * dt)
+        base = jnp.asarray(base, float)
+        slope = jnp.diff(base, append=base[-1:]) / dt
+
+        def body(x, inp):
+            b, sl = inp
+            xa = jnp.concatenate([x, jnp.stack([b, sl])])
+            return (E @ xa)[:2], x
+
+        _, xs = jax.lax.scan(body, jnp.asarray(x_init, float), (base, slope))
+        return xs[:, 0], xs[:, 1]
+
+
+@_pytree
+@dataclasses.dataclass(frozen=True)
+class ModelReachingAdaptive:
+    """Zuo-Slotine-Nayfeh model-reaching adaptive law (spec/003 section 2, Burkan Eqs. 1-16).
+
+    Per step (``y`` the plant state ``(4, B)``, measured rows only)::
+
+        s = x2' + zeta                                   manifold [m/s]
+        Y = [x2' - x1', x2 - x1, C_t zeta - K_t (x2 - x1)]     (3, B)
+        u = Y a_hat - K_D s                              [N]
+        zeta+ = exact step of zeta' = -C_t zeta + K_t (x2 - x1)
+        a_hat+ = a_hat - dt Gamma Y^T s                  explicit Euler of a_hat' = -Gamma Y^T s
+
+    ``a = [c, k, m]`` (N s/m, N/m, kg) are the sprung mass's suspension damping, stiffness and
+    mass as seen by the law; the true values are never given to it, only ``a0 = a_hat(0)``.
+
+    Fields (pytree leaves; per-sample with leading batch axes):
+        K_D: feedback gain [N s/m], scalar.
+        Gamma: adaptation gain ``(3, 3)`` (units make ``a_hat'`` come out in ``a``'s units per
+            second; ``Gamma Y^T s`` has units of ``a / s`` with ``Gamma`` in ``a^2 / (J s)``).
+        C_t: target skyhook damping per unit mass [1/s] (``> 0``: stable filter).
+        K_t: target stiffness per unit mass [1/s^2].
+        a0: initial estimate ``(3,)`` ``[c0, k0, m0]``.
+    Static:
+        dt: the simulator's step [s]; the law integrates its own states with it, so it must
+            equal ``simulate(..., dt=...)``.
+
+    State: ``{"zeta": (B,) [m/s], "a_hat": (3, B)}``.
+    """
+
+    K_D: jax.Array
+    Gamma: jax.Array
+    C_t: jax.Array
+    K_t: jax.Array
+    a0: jax.Array
+    dt: float = static()
+    event_ndims: ClassVar[dict] = {"K_D": 0, "Gamma": 2, "C_t": 0, "K_t": 0, "a0": 1}
+
+    @classmethod
+    def burkan2017(cls, dt, *, a0=(1345.0, 16434.0, 303.0), K_D=5000.0, Gamma=1.0,
+                   C_t=1.67, K_t=1.44):
+        """Seed 003's gains (Eq. 40, spec/003 row 7) and Table 2 nominal ``a0``."""
+        G = jnp.asarray(Gamma, float)
+        G = G * jnp.eye(3) if G.ndim == 0 else (jnp.diag(G) if G.ndim == 1 else G)
+        return cls(K_D=jnp.asarray(K_D, float), Gamma=G, C_t=jnp.asarray(C_t, float),
+                   K_t=jnp.asarray(K_t, float), a0=jnp.asarray(a0, float), dt=float(dt))
+
+    def init(self, n_batch):
+        a0 = jnp.asarray(self.a0)
+        a0 = a0[:, None] if a0.ndim == 1 else a0
+        return {"zeta": jnp.zeros((n_batch,), a0.dtype),
+                "a_hat": jnp.broadcast_to(a0, (3, n_batch))}
+
+    def manifold(self, state, y):
+        """``(s (B,), Y (3, B))`` at the current step."""
+        return _manifold(self.C_t, self.K_t, state["zeta"], y)
+
+    def step(self, state, y, t):
+        s, Y = self.manifold(state, y)
+        a_hat = state["a_hat"]
+        u = jnp.sum(Y * a_hat, axis=0) - self.K_D * s
+        a_next = a_hat - self.dt * matvec(self.Gamma, Y * s[None, :])
+        zeta_next = _filter_step(self.C_t, self.K_t, state["zeta"], y[0], self.dt)
+        return {"zeta": zeta_next, "a_hat": a_next}, u[None, :]
+
+
+@_pytree
+@dataclasses.dataclass(frozen=True)
+class AdaptiveRobust:
+    """Burkan's adaptive-robust law (spec/003 section 3, Eqs. 17-36).
+
+    ``u = Y (a0 + da1 + da2 + da3) - K_D s`` with ``s``, ``Y`` as in
+    :class:`ModelReachingAdaptive`, ``a0`` fixed, and with ``w = Y^T s`` ``(3, B)``:
+
+    - ``da1`` robust term (Corless-Leitmann / Spong). ``robust="saturated"`` (the paper's
+      proof): ``-rho w / ||w||`` if ``||w|| > eps``, else ``-(rho / eps) w``;
+      ``robust="smooth"``: ``-rho^2 w / (rho ||w|| + eps)``.
+    - ``da2 = alpha * sin(2 psi)``, ``psi' = gamma * w`` (parameter compensator; for small
+      ``psi`` a gradient law with ``Gamma_eff = -2 alpha gamma``, saturated at ``|alpha|``).
+    - ``da3 = -rho_hat * w / (|w| + eta)``, ``rho_hat = beta (1 - cos theta)``,
+      ``theta' = gamma * |w|`` (bound compensator).
+
+    ``psi`` and ``theta`` are stepped by explicit Euler, ``zeta`` exactly. Every gain is a leaf.
+
+    Fields:
+        K_D [N s/m]; C_t [1/s]; K_t [1/s^2]; a0 ``(3,)`` ``[c0, k0, m0]``;
+        rho: bound on ``||a - a0||``; eps: boundary layer on ``||w||`` [units of ``w``,
+        N m/s... i.e. ``a``-units times m/s]; alpha, beta, gamma ``(3,)`` (alpha < 0);
+        eta: small regulariser of ``da3`` [units of ``w``].
+    Static: ``dt`` [s] (must equal the simulator's), ``robust`` ("saturated" | "smooth").
+
+    State: ``{"zeta": (B,), "psi": (3, B), "theta": (3, B)}``.
+    """
+
+    K_D: jax.Array
+    C_t: jax.Array
+    K_t: jax.Array
+    a0: jax.Array
+    rho: jax.Array
+    eps: jax.Array
+    alpha: jax.Array
+    beta: jax.Array
+    gamma: jax.Array
+    eta: jax.Array
+    dt: float = static()
+    robust: str = static("saturated")
+    event_ndims: ClassVar[dict] = {"K_D": 0, "C_t": 0, "K_t": 0, "a0": 1, "rho": 0, "eps": 0,
+                                   "alpha": 1, "beta": 1, "gamma": 1, "eta": 0}
+
+    @classmethod
+    def burkan2017(cls, dt, *, a0=(1345.0, 16434.0, 303.0), K_D=5000.0, rho=None, eps=0.01,
+                   alpha=-2.0, beta=5.0, gamma=5.0, C_t=1.67, K_t=1.44, eta=1e-6,
+                   robust="saturated"):
+        """Seed 003's gains (Eq. 40); ``rho`` from Table 3 via :func:`robust_bound` if None."""
+        a0 = jnp.asarray(a0, float)
+        if rho is None:
+            rho = burkan2017_rho()
+        v3 = lambda g: jnp.broadcast_to(jnp.asarray(g, float), (3,))  # noqa: E731
+        return cls(K_D=jnp.asarray(K_D, float), C_t=jnp.asarray(C_t, float),
+                   K_t=jnp.asarray(K_t, float), a0=a0, rho=jnp.asarray(rho, float),
+                   eps=jnp.asarray(eps, float), alpha=v3(alpha), beta=v3(beta),
+                   gamma=v3(gamma), eta=jnp.asarray(eta, float), dt=float(dt), robust=robust)
+
+    def init(self, n_batch):
+        a0 = jnp.asarray(self.a0)
+        z3 = jnp.zeros((3, n_batch), a0.dtype)
+        return {"zeta": jnp.zeros((n_batch,), a0.dtype), "psi": z3, "theta": z3}
+
+    def manifold(self, state, y):
+        """``(s (B,), Y (3, B))`` at the current step."""
+        return _manifold(self.C_t, self.K_t, state["zeta"], y)
+
+    def robust_term(self, w):
+        """``da1`` ``(3, B)`` from ``w = Y^T s`` ``(3, B)``."""
+        nw = _safe_norm(w, axis=0)
+        if self.robust == "smooth":
+            return -self.rho**2 * w / (self.rho * nw + self.eps)
+        if self.robust != "saturated":
+            raise ValueError(f"robust must be 'saturated' or 'smooth', got {self.robust!r}")
+        outside = nw > self.eps
+        # the outer branch divides by ||w|| only where it is > eps > 0
+        return jnp.where(outside[None], -self.rho * w / jnp.where(outside, nw, 1.0)[None],
+                         -(self.rho / self.eps) * w)
+
+    def step(self, state, y, t):
+        s, Y = self.manifold(state, y)
+        w = Y * s[None, :]
+        da1 = self.robust_term(w)
+        da2 = self.alpha[..., None] * jnp.sin(2 * state["psi"]) if self.alpha.ndim == 1 else (
+            self.alpha * jnp.sin(2 * state["psi"]))
+        beta = self.beta[..., None] if self.beta.ndim == 1 else self.beta
+        gamma = self.gamma[..., None] if self.gamma.ndim == 1 else self.gamma
+        rho_hat = beta * (1 - jnp.cos(state["theta"]))
+        da3 = -rho_hat * w / (jnp.abs(w) + self.eta)
+        a0 = self.a0[:, None] if self.a0.ndim == 1 else self.a0
+        u = jnp.sum(Y * (a0 + da1 + da2 + da3), axis=0) - self.K_D * s
+        new = {
+            "zeta": _filter_step(self.C_t, self.K_t, state["zeta"], y[0], self.dt),
+            "psi": state["psi"] + self.dt * gamma * w,
+            "theta": state["theta"] + self.dt * gamma * jnp.abs(w),
+        }
+        return new, u[None, :]
+
+
+def burkan2017_rho():
+    """``rho`` of seed 003 (Eq. 39) from Table 3: the box 0 <= dms <= 100 kg, ks and cs
+    +-10 % about Table 1, with the nominal ``a0`` = Table 2 (the box mid-point in mass)."""
+    c, k, m = 1345.0, 16434.0, 253.0
+    lo = jnp.array([0.9 * c, 0.9 * k, m])
+    hi = jnp.array([1.1 * c, 1.1 * k, m + 100.0])
+    return robust_bound(lo, hi, jnp.array([c, k, 303.0]))

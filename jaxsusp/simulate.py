@@ -114,6 +114,11 @@ def _delay_setup(delay, dt, n_steps, batch_shape, key, fractional, capacity, nam
     return off, varying, cap
 
 
+def _remat_chunk(n_steps: int) -> int:
+    """Largest divisor of ``n_steps`` not above ``sqrt(n_steps)`` (1 for a prime horizon)."""
+    return next(d for d in range(math.isqrt(n_steps), 0, -1) if n_steps % d == 0)
+
+
 def _read(buf, off, fractional):
     return _delays.read_fractional(buf, off) if fractional else _delays.read(buf, off)
 
@@ -137,6 +142,7 @@ def simulate(
     divergence_bound: float = 1e3,
     dtype=None,
     unroll: int = 1,
+    remat: bool = False,
 ) -> SimResult:
     """Simulate a sampled-data loop; see the module docstring for the step order.
 
@@ -166,6 +172,10 @@ def simulate(
         divergence_bound: ``|x_i|`` above this (state units, m, m/s, rad) counts as divergence.
         dtype: computation dtype (``jnp.float32`` for speed); default float64.
         unroll: ``lax.scan`` unroll factor.
+        remat: checkpoint the scan in chunks (of ``save_every`` steps, or about
+            ``sqrt(n_steps)``) so that reverse-mode gradients need memory
+            ``O(sqrt(n_steps) B)`` rather than ``O(n_steps B)``, at the price of one more
+            forward pass.
     """
     if isinstance(plant, LinearPlant):
         if dt is None:
@@ -182,7 +192,7 @@ def simulate(
         raise ValueError(f"save_every must be >= 0, got {save_every}")
 
     S = _plant_batch_shape(plant)
-    w = jnp.asarray(w)
+    w = w if isinstance(w, jax.core.Tracer) else np.asarray(w)
     if w.ndim < 2:
         raise ValueError(f"w must have shape (n_steps, q) or S + (n_steps, q), got {w.shape}")
     if w.ndim > 2:
@@ -202,7 +212,7 @@ def simulate(
     if save_every and n_steps % int(save_every):
         raise ValueError(f"n_steps={n_steps} must be a multiple of save_every={save_every}")
     if not jnp.issubdtype(w.dtype, jnp.floating) or (
-        not isinstance(w, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(w)))
+        not isinstance(w, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(w)))
     ):
         raise ValueError("w must be a finite floating-point array")
 
@@ -294,15 +304,20 @@ def simulate(
         return (x_next, cs, ubuf, xbuf, acc), out
 
     carry0 = (x_init, ctrl_state0, ubuf0, xbuf0, acc0)
-    if save_every:
-        se = int(save_every)
-        xs_r = jax.tree_util.tree_map(lambda a: a.reshape((n_steps // se, se) + a.shape[1:]), xs)
+    chunk = int(save_every) or (_remat_chunk(n_steps) if remat else 0)
+    if chunk:
+        xs_r = jax.tree_util.tree_map(lambda a: a.reshape((n_steps // chunk, chunk) + a.shape[1:]),
+                                      xs)
 
-        def outer(carry, xchunk):
+        def inner(carry, xchunk):
             carry, out = jax.lax.scan(body, carry, xchunk, unroll=unroll)
-            return carry, jax.tree_util.tree_map(lambda a: a[0], out)
+            return carry, (None if out is None else jax.tree_util.tree_map(lambda a: a[0], out))
 
-        carry, (zs, us, xs_saved) = jax.lax.scan(outer, carry0, xs_r)
+        # reverse mode stores one carry per chunk and recomputes inside a chunk:
+        # memory O((n_steps / chunk + chunk) B) instead of O(n_steps B)
+        outer = jax.checkpoint(inner) if remat else inner
+        carry, saved = jax.lax.scan(outer, carry0, xs_r)
+        zs, us, xs_saved = saved if save_every else (None, None, None)
     else:
         carry, _ = jax.lax.scan(body, carry0, xs, unroll=unroll)
         zs = us = xs_saved = None
