@@ -41,16 +41,15 @@ def static(default=dataclasses.MISSING, **kw):
 def matvec(M, x):
     """``M x`` over a batch: ``M`` ``(r, c)`` (shared) or ``(r, c, B)``; ``x`` ``(c, B)`` -> ``(r, B)``.
 
-    The per-sample product is unrolled over the (small) inner dimension: XLA on CPU fuses the
-    ``c`` multiply-adds of ``(r, B)`` slices into one vector loop, whereas a ``sum`` over a
-    middle axis or a batched ``dot`` of tiny matrices ran 5-10 times slower (docs/performance.md).
+    The per-sample product is written out entry by entry on ``(B,)`` vectors: XLA on CPU fuses
+    the ``r c`` multiply-adds into vector loops over the batch, whereas a ``sum`` over a middle
+    axis or a batched ``dot`` of tiny matrices ran 5-40 times slower (docs/performance.md).
     """
     if M.ndim == 2:
         return M @ x
-    acc = M[:, 0, :] * x[0][None, :]
-    for j in range(1, M.shape[1]):
-        acc = acc + M[:, j, :] * x[j][None, :]
-    return acc
+    r, c = M.shape[0], M.shape[1]
+    return jnp.stack([sum(M[i, j] * x[j] for j in range(1, c)) + M[i, 0] * x[0]
+                      if c > 1 else M[i, 0] * x[0] for i in range(r)])
 
 
 def _leaf_batch_last(leaf, event_ndim: int, batch_shape: tuple[int, ...]):

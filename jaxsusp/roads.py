@@ -5,9 +5,12 @@ Conventions (``SPEC.md``):
 
 - SI units throughout: time [s], displacement [m], velocity [m/s], speed [m/s], angles [rad]
   (degrees appear only in the docstrings' defaults, written as ``deg2rad(...)``).
-- The suspension models are driven by the road **velocity** ``w = z_r'`` [m/s]. Every road
-  function returns the pair ``(displacement, velocity)``; where the profile is given in closed
-  form the velocity is its analytic derivative.
+- The suspension models are driven by the road **velocity** ``w = z_r'`` [m/s]; the road
+  functions return both signals as named tuples with fields ``.z`` (displacement [m]) and
+  ``.w`` (velocity [m/s]). Closed-form profiles (:func:`bump`, :func:`sine_road`,
+  :func:`half_car_bump`) return :class:`Profile` ``(z, w)``, with ``w`` the analytic
+  derivative; the random roads (:func:`iso_road`, :func:`half_car_iso_road`) return
+  :class:`RandomRoad` ``(w, z)``, velocity first. Use the field names to be safe.
 - Sampled signals put the time axis first: ``(n_steps, ...)``. The ISO road generator returns
   ``(n_steps, n_wheels, *batch)``; the half-car helpers return ``(n_steps, 2, *batch)`` with
   wheel 0 = front and wheel 1 = rear.
@@ -57,6 +60,21 @@ ISO_GQ = {c: 16e-6 * 4.0**k for k, c in enumerate(ISO_CLASSES)}
 C 256e-6, D 1024e-6, ... H 262144e-6 (each class up: times 4)."""
 
 _GQ_TABLE = np.array([ISO_GQ[c] for c in ISO_CLASSES])
+
+
+class Profile(NamedTuple):
+    """Closed-form road: displacement ``z`` [m] and its analytic derivative ``w`` [m/s]."""
+
+    z: Array
+    w: Array
+
+
+class RandomRoad(NamedTuple):
+    """Sampled random road: velocity ``w`` [m/s] (the plant's disturbance) and displacement
+    ``z`` [m], both time-first."""
+
+    w: Array
+    z: Array
 
 
 class BumpParams(NamedTuple):
@@ -110,12 +128,20 @@ def _check(name: str, value, *, positive: bool = True, nonneg: bool = False) -> 
         return
     v = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} must be finite (not NaN/inf), got {value!r}")
+        raise ValueError(f"{name} must be finite (not NaN/inf), got {_fmt(v, ~np.isfinite(v))}")
     if nonneg:
         if not np.all(v >= 0):
-            raise ValueError(f"{name} must be >= 0 (SI units), got {value!r}")
+            raise ValueError(f"{name} must be >= 0 (SI units), got {_fmt(v, ~(v >= 0))}")
     elif positive and not np.all(v > 0):
-        raise ValueError(f"{name} must be > 0 (SI units), got {value!r}")
+        raise ValueError(f"{name} must be > 0 (SI units), got {_fmt(v, ~(v > 0))}")
+
+
+def _fmt(v, bad):
+    """Short description of an offending value (the first bad element of a large array)."""
+    if v.size <= 6:
+        return repr(v.tolist() if v.ndim else float(v))
+    i = np.unravel_index(np.argmax(bad), v.shape)
+    return f"{float(v[i])!r} at index {tuple(int(j) for j in i)} of an array of shape {v.shape}"
 
 
 def _float(x):
@@ -178,7 +204,7 @@ def bump(t, height, length, speed, start=0.0):
 
     **Returns:**
 
-    `(z, w)`: road displacement [m] and road velocity [m/s], both of shape
+    :class:`Profile` `(z, w)`: road displacement [m] and road velocity [m/s], both of shape
     `broadcast(t, height, length, speed, start)`.
 
     **Raises:**
@@ -202,7 +228,7 @@ def _bump_core(t, h, l, v, t0):
     phase = omega * s
     z = jnp.where(inside, 0.5 * h * (1 - jnp.cos(phase)), 0.0)
     w = jnp.where(inside, 0.5 * h * omega * jnp.sin(phase), 0.0)
-    return z, w
+    return Profile(z, w)
 
 
 def sine_road(t, amplitude, wavelength=None, speed=None, frequency=None):
@@ -224,7 +250,7 @@ def sine_road(t, amplitude, wavelength=None, speed=None, frequency=None):
 
     **Returns:**
 
-    `(z, w)` [m], [m/s], each of the broadcast shape of the arguments given.
+    :class:`Profile` `(z, w)` [m], [m/s], each of the broadcast shape of the arguments given.
 
     **Raises:**
 
@@ -244,9 +270,13 @@ def sine_road(t, amplitude, wavelength=None, speed=None, frequency=None):
         f = _float(speed) / _float(wavelength)
     _check("t", t, positive=False)
     _check("amplitude", amplitude)
-    t, A = _float(t), _float(amplitude)
+    return _sine_core(_float(t), _float(amplitude), f)
+
+
+@jax.jit
+def _sine_core(t, A, f):
     phase = 2 * jnp.pi * f * t
-    return A * jnp.sin(phase), 2 * jnp.pi * f * A * jnp.cos(phase)
+    return Profile(A * jnp.sin(phase), 2 * jnp.pi * f * A * jnp.cos(phase))
 
 
 # --------------------------------------------------------------------------------------
@@ -455,21 +485,24 @@ def iso_road(key, dt, n_steps, speed, road_class, n_wheels=1, *, gq=None, method
       from `jax.random.fold_in(key, j)`, so its profile does not depend on `n_wheels`.
       For a half car whose rear wheel follows the front, use :func:`half_car_iso_road`.
     - `gq`: `G_q(n0)` [m^3] directly (a continuous, differentiable roughness), any shape.
-    - `method`: `"euler"` or `"exact"` (static).
+    - `method`: `"euler"` or `"exact"` (a Python string).
     - `init`: `"zero"` (`z_0 = 0`, the default: a transient of time constant `1/alpha`,
       1.2 s at 12.5 m/s, on the displacement) or `"stationary"` (`z_0` drawn from the
-      stationary distribution of the recursion, from an independent stream of the same key).
+      stationary distribution of the recursion, from an independent stream of the same key;
+      both choices share the step noise).
     - `dtype`: floating dtype of the outputs (default: float64 with x64 enabled).
 
     **Returns:**
 
-    `(w, z)`: road velocity `w_k` [m/s] and displacement `z_k = z_r(k dt)` [m] at the start
-    of each step, both of shape `(n_steps, n_wheels, *B)` with
-    `B = broadcast(K, shape(speed), shape(road_class or gq))` (time first, then wheel, then
-    the batch axes in broadcasting order). With scalar arguments: `(n_steps, n_wheels)`.
+    :class:`RandomRoad` `(w, z)` (velocity first): road velocity `w_k` [m/s] and
+    displacement `z_k = z_r(k dt)` [m] at the start of each step, both of shape
+    `(n_steps, n_wheels, *B)` with `B = broadcast(K, shape(speed), shape(road_class or gq))`
+    (time first, then wheel, then the batch axes in broadcasting order). With scalar
+    arguments: `(n_steps, n_wheels)`.
 
-    Deterministic: the same key gives the same numbers, batched or not (a batch equals a loop
-    over its elements).
+    Deterministic: the same key gives the same numbers; a batch equals a loop over its
+    elements (to rounding, ~1e-16 relative: XLA may order floating-point operations
+    differently in a batch).
 
     **Raises:**
 
@@ -493,37 +526,33 @@ def iso_road(key, dt, n_steps, speed, road_class, n_wheels=1, *, gq=None, method
     dtype = jnp.result_type(float) if dtype is None else dtype
     n_steps, n_wheels = int(n_steps), int(n_wheels)
 
-    speed = jnp.asarray(speed, dtype=dtype)
-    gq = jnp.asarray(gq, dtype=dtype)
-    batch = jnp.broadcast_shapes(keys.shape, speed.shape, gq.shape)
-    flat = lambda a: jnp.broadcast_to(a, batch).reshape(-1)  # noqa: E731
-    w, z = _iso_core(flat(keys), flat(speed), flat(gq), jnp.asarray(dt, dtype=dtype),
-                     jnp.asarray(method == "euler"), jnp.asarray(init == "stationary"),
-                     n_steps=n_steps, n_wheels=n_wheels, dtype=jnp.dtype(dtype))
-    shape = batch + (n_steps, n_wheels)
-    nb = len(batch)
-    perm = (nb, nb + 1) + tuple(range(nb))
-    return tuple(jnp.transpose(a.reshape(shape), perm) for a in (w, z))
+    return _iso_core(keys, jnp.asarray(speed, dtype=dtype), jnp.asarray(gq, dtype=dtype),
+                     jnp.asarray(dt, dtype=dtype), jnp.asarray(method == "euler"),
+                     jnp.asarray(init == "stationary"), n_steps=n_steps, n_wheels=n_wheels,
+                     dtype=jnp.dtype(dtype))
 
 
 @functools.partial(jax.jit, static_argnames=("n_steps", "n_wheels", "dtype"))
 def _iso_core(keys, speed, gq, dt, euler, stationary, *, n_steps, n_wheels, dtype):
-    """Flat batch ``(P,)`` of keys, speeds, G_q -> ``(w, z)`` of shape ``(P, n_steps, n_wheels)``.
+    """Keys, speeds, G_q broadcast to a batch ``B`` -> ``(w, z)``, ``(n_steps, n_wheels, *B)``.
 
     ``euler`` and ``stationary`` are traced booleans (both branches are computed and selected),
     so that switching ``method`` or ``init`` does not recompile.
     """
+    batch = jnp.broadcast_shapes(keys.shape, speed.shape, gq.shape)
+    flat = lambda a: jnp.broadcast_to(a, batch).reshape(-1)  # noqa: E731
 
     def one(k, v, g):
         alpha = 2 * jnp.pi * N00 * v
         sigma = 2 * jnp.pi * N0 * jnp.sqrt(g * v)
         var_c = sigma**2 / (4 * alpha)  # = pi n0^2 g / (2 n00)
         wheel_keys = jax.vmap(lambda j: jax.random.fold_in(k, j))(jnp.arange(n_wheels))
+        # per wheel: the step noise from fold_in(wheel_key, 0), z_0 from fold_in(wheel_key, 1)
         xi = jax.vmap(lambda wk: jax.random.normal(jax.random.fold_in(wk, 0), (n_steps,),
                                                    dtype))(wheel_keys).T
-        var_0 = jnp.where(euler, var_c / (1 - 0.5 * alpha * dt), var_c)
         xi0 = jax.vmap(lambda wk: jax.random.normal(jax.random.fold_in(wk, 1), (), dtype))(
             wheel_keys)
+        var_0 = jnp.where(euler, var_c / (1 - 0.5 * alpha * dt), var_c)
         z0 = jnp.where(stationary, jnp.sqrt(var_0) * xi0, jnp.zeros((n_wheels,), dtype))
         scale = sigma / jnp.sqrt(2 * dt)  # sigma * omega_k, omega_k ~ N(0, 1/(2 dt))
         phi = jnp.exp(-alpha * dt)  # exact OU transition
@@ -539,7 +568,11 @@ def _iso_core(keys, speed, gq, dt, euler, stationary, *, n_steps, n_wheels, dtyp
         _, (w, z) = jax.lax.scan(body, z0, xi)
         return w, z  # (n_steps, n_wheels)
 
-    return jax.vmap(one)(keys, speed, gq)
+    w, z = jax.vmap(one)(flat(keys), flat(speed), flat(gq))  # (P, n_steps, n_wheels)
+    nb = len(batch)
+    perm = (nb, nb + 1) + tuple(range(nb))
+    return RandomRoad(*(jnp.transpose(a.reshape(batch + (n_steps, n_wheels)), perm)
+                        for a in (w, z)))
 
 
 # --------------------------------------------------------------------------------------
@@ -654,15 +687,16 @@ def half_car_iso_road(key, dt, n_steps, speed, road_class, a, b, *, gq=None, met
 
     **Returns:**
 
-    `(w, z)`, each of shape `(n_steps, 2, *B)` [m/s], [m]. The rear displacement is
-    zero-filled for the first `(a + b)/v` like its velocity, so `z[:, 1]` satisfies
+    :class:`RandomRoad` `(w, z)`, each of shape `(n_steps, 2, *B)` [m/s], [m]. The rear
+    displacement is zero-filled for the first `(a + b)/v` like its velocity, so `z[:, 1]` satisfies
     `z_{k+1} = z_k + dt w_k` at every step except a jump of `z_front(0)` where the lag ends
     (none with the default `init="zero"`).
     """
     w, z = iso_road(key, dt, n_steps, speed, road_class, 1, gq=gq, method=method, init=init,
                     dtype=dtype)
     v = jnp.asarray(speed)
-    return tuple(half_car_road(x[:, 0], a, b, v, dt, interpolate=interpolate) for x in (w, z))
+    return RandomRoad(*(half_car_road(x[:, 0], a, b, v, dt, interpolate=interpolate)
+                        for x in (w, z)))
 
 
 def half_car_bump(t, height, length, speed, a, b, start=0.0):
@@ -673,7 +707,7 @@ def half_car_bump(t, height, length, speed, a, b, start=0.0):
 
     **Returns:**
 
-    `(z, w)` [m], [m/s], each of shape `(n_steps, 2, *rest)` where
+    :class:`Profile` `(z, w)` [m], [m/s], each of shape `(n_steps, 2, *rest)` where
     `(n_steps, *rest) = broadcast(t, height, length, speed, start, a, b)` (`(2,)` for scalar
     `t`); wheel axis 1: `[front, rear]`.
     """
@@ -682,8 +716,8 @@ def half_car_bump(t, height, length, speed, a, b, start=0.0):
     zr, wr = bump(t, height, length, speed, _float(start) + lag)
     shape = jnp.broadcast_shapes(zf.shape, zr.shape)
     ax = 1 if len(shape) >= 1 else 0
-    return tuple(jnp.stack([jnp.broadcast_to(f, shape), jnp.broadcast_to(r, shape)], axis=ax)
-                 for f, r in ((zf, zr), (wf, wr)))
+    return Profile(*(jnp.stack([jnp.broadcast_to(f, shape), jnp.broadcast_to(r, shape)], axis=ax)
+                     for f, r in ((zf, zr), (wf, wr))))
 
 
 # --------------------------------------------------------------------------------------
@@ -715,8 +749,12 @@ def step_steer(t, amplitude_sw=float(np.deg2rad(15.0)), start=2.0, ramp=0.2,
     _check("start", start, positive=False)
     _check("ramp", ramp)
     _check("ratio", ratio)
-    t = _float(t)
-    return _float(amplitude_sw) / _float(ratio) * jnp.clip((t - start) / _float(ramp), 0.0, 1.0)
+    return _step_core(*(_float(x) for x in (t, amplitude_sw, start, ramp, ratio)))
+
+
+@jax.jit
+def _step_core(t, amp, start, ramp, ratio):
+    return amp / ratio * jnp.clip((t - start) / ramp, 0.0, 1.0)
 
 
 def single_lane_change(t, amplitude_sw=float(np.deg2rad(40.0)), start=2.0, period=4.0,
@@ -744,11 +782,14 @@ def single_lane_change(t, amplitude_sw=float(np.deg2rad(40.0)), start=2.0, perio
     _check("start", start, positive=False)
     _check("period", period)
     _check("ratio", ratio)
-    t, T = _float(t), _float(period)
+    return _slc_core(*(_float(x) for x in (t, amplitude_sw, start, period, ratio)))
+
+
+@jax.jit
+def _slc_core(t, amp, start, period, ratio):
     s = t - start
-    inside = (s >= 0) & (s <= T)
-    return jnp.where(inside, _float(amplitude_sw) / _float(ratio) * jnp.sin(2 * jnp.pi * s / T),
-                     0.0)
+    inside = (s >= 0) & (s <= period)
+    return jnp.where(inside, amp / ratio * jnp.sin(2 * jnp.pi * s / period), 0.0)
 
 
 def understeer_gradient(m, lf, lr, Cf, Cr):
@@ -805,7 +846,8 @@ def yaw_rate_reference(delta, vx, lf, lr, kus, mu=None):
 
 
 __all__ = [
-    "N0", "N00", "ISO_CLASSES", "ISO_GQ", "BumpParams", "PAPER_BUMPS", "PAPER_SINES",
+    "N0", "N00", "ISO_CLASSES", "ISO_GQ", "Profile", "RandomRoad", "BumpParams", "PAPER_BUMPS",
+    "PAPER_SINES",
     "STEERING_RATIO", "time_grid", "bump", "sine_road", "road_class_index", "iso_gq",
     "iso_psd", "iso_spatial_psd", "iso_variance", "iso_road", "wheelbase_delay", "rear_lag",
     "half_car_road", "half_car_iso_road", "half_car_bump", "step_steer", "single_lane_change",

@@ -63,14 +63,16 @@ def test_paper_bumps():
     w_ref = np.where(t <= 0.4, 0.05 * 5 * np.pi * np.sin(5 * np.pi * t), 0.0)
     np.testing.assert_allclose(z, z_ref, atol=1e-14)
     np.testing.assert_allclose(w, w_ref, atol=1e-13)
+    prof = roads.bump(t, *roads.PAPER_BUMPS["halfcar_mixed_delay"])
+    assert prof.z is prof[0] and prof.w is prof[1]  # Profile(z, w): displacement first
     assert roads.PAPER_BUMPS["quarter_it2_nonfragile"] == (0.05, 3.0, 15.0)
     h, l, v = roads.PAPER_BUMPS["iwm_reliable_fuzzy"]
     assert (h, l) == (0.1, 2.0) and abs(v - 30 / 3.6) < 1e-12
 
 
 def test_bump_broadcasts_and_differentiates():
-    t = jnp.linspace(0, 1, 201)[:, None]
-    z, w = roads.bump(t, 0.1, 3.0, jnp.array([10.0, 15.0, 20.0]))
+    t = np.linspace(0, 1, 201)[:, None]
+    z, w = roads.bump(t, 0.1, 3.0, np.array([10.0, 15.0, 20.0]))
     assert z.shape == w.shape == (201, 3)
     # d z / d height = z / height (linear), through jit and grad
     g = jax.grad(lambda hh: jnp.sum(jax.jit(roads.bump)(t, hh, 3.0, 15.0)[0]))(0.1)
@@ -156,19 +158,23 @@ def test_iso_psd_welch_matches_formula():
 
 @pytest.mark.parametrize("method", ["euler", "exact"])
 def test_iso_variance_matches_ou(method):
-    """Mean square of 64 stationary records of 200 s (class B, 20 m/s, dt = 10 ms).
+    """Mean square of 4 stationary records of 6000 s (class B, 20 m/s, dt = 10 ms).
 
-    The sample variance of one record has relative std sqrt(2 / (alpha T)) = 0.085
-    (alpha = 2 pi n00 v = 1.38 1/s); over 64 records 0.011, so 5 % is a 4.7-sigma bound.
+    The sample variance of one record has relative std sqrt(2 / (alpha T)) = 0.0155
+    (alpha = 2 pi n00 v = 1.38 1/s); over 4 records 0.0078, so 3.5 % is a 4.5-sigma bound.
+    (Same array shapes as the Welch test: no recompilation.)
     """
-    dt, n, v = 1e-2, 20_000, 20.0
-    keys = jax.random.split(jax.random.key(1), 64)
-    w, z = roads.iso_road(keys, dt, n, v, "B", method=method, init="stationary")
-    ms = float(jnp.mean(z**2))
+    dt, n, v = 1e-2, 600_000, 20.0
+    keys = jax.random.split(jax.random.key(1), 4).reshape(2, 2)
+    # speed (2,) and class (2, 1) arrays as in the Welch test: same compiled shapes
+    w, z = roads.iso_road(keys, dt, n, np.full(2, v), np.full((2, 1), "B"), method=method,
+                          init="stationary")
+    assert z.shape == (n, 1, 2, 2)
+    ms = float(np.mean(np.asarray(z) ** 2))
     var_discrete = float(roads.iso_variance("B", speed=v, dt=dt, method=method))
     var_ou = float(roads.iso_variance("B"))
-    assert abs(ms / var_discrete - 1) < 0.05, ms / var_discrete
-    assert abs(ms / var_ou - 1) < 0.06
+    assert abs(ms / var_discrete - 1) < 0.035, ms / var_discrete
+    assert abs(ms / var_ou - 1) < 0.045
     # Euler's discrete variance exceeds the OU one by 1/(1 - alpha dt/2)
     if method == "euler":
         alpha = 2 * np.pi * roads.N00 * v
@@ -191,6 +197,7 @@ def batch():
 
 def test_iso_batch_equals_loop(batch):
     w, z = batch
+    assert batch.w is w and batch.z is z  # RandomRoad(w, z): velocity first
     assert w.shape == z.shape == (N_SMALL, 2, 3, 2, 2)
     for i in range(3):
         for j in range(2):
@@ -224,7 +231,7 @@ def test_iso_determinism_and_independence(batch):
     b, _ = roads.iso_road(KEYS[0], DT, N_SMALL, SPEEDS[1], "B", **SMALL)
     np.testing.assert_array_equal(a, b)  # same key -> identical numbers
     c = w[..., 1, 1, 0]  # key 1, same speed and class
-    assert np.max(np.abs(np.asarray(a - c))) > 0.5 * float(jnp.std(a))
+    assert np.max(np.abs(np.asarray(a - c))) > 0.5 * float(np.std(np.asarray(a)))
     assert abs(np.corrcoef(np.asarray(a[:, 0]), np.asarray(c[:, 0]))[0, 1]) < 0.15
     # the wheels are different draws; wheel 0 does not depend on n_wheels
     assert abs(np.corrcoef(np.asarray(a[:, 0]), np.asarray(a[:, 1]))[0, 1]) < 0.15
@@ -300,9 +307,10 @@ def test_rear_lag_fractional_delay():
     zf, wf = roads.bump(t, h, l, v)
     zr_exact, _ = roads.bump(t, h, l, v, start=4.0 / v)
     omega = 2 * np.pi * v / l
-    err_round = float(jnp.max(jnp.abs(roads.rear_lag(zf, A_HC, B_HC, v, dt) - zr_exact)))
-    err_interp = float(jnp.max(jnp.abs(
-        roads.rear_lag(zf, A_HC, B_HC, v, dt, interpolate=True) - zr_exact)))
+    zr_exact = np.asarray(zr_exact)
+    err_round = np.max(np.abs(np.asarray(roads.rear_lag(zf, A_HC, B_HC, v, dt)) - zr_exact))
+    err_interp = np.max(np.abs(
+        np.asarray(roads.rear_lag(zf, A_HC, B_HC, v, dt, interpolate=True)) - zr_exact))
     # rounding shifts by 308 - 307.69 = 0.31 steps: error <= 0.31 dt max|z'|
     assert 0.5 * 0.31 * dt * (0.5 * h * omega) < err_round <= 0.31 * dt * (0.5 * h * omega) * 1.01
     # linear interpolation: error <= dt^2 / 8 max|z''|
@@ -398,12 +406,12 @@ def test_yaw_rate_reference_values_and_saturation():
     r = roads.yaw_rate_reference(roads.single_lane_change(3.0), 100 / 3.6, p["lf"], p["lr"], kus)
     assert round(float(np.rad2deg(r)), 1) == 16.7
     # saturation |r| <= 0.85 mu g / vx
-    delta = jnp.linspace(-0.1, 0.1, 41)
+    delta = np.linspace(-0.1, 0.1, 41)
     vx = 100 / 3.6
     rs = roads.yaw_rate_reference(delta, vx, p["lf"], p["lr"], kus, mu=0.3)
     rmax = 0.85 * 0.3 * 9.81 / vx
-    assert float(jnp.max(jnp.abs(rs))) == pytest.approx(rmax, rel=1e-12)
-    small = jnp.abs(delta) < 0.01
+    assert float(np.max(np.abs(rs))) == pytest.approx(rmax, rel=1e-12)
+    small = np.abs(delta) < 0.01
     np.testing.assert_allclose(rs[small], roads.yaw_rate_reference(delta, vx, p["lf"], p["lr"],
                                                                    kus)[small], rtol=1e-12)
 

@@ -246,3 +246,16 @@ def test_saturation_and_fault_applied_to_the_delayed_command():
     assert np.abs(np.asarray(res.u)).max() <= 0.4 * 300.0 + 1e-12
     with pytest.raises(ValueError, match="effectiveness"):
         C.actuator(100.0, 1.5)
+
+
+def test_blocked_run_equals_single_pass():
+    ms = jnp.linspace(256.0, 384.0, 37)  # not a multiple of the block: exercises the padding
+    pb = presets.build("quarter_it2_nonfragile", ms=ms)
+    Kb = jnp.asarray(K_QC)[None] * jnp.linspace(0.5, 1.5, 37)[:, None, None]
+    w = bump_w(400)[:, None]
+    kw = dict(dt=DT, input_delay=delays.TimeVarying(np.tile([0.0, 0.004, 0.011], 134)[:400]),
+              actuator=C.actuator(1500.0), save_every=10)
+    a = simulate(pb, C.StateFeedback(Kb), w, **kw)
+    b = simulate(pb, C.StateFeedback(Kb), w, block_size=8, **kw)
+    for f in ("sum_sq", "peak", "n_violations", "diverged", "z", "u"):
+        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))

@@ -1,0 +1,224 @@
+"""Simulator benchmark: jaxsusp vs a NumPy loop vs per-sample scipy, side by side in one run.
+
+The workload (issue 3): the half car with per-sample matrices (sprung mass sampled in
+``[454.5, 555.5]`` kg), a 20 ms input delay, actuator saturation at 1500 N and a class-B ISO
+road at 12.5 m/s (rear wheel lagged by (a + b)/v), 10 s at 1 kHz, online metrics only.
+Every implementation runs the same sampled-data loop (exact ZOH per sample); the NumPy and
+scipy baselines run fewer steps and are reported per sample-step, which is what they scale by.
+
+Prints sample-steps per second and the ratios, the gradient's time and memory relative to
+the forward pass, and the scaling exponents in batch and horizon. ``--json FILE`` writes the
+records (keys: impl, dtype, batch, steps, devices, sample_steps_per_s, and for gradients
+grad_over_forward, plus memory figures).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsusp import controllers, metrics, presets, roads
+from jaxsusp.simulate import simulate
+
+DT = 1e-3
+DELAY = 0.02
+U_MAX = 1500.0
+K_BENCH = np.zeros((2, 8))
+K_BENCH[0, 2] = K_BENCH[1, 3] = -2500.0  # skyhook-like body-velocity feedback [N s/m]
+
+
+def _workload(batch: int, steps: int, seed: int = 0):
+    key = jax.random.PRNGKey(seed)
+    ms = jax.random.uniform(key, (batch,), minval=500 / 1.1, maxval=500 / 0.9)
+    prm = presets.PRESETS["halfcar_liu2020"].params
+    w = roads.half_car_iso_road(jax.random.PRNGKey(seed + 1), DT, steps, 12.5, "B",
+                                prm["a"], prm["b"])
+    w = np.asarray(w[0] if isinstance(w, tuple) else w).reshape(steps, 2)
+    return np.asarray(ms), w
+
+
+def _jax_fn(dtype, remat=False):
+    def loss(K, ms, w):
+        plant = presets.build("halfcar_liu2020", ms=ms)
+        res = simulate(plant, controllers.StateFeedback(K), w, dt=DT, input_delay=DELAY,
+                       actuator=controllers.actuator(U_MAX), dtype=dtype, remat=remat)
+        return metrics.summary(res)["rms_body_acc"]
+
+    return loss
+
+
+def _time(f, *args, repeat=3):
+    jax.block_until_ready(f(*args))  # compile
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def bench_jax(batch, steps, dtype):
+    ms, w = _workload(batch, steps)
+    f = jax.jit(_jax_fn(dtype))
+    t = _time(f, jnp.asarray(K_BENCH, dtype), jnp.asarray(ms), jnp.asarray(w, dtype))
+    return batch * steps / t
+
+
+def bench_grad(batch, steps, dtype):
+    ms, w = _workload(batch, steps)
+    args = (jnp.asarray(K_BENCH, dtype), jnp.asarray(ms), jnp.asarray(w, dtype))
+    fwd = jax.jit(lambda *a: jnp.mean(_jax_fn(dtype)(*a)))
+    vg = jax.jit(jax.value_and_grad(lambda *a: jnp.mean(_jax_fn(dtype, remat=True)(*a))))
+    t_f, t_g = _time(fwd, *args), _time(vg, *args)
+    mem = lambda f: f.lower(*args).compile().memory_analysis().temp_size_in_bytes  # noqa: E731
+    return dict(t_forward=t_f, t_grad=t_g, grad_over_forward=t_g / t_f,
+                forward_temp_bytes=int(mem(fwd)), grad_temp_bytes=int(mem(vg)))
+
+
+def _numpy_matrices(ms):
+    from scipy.linalg import expm
+
+    plant = presets.build("halfcar_liu2020", ms=jnp.asarray(ms))
+    A, Bu, Bw = (np.asarray(a) for a in (plant.A, plant.B_u, plant.B_w))
+    n, m, q = 8, 2, 2
+    M = np.zeros((len(ms), n + m + q, n + m + q))
+    M[:, :n, :n], M[:, :n, n:n + m], M[:, :n, n + m:] = A, Bu, Bw
+    E = np.stack([expm(Mi * DT) for Mi in M])
+    return E[:, :n, :n], E[:, :n, n:n + m], E[:, :n, n + m:], plant
+
+
+def bench_numpy(batch, steps, dtype=np.float64):
+    """Vectorised over the batch (einsum), Python loop over time, same loop as jaxsusp."""
+    ms, w = _workload(batch, steps)
+    Phi, Gu, Gw, plant = _numpy_matrices(ms)
+    Phi, Gu, Gw, w = (a.astype(dtype) for a in (Phi, Gu, Gw, w))
+    C1 = np.asarray(plant.C_z)[:, 0].astype(dtype)  # body_acc rows (B, 8)
+    D1 = np.asarray(plant.D_zu)[:, 0].astype(dtype)
+    K = K_BENCH.astype(dtype)
+    d = int(round(DELAY / DT))
+    t0 = time.perf_counter()
+    x = np.zeros((batch, 8), dtype)
+    buf = np.zeros((d + 1, batch, 2), dtype)
+    ss = np.zeros(batch, dtype)
+    for k in range(steps):
+        buf[k % (d + 1)] = x @ K.T
+        u = np.clip(buf[(k - d) % (d + 1)] if k >= d else 0.0 * buf[0], -U_MAX, U_MAX)
+        z = np.einsum("bj,bj->b", C1, x) + np.einsum("bj,bj->b", D1, u)
+        ss += z * z
+        x = (np.einsum("bij,bj->bi", Phi, x) + np.einsum("bij,bj->bi", Gu, u)
+             + np.einsum("bij,j->bi", Gw, w[k]))
+    t = time.perf_counter() - t0
+    return batch * steps / t, np.sqrt(ss / steps)
+
+
+def bench_scipy(batch, steps):
+    """Per-sample ``scipy.signal.dlsim`` of the sampled delayed closed loop (linear: the
+    saturation is not active for this gain on a class-B road; checked against jaxsusp)."""
+    from scipy import signal
+
+    ms, w = _workload(batch, steps)
+    Phi, Gu, Gw, plant = _numpy_matrices(ms)
+    d = int(round(DELAY / DT))
+    n, m = 8, 2
+    t0 = time.perf_counter()
+    out = []
+    for i in range(batch):
+        N = n + d * m
+        Acl = np.zeros((N, N))
+        Acl[:n, :n] = Phi[i]
+        Acl[:n, n + (d - 1) * m:] = Gu[i]
+        Acl[n:n + m, :n] = K_BENCH
+        for j in range(1, d):
+            Acl[n + j * m:n + (j + 1) * m, n + (j - 1) * m:n + j * m] = np.eye(m)
+        Bcl = np.zeros((N, 2))
+        Bcl[:n] = Gw[i]
+        Ccl = np.zeros((1, N))
+        Ccl[0, :n] = np.asarray(plant.C_z)[i, 0]
+        Ccl[0, n + (d - 1) * m:] = np.asarray(plant.D_zu)[i, 0]
+        _, y, _ = signal.dlsim((Acl, Bcl, Ccl, np.zeros((1, 2)), DT), w)
+        out.append(np.sqrt(np.mean(y[:, 0] ** 2)))
+    t = time.perf_counter() - t0
+    return batch * steps / t, np.array(out)
+
+
+def _slope(x, y):
+    return float(np.polyfit(np.log(x), np.log(y), 1)[0])
+
+
+def main(*, quick: bool = False, json_path: str | None = None) -> int:
+    devices = jax.device_count()
+    steps = 2000 if quick else 10000
+    batches = [64, 1024] if quick else [64, 256, 1024, 4096, 16384]
+    base_steps = 200 if quick else 1000
+    records = []
+    print(f"jaxsusp bench: half car, per-sample matrices, 20 ms input delay, saturation, "
+          f"class-B road; {steps} steps of 1 ms; {devices} JAX device(s) "
+          f"({jax.devices()[0].platform}); {os.cpu_count()} CPU cores")
+    print(f"{'impl':8s} {'dtype':8s} {'batch':>6s} {'steps':>6s} {'sample-steps/s':>15s}")
+
+    def rec(impl, dtype, batch, st, rate, **extra):
+        r = dict(impl=impl, dtype=dtype, batch=batch, steps=st, devices=devices,
+                 sample_steps_per_s=rate, **extra)
+        records.append(r)
+        print(f"{impl:8s} {dtype:8s} {batch:6d} {st:6d} {rate:15.3e}")
+        return r
+
+    for b in batches:
+        for dt_name, dt in (("float32", jnp.float32), ("float64", jnp.float64)):
+            rec("jaxsusp", dt_name, b, steps, bench_jax(b, steps, dt))
+        rec("numpy", "float64", b, base_steps, bench_numpy(b, base_steps)[0])
+    sb = 4 if quick else 16
+    rec("scipy", "float64", sb, steps, bench_scipy(sb, steps)[0])
+
+    # agreement of the three implementations on the same samples (a benchmark that compares
+    # different computations would be meaningless)
+    ms, w = _workload(8, 1000)
+    rms_jax = np.asarray(jax.jit(_jax_fn(jnp.float64))(jnp.asarray(K_BENCH), jnp.asarray(ms),
+                                                      jnp.asarray(w)))
+    rms_np = bench_numpy(8, 1000)[1]
+    rms_sp = bench_scipy(8, 1000)[1]
+    agree = float(max(np.max(np.abs(rms_jax / rms_np - 1)), np.max(np.abs(rms_jax / rms_sp - 1))))
+    print(f"agreement of rms_body_acc across implementations: max rel. difference {agree:.1e}")
+
+    print("\nratios (jaxsusp / baseline, same batch):")
+    for b in batches:
+        jr = {r["dtype"]: r["sample_steps_per_s"] for r in records
+              if r["impl"] == "jaxsusp" and r["batch"] == b}
+        nr = next(r["sample_steps_per_s"] for r in records if r["impl"] == "numpy" and r["batch"] == b)
+        sr = next(r["sample_steps_per_s"] for r in records if r["impl"] == "scipy")
+        print(f"  batch {b:6d}: f32/numpy {jr['float32'] / nr:7.1f}x  f64/numpy "
+              f"{jr['float64'] / nr:7.1f}x  f32/scipy {jr['float32'] / sr:8.1f}x  "
+              f"f32/f64 {jr['float32'] / jr['float64']:.2f}")
+
+    gb = 256 if quick else 1024
+    print(f"\ngradient (value_and_grad of mean rms_body_acc wrt K, remat), batch {gb}:")
+    horizons = [steps // 4, steps // 2, steps]
+    g_times, g_mem = [], []
+    for st in horizons:
+        g = bench_grad(gb, st, jnp.float32)
+        g_times.append(g["t_grad"])
+        g_mem.append(g["grad_temp_bytes"])
+        rec("jaxsusp_grad", "float32", gb, st, gb * st / g["t_grad"], **g)
+        print(f"    steps {st}: grad/forward {g['grad_over_forward']:.2f}, temp memory forward "
+              f"{g['forward_temp_bytes'] / 1e6:.1f} MB, grad {g['grad_temp_bytes'] / 1e6:.1f} MB")
+    print(f"  scaling exponents: grad time ~ steps^{_slope(horizons, g_times):.2f}, grad memory ~ "
+          f"steps^{_slope(horizons, g_mem):.2f}")
+    f32 = [(r["batch"], r["batch"] * r["steps"] / r["sample_steps_per_s"]) for r in records
+           if r["impl"] == "jaxsusp" and r["dtype"] == "float32"]
+    if len(f32) > 1:
+        print(f"  forward time ~ batch^{_slope(*zip(*f32)):.2f}")
+    records.append(dict(impl="agreement", max_rel_difference=agree))
+    if json_path:
+        from experiments.common import write_json_atomic
+
+        write_json_atomic(json_path, records)
+        print(f"wrote {json_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(quick=bool(os.environ.get("JAXSUSP_QUICK"))))

@@ -1,0 +1,892 @@
+"""Seed 002: reliable T-S fuzzy H-inf control of an in-wheel-motor quarter car.
+
+Shao, Naghdy & Du, Mechanical Systems and Signal Processing (2016); spec
+``spec/002_iwm_reliable_fuzzy.md``; LMIs in :mod:`synthesis.hinf`.
+
+What runs (``default_config``):
+
+1. The paper's three designs at its parameters (Table 1, ms range 238-442 kg, all four hard
+   constraints as peak LMIs, ``rho = 0.9435``: the value at which Corollary 3 gives the
+   paper's conventional gamma 8.875): conventional H-inf at 340 kg (Corollary 3), fuzzy H-inf
+   over [238, 442] kg (Corollary 2), reliable fuzzy H-inf with M_a in [0.1, 1] (Theorem 1,
+   Lemma 1). The paper's printed gains are evaluated too, as designs ``paper_Kc``,
+   ``paper_Kf`` and ``paper_Krf`` (certified ``{}``).
+2. Independent verification of every design (:mod:`synthesis.analysis`): closed-loop H-inf
+   norm over a mass grid (and an effectiveness grid), energy-to-peak gains, delay margins,
+   stability at the (ms, M_a) vertices; the certificate's largest LMI eigenvalue.
+3. Bump (eq. 54) at ms = 238, 340, 442 kg and 0/30/60/90 % thrust loss for every design, with
+   the 3000 N saturation; figures as in the paper's Figs. 6-8, 11.
+4. Random road: white-noise road velocity (stated convention below) at 340 kg, every design at
+   the four fault levels (Table 2, Table 3 analogue), raw and relative to passive, plus the
+   analytic stationary RMS from the H2 norm.
+5. Fig. 9: closed-loop H-inf norm versus ms for Kf and Krf at each thrust loss (dense batch,
+   :func:`jaxsusp.metrics.closed_loop_frequency_response`), cross-checked by Hamiltonian
+   bisection at a few points. Frequency responses passive / Kc / Kf (Fig. 5).
+6. Monte Carlo over sampled (ms, M_a, road seed): ISO 8608 class-C road at 30 km/h, alone and
+   with the paper's bump on top; worst constraint ratios and the fraction of samples within
+   every hard constraint, per design.
+
+Random-road noise convention (``random_road`` scenarios): the road velocity ``w = xg'`` is
+white noise of constant one-sided PSD ``S1`` [(m/s)^2/Hz] (``S1 = 1``: "unit spectral
+density"), sampled as i.i.d. ``w_k ~ N(0, S1 / (2 dt))`` held over each step of ``dt``
+(``jax.random.normal(jax.random.fold_in(jax.random.key(seed), 2), (n_steps,))``). The
+stationary RMS of an output is then ``sqrt(S1 / 2) ||G||_2``. The paper's Table 2 matches
+``0.05 ||G||_2`` (passive and both printed gains, within 10 %), i.e. ``S1 = 0.005``: the
+``random_road_paper_scale`` scenarios use that intensity with the 3000 N saturation; the unit
+intensity runs without saturation (its commanded force is about 11 kN RMS).
+"""
+from __future__ import annotations
+
+import functools
+import time
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import common
+from jaxsusp import controllers, metrics, presets, roads
+from jaxsusp.simulate import simulate
+from synthesis import analysis as an
+from synthesis import hinf
+
+NAME = "iwm_reliable_fuzzy"
+PAPER = "Shao, Naghdy, Du (MSSP 2016), seeds/002_586f9a76cdbd988a.txt"
+PRESET = "iwm_shao2016"
+G = 9.81
+
+# the paper's printed gains (spec/002), u = K x, SI
+PAPER_KC = 1e4 * np.array([[-1.649, 0.092, -2.448, -0.052, 0.329, 0.113]])
+PAPER_KF = 1e4 * np.array([[-1.294, 0.237, -2.236, -0.038, -0.230, 0.111]])
+PAPER_KRF = 1e4 * np.array([[-0.386, 0.994, -2.094, -0.041, -1.540, 0.130]])
+FAULT_LOSS = (0, 30, 60, 90)  # percent thrust loss
+TABLE2 = {  # paper Table 2, RMS under the random road
+    "passive": {"rms_body_acc": 2.413, "rms_motor_acc": 17.124, "rms_defl_ratio": 0.167,
+                "rms_tyre_load_ratio": 0.468, "rms_motor_force_ratio": 0.402,
+                "rms_force_ratio": None},
+    "conventional_hinf": {"rms_body_acc": 0.987, "rms_motor_acc": 23.938,
+                          "rms_defl_ratio": 0.174, "rms_tyre_load_ratio": 0.556,
+                          "rms_motor_force_ratio": 0.294, "rms_force_ratio": 0.283},
+    "fuzzy_hinf": {"rms_body_acc": 0.865, "rms_motor_acc": 23.839, "rms_defl_ratio": 0.177,
+                   "rms_tyre_load_ratio": 0.550, "rms_motor_force_ratio": 0.295,
+                   "rms_force_ratio": 0.278},
+}
+TABLE2_KEYS = tuple(TABLE2["passive"])
+HARD = ("defl", "motor_force", "tyre_load", "force")  # outputs with a hard peak bound
+# design -> the paper's printed counterpart
+PAPER_OF = {"conventional_hinf": "paper_Kc", "fuzzy_hinf": "paper_Kf",
+            "reliable_fuzzy_hinf": "paper_Krf"}
+COLORS = {"passive": "k", "conventional_hinf": "C0", "fuzzy_hinf": "C1",
+          "reliable_fuzzy_hinf": "C2", "paper_Kc": "C3", "paper_Kf": "C4", "paper_Krf": "C5"}
+LINESTYLES = {1.0: "-", 0.7: "--", 0.4: "-.", 0.1: ":"}
+UNITS = {"body_acc": "m/s$^2$", "defl": "m", "motor_force": "N", "tyre_load": "N",
+         "force": "N", "motor_acc": "m/s$^2$"}
+LABELS = {"body_acc": "body acceleration", "defl": "suspension deflection",
+          "motor_force": "motor dynamic force", "tyre_load": "tyre dynamic force",
+          "force": "actuator force (delivered)", "motor_acc": "motor acceleration"}
+
+
+def default_config(quick: bool) -> dict:
+    p = {k: float(v) for k, v in presets.PRESETS[PRESET].params.items()}
+    return {
+        "plant": p,
+        "ms_range": [238.0, 442.0],
+        "design": {"rho": 0.9435, "effectiveness": [0.1, 1.0], "relaxation": "all_pairs",
+                   "fault_model": "lemma1"},
+        "faults": [1.0, 0.7, 0.4, 0.1],
+        "sim": {"dt": 1e-3, "u_max": 3000.0, "save_every": 5, "chunk": 32 if quick else 256},
+        "bump": {"height": 0.1, "length": 2.0, "speed": 30.0 / 3.6, "start": 0.5,
+                 "horizon": 3.0, "masses": [238.0, 340.0, 442.0]},
+        "random_road": {"ms": 340.0, "horizon": 3.0 if quick else 20.0, "psd_unit": 1.0,
+                        "psd_paper": 0.005},
+        "schedule": {"n": 21},
+        "verify": {"n_mass": 21 if quick else 201, "n_eff": 4 if quick else 10},
+        "fig9": {"n_mass": 40 if quick else 200, "n_omega": 600 if quick else 3000,
+                 "omega_min": 0.5, "omega_max": 2000.0, "n_check": 3},
+        "freq": {"n_omega": 400 if quick else 1500},
+        "mc": {"n": 32 if quick else 1000, "road_class": "C", "speed": 30.0 / 3.6,
+               "horizon": 3.0, "bump_start": 1.0, "method": "euler", "init": "stationary"},
+    }
+
+
+def n_units(cfg) -> int:
+    return 8
+
+
+# --------------------------------------------------------------------------------------
+# plants and gains
+
+
+def _plant(cfg, ms=None):
+    p = dict(cfg["plant"])
+    if ms is not None:
+        p["ms"] = jnp.asarray(ms, dtype=float)
+    return presets.build(PRESET, **p)
+
+
+def _np_plant(cfg, ms):
+    return hinf.plant_arrays(_plant(cfg, float(ms)))
+
+
+class Controller:
+    """A design as a function of the (frozen) sprung mass: ``gains(ms) -> (N, 1, 6)``."""
+
+    def __init__(self, name, design=None, gain=None, ms_range=(238.0, 442.0)):
+        self.name, self.design, self.ms_range = name, design, tuple(ms_range)
+        self.fixed = None if design is not None and design.rule_Q is not None else (
+            np.asarray(gain if gain is not None else design.gain, float))
+
+    def gains(self, ms) -> np.ndarray:
+        ms = np.atleast_1d(np.asarray(ms, float))
+        if self.fixed is not None:
+            return np.broadcast_to(self.fixed, ms.shape + self.fixed.shape).copy()
+        mu = hinf.mass_memberships(ms, self.ms_range)  # (N, 2)
+        Q = np.einsum("nr,rij->nij", mu, np.asarray(self.design.rule_Q))
+        Y = np.einsum("nr,rij->nij", mu, np.asarray(self.design.rule_Y))
+        return np.swapaxes(np.linalg.solve(np.swapaxes(Q, 1, 2), np.swapaxes(Y, 1, 2)), 1, 2)
+
+
+def _designs(cfg):
+    dc, rng = cfg["design"], tuple(cfg["ms_range"])
+    rho = float(dc["rho"])
+    rules = _plant(cfg, np.asarray(rng))
+    nom = hinf.mass_memberships(cfg["plant"]["ms"], rng)
+    t = {}
+    t0 = time.perf_counter()
+    conv = hinf.hinf_state_feedback(_plant(cfg), rho=rho, name="conventional_hinf")
+    t["conventional_hinf"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    fz = hinf.fuzzy_hinf_state_feedback(rules, rho=rho, relaxation=dc["relaxation"],
+                                        nominal_memberships=nom, name="fuzzy_hinf")
+    t["fuzzy_hinf"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rel = hinf.reliable_fuzzy_hinf_state_feedback(
+        rules, rho=rho, effectiveness=tuple(dc["effectiveness"]),
+        relaxation=dc["relaxation"], fault_model=dc["fault_model"],
+        nominal_memberships=nom, name="reliable_fuzzy_hinf")
+    t["reliable_fuzzy_hinf"] = time.perf_counter() - t0
+    ctrls = {d.name: Controller(d.name, d, ms_range=rng) for d in (conv, fz, rel)}
+    ctrls["paper_Kc"] = Controller("paper_Kc", gain=PAPER_KC)
+    ctrls["paper_Kf"] = Controller("paper_Kf", gain=PAPER_KF)
+    ctrls["paper_Krf"] = Controller("paper_Krf", gain=PAPER_KRF)
+    return ctrls, t
+
+
+# --------------------------------------------------------------------------------------
+# verification (numpy / scipy, independent of the LMI code path)
+
+
+def _verify(cfg, c: Controller, wall_s=None) -> dict:
+    vc, rng = cfg["verify"], cfg["ms_range"]
+    ms_grid = np.unique(np.concatenate([np.linspace(rng[0], rng[1], int(vc["n_mass"])),
+                                        [cfg["plant"]["ms"]]]))
+    eff_lo, eff_hi = cfg["design"]["effectiveness"]
+    reliable = c.name in ("reliable_fuzzy_hinf", "paper_Krf")
+    effs = np.linspace(eff_lo, eff_hi, int(vc["n_eff"])) if reliable else np.array([1.0])
+    point = c.name in ("conventional_hinf", "paper_Kc")  # designed for 340 kg only
+    if point:
+        ms_grid_c = np.array([cfg["plant"]["ms"]])
+    else:
+        ms_grid_c = ms_grid
+    out: dict = {}
+    Ks = c.gains(ms_grid)
+    norms = np.full((len(ms_grid), len(effs)), np.inf)
+    e2p = {o: np.zeros((len(ms_grid), len(effs))) for o in HARD}
+    for i, ms in enumerate(ms_grid):
+        pa = _np_plant(cfg, ms)
+        names = _plant(cfg).output_names
+        for j, e in enumerate(effs):
+            A = pa["A"] + e * pa["B_u"] @ Ks[i]
+            C = pa["C_z"] + e * pa["D_zu"] @ Ks[i]
+            if not an.is_hurwitz(A):
+                continue
+            norms[i, j] = an.hinf_norm(A, pa["B_w"], C[[0]], pa["D_zw"][[0]])
+            g = an.energy_to_peak(A, pa["B_w"], C)
+            for o in HARD:
+                k = names.index(o)
+                # tyre bound of the design: the tightest over the range (at ms_min)
+                b = (rng[0] + cfg["plant"]["mu"] + cfg["plant"]["md"]) * G if o == "tyre_load" \
+                    and not point else float(pa["bounds"][k])
+                e2p[o][i, j] = float(np.ravel(g)[k]) / b
+    sel = np.isin(ms_grid, ms_grid_c)
+    out["hinf_norm"] = float(np.max(norms[sel]))
+    out["hinf_norm_grid"] = {"ms": ms_grid[sel].tolist(), "effectiveness": effs.tolist(),
+                             "n_points": int(norms[sel].size)}
+    out["hinf_norm_max_over_ms_range"] = float(np.max(norms))
+    out["hinf_norm_domain"] = ("ms = 340 kg (design point)" if point else
+                               "ms grid over the range" + (" x effectiveness grid"
+                                                           if reliable else ""))
+    if reliable:
+        out["hinf_norm_healthy"] = float(np.max(norms[sel][:, -1]))
+    i, j = np.unravel_index(np.argmax(np.where(sel[:, None], norms, -np.inf)), norms.shape)
+    out["hinf_norm_argmax"] = {"ms": float(ms_grid[i]), "effectiveness": float(effs[j])}
+    out["energy_to_peak_over_bound_max"] = {o: float(np.max(v[sel])) for o, v in e2p.items()}
+    cert = c.design.certified if c.design is not None else {}
+    if c.design is not None:
+        out["max_lmi_eig"] = float(c.design.certificate.verify())
+        out["hinf_below_certified"] = bool(out["hinf_norm"] < cert["hinf_gamma"])
+        bnd = cert["energy_to_peak_bound"]
+        out["energy_to_peak_below_certified"] = bool(all(
+            out["energy_to_peak_over_bound_max"][o] * cert["peak_bounds"][o] < bnd[o]
+            for o in HARD))
+    # delay margins at the nominal point and at the mass extremes (healthy actuator)
+    dm = {}
+    for ms in (rng[0], cfg["plant"]["ms"], rng[1]):
+        pa = _np_plant(cfg, ms)
+        try:
+            dm[f"{ms:g}"] = float(an.delay_margin(pa["A"], pa["B_u"], c.gains(ms)[0]))
+        except ValueError:
+            dm[f"{ms:g}"] = 0.0
+    out["delay_margin"] = dm[f"{cfg['plant']['ms']:g}"]
+    out["delay_margin_by_ms"] = dm
+    # closed-loop stability at the (ms, M_a) vertices
+    st, absc = {}, {}
+    for ms in rng:
+        pa = _np_plant(cfg, ms)
+        for e in (eff_lo, eff_hi):
+            ev = np.linalg.eigvals(pa["A"] + e * pa["B_u"] @ c.gains(ms)[0])
+            st[f"ms={ms:g},Ma={e:g}"] = bool(np.max(ev.real) < 0)
+            absc[f"ms={ms:g},Ma={e:g}"] = float(np.max(ev.real))
+    out["stable_at_vertices"] = st
+    out["spectral_abscissa_at_vertices"] = absc
+    if wall_s is not None:
+        out["seconds"] = time.perf_counter() - wall_s
+    return out
+
+
+def _design_entry(cfg, c: Controller, ver: dict) -> dict:
+    rng = cfg["ms_range"]
+    if c.design is None:
+        e = {"name": c.name, "structure": "state_feedback", "gain": c.fixed.tolist(),
+             "rule_gains": None, "certified": {}, "solver": None,
+             "source": "printed in the paper (spec/002)"}
+        if c.name == "paper_Krf":
+            e["effective_gains"] = {f"loss_{l}pct": (c.fixed * (1 - l / 100)).tolist()
+                                    for l in FAULT_LOSS}
+            e["note"] = ("the paper prints the effective gains M_a K at 0/30/60/90 % loss; "
+                         "the controller is K (0 % loss), the actuator delivers M_a K x")
+        e["verified"] = ver
+        return e
+    d = c.design
+    e = d.to_dict()
+    e["certified"] = dict(d.certified)
+    e["solver"]["max_lmi_eig"] = d.certificate.max_lmi_eig
+    if d.rule_Q is not None:
+        e["certified"]["ms_range"] = list(rng)
+        e["rule_gains"] = [{"params": {"ms": float(m)}, "premise": {"inv_ms": 1.0 / m},
+                            "gain": np.asarray(K).tolist()}
+                           for m, K in zip(rng, d.rule_gains)]
+        e["rule_matrices"] = [{"params": {"ms": float(m)}, "Q": np.asarray(Q).tolist(),
+                               "Y": np.asarray(Y).tolist()}
+                              for m, Q, Y in zip(rng, d.rule_Q, d.rule_Y)]
+        e["premise"] = {"variable": "1/ms", "range_ms": list(rng),
+                        "memberships": "M_light = (1/ms - 1/ms_max)/(1/ms_min - 1/ms_max) "
+                                       "(rule at ms_min), M_heavy = 1 - M_light",
+                        "gain_law": "K(ms) = (sum_j M_j Y_j)(sum_j M_j Q_j)^-1 (eq. 49)",
+                        "nominal_ms": cfg["plant"]["ms"]}
+        ms_s = np.linspace(rng[0], rng[1], int(cfg["schedule"]["n"]))
+        e["gain_schedule"] = [{"params": {"ms": float(m)}, "gain": K.tolist()}
+                              for m, K in zip(ms_s, c.gains(ms_s))]
+    else:
+        e["certified"]["ms"] = cfg["plant"]["ms"]
+    e["verified"] = ver
+    return e
+
+
+# --------------------------------------------------------------------------------------
+# batched simulation
+
+
+@functools.partial(jax.jit, static_argnames=("plant_params", "dt", "save_every"))
+def _sim_jit(ms, K, eff, umax, w, *, plant_params, dt, save_every):
+    """One chunk: plant batch from ``ms`` ``(C,)``, gains ``(C, 1, 6)``, per-sample actuator,
+    road velocity ``(C, n_steps)``; returns the :class:`~jaxsusp.simulate.SimResult`."""
+    plant = presets.build(PRESET, **dict(plant_params), ms=ms)
+    act = controllers.Actuator(umax[:, None], eff[:, None])
+    res = simulate(plant, controllers.StateFeedback(K), w[..., None], dt=dt, actuator=act,
+                   save_every=save_every)
+    return res
+
+
+def _sim(cfg, ms, K, eff, umax, w, *, save=False):
+    """Simulate ``N`` samples in chunks of one static size (one compilation per horizon).
+
+    ``ms`` ``(N,)``, ``K`` ``(N, 1, 6)``, ``eff`` ``(N,)``, ``umax`` ``(N,)`` (``inf``: no
+    saturation), ``w`` ``(N, n_steps)`` or ``(n_steps,)``. Returns the metrics dict of numpy
+    arrays ``(N,)`` and, with ``save``, ``z`` ``(N, T, 6)``.
+    """
+    sc = cfg["sim"]
+    C = int(sc["chunk"])
+    N = len(ms)
+    w = np.asarray(w, float)
+    if w.ndim == 1:
+        w = np.broadcast_to(w, (N,) + w.shape)
+    out, zs = [], []
+    pp = tuple(sorted((k, float(v)) for k, v in cfg["plant"].items() if k != "ms"))
+    for a in range(0, N, C):
+        sl = slice(a, min(a + C, N))
+        pad = C - (sl.stop - sl.start)
+
+        def P(x):
+            x = np.asarray(x)[sl]
+            return np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]) if pad else x
+
+        res = _sim_jit(jnp.asarray(P(ms)), jnp.asarray(P(K)), jnp.asarray(P(eff)),
+                       jnp.asarray(P(umax)), jnp.asarray(P(w)), plant_params=pp,
+                       dt=float(sc["dt"]), save_every=int(sc["save_every"]) if save else 0)
+        m = {k: np.asarray(v)[:C - pad] for k, v in metrics.summary(res).items()}
+        out.append(m)
+        if save:
+            zs.append(np.asarray(res.z)[:C - pad])
+            t = np.asarray(res.t)
+    m = {k: np.concatenate([o[k] for o in out]) for k in out[0]}
+    return (m, np.concatenate(zs), t) if save else m
+
+
+def _pick(m, i):
+    return common.metrics_to_floats({k: v[i] for k, v in m.items()})
+
+
+def _bump_w(cfg, t, start=None):
+    b = cfg["bump"]
+    _, w = roads.bump(t, b["height"], b["length"], b["speed"],
+                      start=b["start"] if start is None else start)
+    return np.asarray(w)
+
+
+def _scenario_base(cfg, name, disturbance, horizon, ms, eff, u_max, n_steps):
+    p = dict(cfg["plant"])
+    p["ms"] = float(ms)
+    return {"name": name, "disturbance": disturbance, "dt": cfg["sim"]["dt"],
+            "horizon": horizon, "n_steps": int(n_steps), "plant_params": p,
+            "delay": {"kind": "fixed", "seconds": 0.0},
+            "u_max": u_max, "actuator_effectiveness": float(eff),
+            "actuator": "u_applied = effectiveness * clip(K x, -u_max, u_max); outputs use "
+                        "u_applied (force row = delivered force)",
+            "x0": [0.0] * 6, "hold": "zero-order hold of u and w over each step",
+            "metrics": {}}
+
+
+def _bump(cfg, ctrls):
+    b, sc = cfg["bump"], cfg["sim"]
+    dt = sc["dt"]
+    t = np.asarray(roads.time_grid(dt, b["horizon"]))
+    w = _bump_w(cfg, t)
+    desc = {"kind": "bump", "height": b["height"], "length": b["length"], "speed": b["speed"],
+            "start": b["start"], "signal": "road velocity w = xg'",
+            "profile": "xg = (h/2)(1 - cos(2 pi v (t - start)/l)) for start <= t <= start + "
+                       "l/v, else 0; w sampled at t_k = k dt, k = 0..n_steps-1 "
+                       "(roads.bump)", "w_l2_norm": float(np.sqrt(np.sum(w ** 2) * dt))}
+    names = ["passive"] + list(ctrls)
+    cases = [(ms, e) for ms in b["masses"] for e in cfg["faults"]]
+    rows = [(n, ms, e) for ms, e in cases for n in names]
+    ms_a = np.array([r[1] for r in rows])
+    eff_a = np.array([r[2] for r in rows])
+    K = np.stack([np.zeros((1, 6)) if n == "passive" else ctrls[n].gains(ms)[0]
+                  for n, ms, e in rows])
+    umax = np.full(len(rows), sc["u_max"])
+    m, z, ts = _sim(cfg, ms_a, K, eff_a, umax, w, save=True)
+    scen, traces = [], {}
+    for ms, e in cases:
+        loss = int(round((1 - e) * 100))
+        s = _scenario_base(cfg, f"bump_ms{ms:g}_loss{loss}", desc, b["horizon"], ms, e,
+                           sc["u_max"], len(t))
+        for i, (n, ms_i, e_i) in enumerate(rows):
+            if ms_i == ms and e_i == e:
+                s["metrics"][n] = _pick(m, i)
+                traces[(n, ms, e)] = z[i]
+        if "passive" in s["metrics"]:
+            s["note"] = "passive: no actuator, effectiveness has no effect"
+        scen.append(s)
+    return scen, traces, ts
+
+
+def _hard_ok(mm: dict) -> bool:
+    return bool((not mm.get("diverged", False)) and all(
+        mm[f"peak_{o}_ratio"] is not None and mm[f"peak_{o}_ratio"] <= 1.0 for o in HARD))
+
+
+def _random_road(cfg, ctrls):
+    rr, sc = cfg["random_road"], cfg["sim"]
+    dt = sc["dt"]
+    n = int(roads.time_grid(dt, rr["horizon"]).shape[0])
+    seed = int(cfg.get("seed", 0))
+    xi = np.asarray(jax.random.normal(jax.random.fold_in(jax.random.key(seed), 2), (n,)))
+    ms = float(rr["ms"])
+    names = ["passive"] + list(ctrls)
+    pa = _np_plant(cfg, ms)
+    out_names = _plant(cfg).output_names
+    bounds = pa["bounds"]
+    scen = []
+    for variant, psd, umax in (("unit_psd", rr["psd_unit"], np.inf),
+                               ("paper_scale", rr["psd_paper"], sc["u_max"])):
+        w = np.sqrt(psd / (2 * dt)) * xi
+        rows = [(nm, e) for e in cfg["faults"] for nm in names
+                if not (nm == "passive" and e != 1.0)]
+        K = np.stack([np.zeros((1, 6)) if nm == "passive" else ctrls[nm].gains(ms)[0]
+                      for nm, e in rows])
+        m = _sim(cfg, np.full(len(rows), ms), K, np.array([e for _, e in rows]),
+                 np.full(len(rows), umax), w)
+        desc = {"kind": "white_noise", "signal": "road velocity w = xg'",
+                "one_sided_psd": psd, "units": "(m/s)^2/Hz",
+                "sampling": "w_k = sqrt(psd / (2 dt)) * xi_k, xi = jax.random.normal("
+                            "jax.random.fold_in(jax.random.key(seed), 2), (n_steps,)), held "
+                            "over each step", "seed": seed,
+                "paper": "zero-mean white noise with identity PSD (scaling not stated)"}
+        i_p = rows.index(("passive", 1.0))
+        mp = _pick(m, i_p)
+        for e in cfg["faults"]:
+            loss = int(round((1 - e) * 100))
+            s = _scenario_base(cfg, f"random_road_{variant}_loss{loss}", desc, rr["horizon"],
+                               ms, e, None if not np.isfinite(umax) else umax, n)
+            s["metrics"]["passive"] = mp
+            ratio, expected = {"passive": {k: 1.0 for k in TABLE2_KEYS if k != "rms_force_ratio"}}, {}
+            for i, (nm, e_i) in enumerate(rows):
+                if e_i != e or nm == "passive":
+                    continue
+                mi = _pick(m, i)
+                s["metrics"][nm] = mi
+                ratio[nm] = {k: (mi[k] / mp[k] if mp.get(k) else None) for k in TABLE2_KEYS}
+            # analytic stationary RMS (linear loop): sqrt(psd / 2) ||G||_2
+            for nm in ["passive"] + [x for x in names if x != "passive"]:
+                Kx = np.zeros((1, 6)) if nm == "passive" else ctrls[nm].gains(ms)[0]
+                ee = 1.0 if nm == "passive" else e
+                A = pa["A"] + ee * pa["B_u"] @ Kx
+                Cz = pa["C_z"] + ee * pa["D_zu"] @ Kx
+                if not an.is_hurwitz(A):
+                    expected[nm] = None
+                    continue
+                ex = {}
+                for o in ("body_acc", "motor_acc", "defl", "tyre_load", "motor_force", "force"):
+                    k = out_names.index(o)
+                    v = np.sqrt(psd / 2) * an.h2_norm(A, pa["B_w"], Cz[[k]])
+                    key = f"rms_{o}" if o in ("body_acc", "motor_acc") else f"rms_{o}_ratio"
+                    ex[key] = float(v if o in ("body_acc", "motor_acc") else v / bounds[k])
+                expected[nm] = ex
+            s["rms_ratio_to_passive"] = ratio
+            s["expected_stationary_rms_linear"] = expected
+            scen.append(s)
+    return scen
+
+
+def _mc(cfg, ctrls):
+    mc, sc = cfg["mc"], cfg["sim"]
+    dt, N = sc["dt"], int(mc["n"])
+    seed = int(cfg.get("seed", 0))
+    k_ms, k_eff, k_road = jax.random.split(jax.random.fold_in(jax.random.key(seed), 3), 3)
+    rng, er = cfg["ms_range"], cfg["design"]["effectiveness"]
+    ms = np.asarray(jax.random.uniform(k_ms, (N,), minval=rng[0], maxval=rng[1]))
+    eff = np.asarray(jax.random.uniform(k_eff, (N,), minval=er[0], maxval=er[1]))
+    t = np.asarray(roads.time_grid(dt, mc["horizon"]))
+    keys = jax.random.split(k_road, N)
+    w_iso, _ = roads.iso_road(keys, dt, len(t), mc["speed"], mc["road_class"],
+                              method=mc["method"], init=mc["init"])
+    w_iso = np.moveaxis(np.asarray(w_iso)[:, 0, :], -1, 0)  # (N, n_steps)
+    w_b = _bump_w(cfg, t, start=mc["bump_start"])
+    res = {"n_samples": N, "seed": seed,
+           "sampling": {"ms": {"dist": "uniform", "range": list(rng)},
+                        "actuator_effectiveness": {"dist": "uniform", "range": list(er)},
+                        "rng": "k = jax.random.fold_in(jax.random.key(seed), 3); k_ms, k_eff, "
+                               "k_road = jax.random.split(k, 3); road keys = "
+                               "jax.random.split(k_road, n)"},
+           "road": {"kind": "iso8608", "road_class": mc["road_class"], "speed": mc["speed"],
+                    "G_q_n0": float(roads.iso_gq(mc["road_class"])), "n0": 0.1, "n00": 0.011,
+                    "method": mc["method"], "init": mc["init"],
+                    "noise": "omega_k ~ N(0, 1/(2 dt)) (one-sided unit PSD), roads.iso_road"},
+           "bump": {"height": cfg["bump"]["height"], "length": cfg["bump"]["length"],
+                    "speed": cfg["bump"]["speed"], "start": mc["bump_start"]},
+           "dt": dt, "horizon": mc["horizon"], "u_max": sc["u_max"],
+           "delay": {"kind": "fixed", "seconds": 0.0}, "variants": {}}
+    names = ["passive"] + list(ctrls)
+    arrays = {}
+    for variant, w in (("iso_C", w_iso), ("iso_C_plus_bump", w_iso + w_b[None])):
+        per = {}
+        for nm in names:
+            K = np.zeros((N, 1, 6)) if nm == "passive" else ctrls[nm].gains(ms)
+            m = _sim(cfg, ms, K, eff if nm != "passive" else np.ones(N),
+                     np.full(N, sc["u_max"]), w)
+            rat = np.stack([m[f"peak_{o}_ratio"] for o in HARD])  # (4, N)
+            ok = np.all(rat <= 1.0, axis=0) & ~m["diverged"]
+            worst = int(np.argmax(np.max(np.where(np.isfinite(rat), rat, np.inf), axis=0)))
+            per[nm] = {
+                "worst_peak_ratio": {o: float(np.max(r)) for o, r in zip(HARD, rat)},
+                "fraction_within_each": {o: float(np.mean(r <= 1.0)) for o, r in zip(HARD, rat)},
+                "fraction_within_all_hard": float(np.mean(ok)),
+                "n_diverged": int(np.sum(m["diverged"])),
+                "worst_sample": {"ms": float(ms[worst]), "actuator_effectiveness":
+                                 float(eff[worst]) if nm != "passive" else 1.0,
+                                 "index": worst},
+                "rms_body_acc_mean": float(np.mean(m["rms_body_acc"])),
+                "rms_body_acc_max": float(np.max(m["rms_body_acc"])),
+            }
+            arrays[(variant, nm)] = rat
+        res["variants"][variant] = per
+    return res, ms, eff, arrays
+
+
+# --------------------------------------------------------------------------------------
+# frequency domain
+
+
+def _fig9(cfg, ctrls):
+    f9, rng = cfg["fig9"], cfg["ms_range"]
+    ms = np.linspace(rng[0], rng[1], int(f9["n_mass"]))
+    om = np.geomspace(f9["omega_min"], f9["omega_max"], int(f9["n_omega"]))
+    pl = _plant(cfg, ms)
+    out = {"ms": ms.tolist(), "omega": {"min": f9["omega_min"], "max": f9["omega_max"],
+                                        "n": int(f9["n_omega"]), "spacing": "geometric"},
+           "norms": {}, "peak_frequency": {}, "check": []}
+    t0 = time.perf_counter()
+    faults = list(cfg["faults"])
+    ms_b = np.tile(ms, len(faults))  # fault-major batch (n_faults * n_mass,)
+    pl = _plant(cfg, ms_b)
+    A_b, Bu_b = np.asarray(pl.A), np.asarray(pl.B_u)
+    for nm in ("fuzzy_hinf", "reliable_fuzzy_hinf", "paper_Kf", "paper_Krf"):
+        Ks = np.concatenate([e * ctrls[nm].gains(ms) for e in faults])  # delivered M_a K
+        T = metrics.closed_loop_frequency_response(pl, jnp.asarray(Ks), om,
+                                                   outputs=("body_acc",))
+        mag = np.abs(np.asarray(T)[..., 0, 0]).reshape(len(faults), len(ms), -1)
+        # unstable loops: report inf (the sweep alone would not see it)
+        stable = (np.max(np.linalg.eigvals(A_b + Bu_b @ Ks).real, axis=-1) < 0).reshape(
+            len(faults), len(ms))
+        out["norms"][nm], out["peak_frequency"][nm] = {}, {}
+        for f, e in enumerate(faults):
+            key = f"loss_{int(round((1 - e) * 100))}pct"
+            out["norms"][nm][key] = np.where(stable[f], mag[f].max(axis=1), np.inf).tolist()
+            out["peak_frequency"][nm][key] = om[np.argmax(mag[f], axis=1)].tolist()
+    out["sweep_seconds"] = time.perf_counter() - t0
+    # cross-check by Hamiltonian bisection at a few masses
+    idx = np.unique(np.linspace(0, len(ms) - 1, int(f9["n_check"])).round().astype(int))
+    worst = 0.0
+    for nm in out["norms"]:
+        for e in cfg["faults"]:
+            key = f"loss_{int(round((1 - e) * 100))}pct"
+            for i in idx:
+                pa = _np_plant(cfg, ms[i])
+                K = ctrls[nm].gains(ms[i])[0]
+                A = pa["A"] + e * pa["B_u"] @ K
+                C = (pa["C_z"] + e * pa["D_zu"] @ K)[[0]]
+                exact = an.hinf_norm(A, pa["B_w"], C, pa["D_zw"][[0]])
+                sweep = out["norms"][nm][key][i]
+                rel = (exact - sweep) / exact
+                worst = max(worst, abs(rel))
+                out["check"].append({"design": nm, "loss": key, "ms": float(ms[i]),
+                                     "sweep": sweep, "hamiltonian": exact,
+                                     "rel_gap": rel})
+    out["check_max_rel_gap"] = worst
+    # the paper's claim: Krf below Kf at every mass and loss
+    for a, b in (("reliable_fuzzy_hinf", "fuzzy_hinf"), ("paper_Krf", "paper_Kf")):
+        below = {k: bool(np.all(np.asarray(out["norms"][a][k]) < np.asarray(out["norms"][b][k])))
+                 for k in out["norms"][a]}
+        out[f"{a}_below_{b}"] = below
+    for nm in out["norms"]:
+        out.setdefault("max_over_ms", {})[nm] = {k: float(np.max(v))
+                                                 for k, v in out["norms"][nm].items()}
+    return out
+
+
+def _freq(cfg, ctrls):
+    om = np.geomspace(0.5, 2000.0, int(cfg["freq"]["n_omega"]))
+    outs = ("body_acc", "defl", "tyre_load")
+    res = {"omega": om, "outputs": outs, "mag": {}}
+    masses = (cfg["ms_range"][0], cfg["plant"]["ms"], cfg["ms_range"][1])
+    names = ("passive", "conventional_hinf", "fuzzy_hinf", "paper_Kc", "paper_Kf")
+    rows = [(nm, ms) for nm in names for ms in masses]
+    K = np.stack([np.zeros((1, 6)) if nm == "passive" else ctrls[nm].gains(ms)[0]
+                  for nm, ms in rows])
+    T = np.asarray(metrics.closed_loop_frequency_response(
+        _plant(cfg, np.array([ms for _, ms in rows])), jnp.asarray(K), om, outputs=outs))
+    for i, r in enumerate(rows):
+        res["mag"][r] = np.abs(T[i, :, :, 0])  # (F, 3)
+    peaks = {f"{nm}@{ms:g}": {o: float(v[:, k].max()) for k, o in enumerate(outs)}
+             for (nm, ms), v in res["mag"].items()}
+    return res, peaks
+
+
+# --------------------------------------------------------------------------------------
+# figures
+
+
+def _fig_bump(cfg, traces, ts, names, faults, ms, fname, title):
+    import matplotlib.pyplot as plt
+
+    order = ("body_acc", "defl", "force", "tyre_load", "motor_acc", "motor_force")
+    out_names = _plant(cfg).output_names
+    bnd = np.asarray(_plant(cfg, ms).bounds)
+    fig, axs = plt.subplots(3, 2, figsize=(11, 10), sharex=True)
+    for ax, o in zip(axs.flat, order):
+        k = out_names.index(o)
+        for nm in names:
+            for e in faults:
+                if nm == "passive" and (o == "force" or e != faults[0]):
+                    continue
+                z = traces[(nm, ms, e)][:, k]
+                lab = nm if len(faults) == 1 else (
+                    nm if nm == "passive" else f"{nm}, {int(round((1 - e) * 100))} % loss")
+                ax.plot(ts, z, color=COLORS[nm], ls=LINESTYLES.get(e, "-"), lw=1.1,
+                        label=lab)
+        if np.isfinite(bnd[k]):
+            for sgn in (1, -1):
+                ax.axhline(sgn * bnd[k], color="r", lw=0.7, ls="--",
+                           label="bound" if sgn == 1 else None)
+        ax.set_title(LABELS[o])
+        ax.set_ylabel(f"{o} [{UNITS[o]}]")
+        ax.set_xlim(cfg["bump"]["start"] - 0.2, cfg["bump"]["start"] + 1.8)
+        ax.grid(alpha=0.3)
+    for ax in axs[-1]:
+        ax.set_xlabel("time t [s]")
+    axs.flat[0].legend(fontsize=7, ncol=2)
+    fig.suptitle(title)
+    return common.save_figure(fig, fname)
+
+
+def _fig_fig9(cfg, f9, fname):
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    ms = np.asarray(f9["ms"])
+    for ax, pair in zip(axs, (("fuzzy_hinf", "reliable_fuzzy_hinf"), ("paper_Kf", "paper_Krf"))):
+        for nm in pair:
+            for e in cfg["faults"]:
+                key = f"loss_{int(round((1 - e) * 100))}pct"
+                ax.plot(ms, f9["norms"][nm][key], color=COLORS[nm], ls=LINESTYLES[e],
+                        label=f"{nm}, {key.replace('loss_', '').replace('pct', ' %')} loss")
+        ax.set_xlabel("sprung mass ms [kg]")
+        ax.set_title("ours" if pair[0] == "fuzzy_hinf" else "paper's printed gains")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axs[0].set_ylabel("||T_zw||_inf, road velocity -> body acc. [(m/s^2)/(m/s)]")
+    fig.suptitle("Fig. 9: closed-loop H-inf norm vs sprung mass at 0/30/60/90 % thrust loss")
+    return common.save_figure(fig, fname)
+
+
+def _fig_freq(cfg, fr, fname):
+    import matplotlib.pyplot as plt
+
+    om = fr["omega"]
+    fig, axs = plt.subplots(2, 3, figsize=(14, 8), sharex=True)
+    units = ("(m/s$^2$)/(m/s)", "m/(m/s)", "N/(m/s)")
+    for row, ms in enumerate((cfg["plant"]["ms"], None)):
+        for k, o in enumerate(fr["outputs"]):
+            ax = axs[row, k]
+            for nm in ("passive", "conventional_hinf", "fuzzy_hinf", "paper_Kc", "paper_Kf"):
+                if row == 0:
+                    ax.loglog(om / (2 * np.pi), fr["mag"][(nm, ms)][:, k], color=COLORS[nm],
+                              lw=1.1, label=nm)
+                else:
+                    for mm, ls in ((cfg["ms_range"][0], "--"), (cfg["ms_range"][1], ":")):
+                        if nm in ("paper_Kc", "paper_Kf"):
+                            continue
+                        ax.loglog(om / (2 * np.pi), fr["mag"][(nm, mm)][:, k],
+                                  color=COLORS[nm], ls=ls, lw=1.0, label=f"{nm}, ms={mm:g}")
+            ax.set_ylabel(f"|{o} / w| [{units[k]}]")
+            ax.set_title(f"{LABELS[o]}, " + (f"ms = {ms:g} kg" if row == 0 else
+                                             "ms = 238 (--) / 442 (:) kg"))
+            ax.grid(alpha=0.3, which="both")
+    for ax in axs[-1]:
+        ax.set_xlabel("frequency [Hz]")
+    axs[0, 0].legend(fontsize=7)
+    axs[1, 0].legend(fontsize=6)
+    fig.suptitle("Road velocity -> outputs (Fig. 5)")
+    return common.save_figure(fig, fname)
+
+
+def _fig_mc(cfg, ms, eff, arrays, fname):
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    for ax, nm in zip(axs, ("fuzzy_hinf", "reliable_fuzzy_hinf")):
+        rat = arrays[("iso_C_plus_bump", nm)]
+        worst = np.max(rat, axis=0)
+        sc = ax.scatter(ms, worst, c=eff, s=8, cmap="viridis", vmin=0.1, vmax=1.0)
+        ax.axhline(1.0, color="r", lw=0.8, ls="--")
+        ax.set_xlabel("sprung mass ms [kg]")
+        ax.set_title(f"{nm}: class-C road + bump")
+        ax.grid(alpha=0.3)
+    axs[0].set_ylabel("worst hard-constraint peak ratio [-]")
+    fig.colorbar(sc, ax=axs, label="actuator effectiveness M_a [-]")
+    return common.save_figure(fig, fname)
+
+
+# --------------------------------------------------------------------------------------
+
+
+def _reported():
+    return {
+        "conventional_hinf": {"hinf_gamma": 8.875, "gain": PAPER_KC.tolist(),
+                              "table2": TABLE2["conventional_hinf"]},
+        "fuzzy_hinf": {"hinf_gamma": 8.73, "gain": PAPER_KF.tolist(),
+                       "table2": TABLE2["fuzzy_hinf"]},
+        "reliable_fuzzy_hinf": {"hinf_gamma": 29.6, "gain": PAPER_KRF.tolist(),
+                                "effective_gains": {f"loss_{l}pct": (PAPER_KRF * (1 - l / 100))
+                                                    .tolist() for l in FAULT_LOSS},
+                                "actuator_effectiveness": [0.1, 1.0]},
+        "passive": {"table2": TABLE2["passive"]},
+        "table3": "RMS body acceleration of Kf and Krf at 0/30/60/90 % loss on the random "
+                  "road: values not recoverable from the extracted paper text",
+        "fig9": "Krf gives a smaller closed-loop H-inf norm than Kf at every ms and loss; both "
+                "grow with the thrust loss",
+        "bump": "deflection, tyre dynamic force and control force constraints hold "
+                "(Figs. 6-8, 11)",
+        "rho": "not stated",
+    }
+
+
+def _side_by_side(res, ctrls):
+    designs = {d["name"]: d for d in res["designs"]}
+    rep = res["reported"]
+    sbs = {}
+    for nm, pn in PAPER_OF.items():
+        d = designs[nm]
+        sbs[nm] = {"hinf_gamma": {"paper": rep[nm]["hinf_gamma"],
+                                  "ours": d["certified"]["hinf_gamma"]},
+                   "gain_nominal": {"paper": rep[nm]["gain"], "ours": d["gain"]},
+                   "verified_hinf_norm_of_paper_gain": designs[pn]["verified"]["hinf_norm"],
+                   "verified_hinf_norm_of_our_gain": d["verified"]["hinf_norm"]}
+    rr = next(s for s in res["scenarios"] if s["name"] == "random_road_paper_scale_loss0")
+    ru = next(s for s in res["scenarios"] if s["name"] == "random_road_unit_psd_loss0")
+    t2 = {}
+    for nm in ("passive", "conventional_hinf", "fuzzy_hinf"):
+        t2[nm] = {}
+        for k in TABLE2_KEYS:
+            alt = PAPER_OF.get(nm)
+            t2[nm][k] = {
+                "paper": TABLE2[nm][k],
+                "ours_paper_scale": rr["metrics"][nm].get(k),
+                "paper_gain_paper_scale": rr["metrics"][alt].get(k) if alt else None,
+                "ours_unit_psd": ru["metrics"][nm].get(k),
+                "ratio_to_passive_paper": (TABLE2[nm][k] / TABLE2["passive"][k]
+                                           if TABLE2[nm][k] is not None and
+                                           TABLE2["passive"][k] else None),
+                "ratio_to_passive_ours": ru["rms_ratio_to_passive"].get(nm, {}).get(k),
+                "ratio_to_passive_paper_gain": (ru["rms_ratio_to_passive"].get(alt, {}).get(k)
+                                                if alt else None),
+            }
+    sbs["table2"] = t2
+    t3 = {}
+    for nm in ("fuzzy_hinf", "reliable_fuzzy_hinf", "paper_Kf", "paper_Krf"):
+        t3[nm] = {}
+        for l in FAULT_LOSS:
+            s = next(x for x in res["scenarios"] if x["name"] == f"random_road_unit_psd_loss{l}")
+            t3[nm][f"loss_{l}pct"] = {"rms_body_acc": s["metrics"][nm]["rms_body_acc"],
+                                      "ratio_to_passive":
+                                          s["rms_ratio_to_passive"][nm]["rms_body_acc"]}
+    sbs["table3_analogue_unit_psd"] = t3
+    return sbs
+
+
+def run(cfg: dict, out_dir, *, progress=None) -> dict:
+    progress = progress or (lambda k=1: None)
+    out_dir = Path(out_dir)
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+    t_all = time.perf_counter()
+    timings = {}
+    res = common.results_skeleton(NAME, PAPER, quick=cfg.get("quick", False),
+                                  seed=cfg.get("seed", 0))
+    pl = _plant(cfg)
+    res["plant"] = {"model": "damper_motor_quarter_car", "params": dict(cfg["plant"]),
+                    "ms_range": list(cfg["ms_range"]), "output_names": list(pl.output_names),
+                    "bounds": np.asarray(pl.bounds).tolist(),
+                    "state_names": list(pl.state_names),
+                    "bounds_note": "tyre_load bound (ms + mu + md) g depends on ms; the fuzzy "
+                                   "designs use its value at ms_min (3021 N)"}
+    t0 = time.perf_counter()
+    ctrls, synth_s = _designs(cfg)
+    timings["synthesis"] = time.perf_counter() - t0
+    progress(1)
+    t0 = time.perf_counter()
+    res["designs"] = [_design_entry(cfg, c, _verify(cfg, c, time.perf_counter()))
+                      for c in ctrls.values()]
+    for d in res["designs"]:
+        if d["solver"] is not None:
+            d["solver"]["wall_seconds_with_setup"] = synth_s[d["name"]]
+    timings["verify"] = time.perf_counter() - t0
+    progress(1)
+    t0 = time.perf_counter()
+    bump_scen, traces, ts = _bump(cfg, ctrls)
+    timings["bump"] = time.perf_counter() - t0
+    progress(1)
+    t0 = time.perf_counter()
+    rr_scen = _random_road(cfg, ctrls)
+    timings["random_road"] = time.perf_counter() - t0
+    progress(1)
+    res["scenarios"] = bump_scen + rr_scen
+    t0 = time.perf_counter()
+    res["fig9"] = _fig9(cfg, ctrls)
+    fr, peaks = _freq(cfg, ctrls)
+    res["frequency_response_peaks"] = peaks
+    timings["frequency"] = time.perf_counter() - t0
+    progress(1)
+    t0 = time.perf_counter()
+    res["monte_carlo"], mc_ms, mc_eff, mc_arr = _mc(cfg, ctrls)
+    timings["monte_carlo"] = time.perf_counter() - t0
+    progress(1)
+    # hard constraints on the bump: reliable design, both mass extremes, all faults
+    hc = {}
+    for nm in ("reliable_fuzzy_hinf", "fuzzy_hinf", "conventional_hinf", "paper_Krf",
+               "paper_Kf", "paper_Kc", "passive"):
+        cases = {}
+        for s in bump_scen:
+            if s["plant_params"]["ms"] in cfg["ms_range"]:
+                mm = s["metrics"][nm]
+                cases[s["name"]] = {"ok": _hard_ok(mm), **{
+                    f"peak_{o}_ratio": mm[f"peak_{o}_ratio"] for o in HARD}}
+        hc[nm] = {"all_ok": all(c["ok"] for c in cases.values()), "cases": cases}
+    res["bump_hard_constraints"] = hc
+    res["reported"] = _reported()
+    res["paper_vs_ours"] = _side_by_side(res, ctrls)
+    t0 = time.perf_counter()
+    figs = []
+    nominal = ["passive", "conventional_hinf", "fuzzy_hinf", "paper_Kc", "paper_Kf"]
+    for ms in cfg["bump"]["masses"]:
+        figs.append(_fig_bump(cfg, traces, ts, nominal, [1.0], ms,
+                              out_dir / f"bump_designs_ms{ms:g}.png",
+                              f"Bump (a = 0.1 m, l = 2 m, 30 km/h), ms = {ms:g} kg, "
+                              "healthy actuator"))
+    for ms in cfg["ms_range"]:
+        figs.append(_fig_bump(cfg, traces, ts, ["passive", "fuzzy_hinf", "reliable_fuzzy_hinf"],
+                              list(cfg["faults"]), ms, out_dir / f"bump_faults_ms{ms:g}.png",
+                              f"Bump, ms = {ms:g} kg: Kf vs reliable Krf at 0/30/60/90 % "
+                              "thrust loss (line style)"))
+        figs.append(_fig_bump(cfg, traces, ts, ["passive", "paper_Kf", "paper_Krf"],
+                              list(cfg["faults"]), ms,
+                              out_dir / f"bump_faults_paper_gains_ms{ms:g}.png",
+                              f"Bump, ms = {ms:g} kg: paper's printed Kf vs Krf at "
+                              "0/30/60/90 % thrust loss"))
+    figs.append(_fig_fig9(cfg, res["fig9"], out_dir / "fig9_hinf_vs_ms.png"))
+    figs.append(_fig_freq(cfg, fr, out_dir / "freq_response.png"))
+    figs.append(_fig_mc(cfg, mc_ms, mc_eff, mc_arr, out_dir / "monte_carlo_worst_ratio.png"))
+    res["figures"] = figs
+    timings["figures"] = time.perf_counter() - t0
+    progress(1)
+    res["targets"] = {
+        "conventional_gamma_within_5pct_of_paper": bool(abs(
+            res["paper_vs_ours"]["conventional_hinf"]["hinf_gamma"]["ours"] / 8.875 - 1) < 0.05),
+        "every_certified_gamma_above_verified_norm": all(
+            d["verified"].get("hinf_below_certified", True) for d in res["designs"]),
+        "max_lmi_solve_seconds": max(d["solver"]["seconds"] for d in res["designs"]
+                                     if d["solver"]),
+        "reliable_bump_hard_constraints_hold_at_mass_extremes_all_faults":
+            hc["reliable_fuzzy_hinf"]["all_ok"],
+    }
+    res["timings"] = timings
+    res["run_seconds"] = time.perf_counter() - t_all
+    progress(1)
+    return res
+
+
+def summary_rows(res: dict) -> list[dict]:
+    rows = []
+    mc = res["monte_carlo"]["variants"]
+    for d in res["designs"]:
+        nm = d["name"]
+        rows.append({"experiment": NAME, "design": nm,
+                     "gamma": d["certified"].get("hinf_gamma"),
+                     "hinf_verified": d["verified"]["hinf_norm"],
+                     "delay_margin": d["verified"]["delay_margin"],
+                     "bump_hard_ok": res["bump_hard_constraints"][nm]["all_ok"],
+                     "mc_frac_ok_iso_C": mc["iso_C"][nm]["fraction_within_all_hard"],
+                     "mc_frac_ok_bump": mc["iso_C_plus_bump"][nm]["fraction_within_all_hard"]})
+    return rows

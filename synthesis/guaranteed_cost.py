@@ -1,0 +1,324 @@
+"""Robust guaranteed-cost control of the state-delayed bicycle model (seed 004, Jin et al. 2015).
+
+Plant (spec/004 Eq. 7), ``x = [beta, r]`` (rad, rad/s), ``u = delta_f`` (rad)::
+
+    x' = (A + Aa Ne) x + (Ad + Ad~ Ne) x(t - tau) + (B + Bu Ne) u,     |Ne(t)| <= 1
+
+and the memoryless law ``u = K x`` with ``K = W Z^-1`` (rad per rad, rad per rad/s).
+
+- :func:`rgcsc` -- Theorem 1 (the 19x19 LMI (13)) inside Theorem 2 (``min alpha + tr(M)``):
+  the robust guaranteed-cost *state-delayed* controller. Delay independent: ``tau`` enters
+  only the cost bound ``J <= phi0' Z^-1 phi0 + int_{-tau}^0 phi' H^-1 phi``.
+- :func:`rgcc` -- the delay-free baseline (Eq. 27): rows/columns of ``H``, ``Ad``, ``Ad~``
+  and ``eps2`` dropped, ``min alpha``; its bound holds for ``x' = (A + Aa Ne) x + (B + Bu Ne) u``
+  only, not for the delayed plant.
+- :func:`lateral_data`: the numpy matrices of a :func:`jaxsusp.plants.bicycle_lateral` pair.
+- :func:`cost_bound`: the exact bound of a design for a constant initial function.
+
+Both problems are posed with :mod:`synthesis.lmi` builders (named ``cp.bmat`` blocks, every
+block re-verified in float64 by :meth:`Certificate.verify`).
+
+Scaling. The data are O(1)..O(100) in SI units and need no state scaling; a state scaling
+would in fact change the answer: Lemma 1 treats ``Na = Ne I2`` as a full 2x2 block with
+``||Na|| <= 1``, a relaxation that is not invariant under ``x = T x~`` (at 30 km/h, ``Q = I``,
+``R = 1`` a scaling by ``phi0`` raised the optimal bound from 5.4e-4 to 1.8e-3), so the
+problem is solved in the paper's SI coordinates. What does need scaling is the objective: the
+optimal costs are 1e-4..1e-1 and the optimum is flat in ``K``, so at Clarabel's 1e-7 gap the
+gains wandered by 10-20 % between tolerances (the spec's R = 1 table is such a point). The
+objective is divided by ``J0 = 0.1 s * phi0' Q phi0`` (``objective_scale``), after which the
+optimal cost agrees to 6 digits for scalings 1e3..1e4 and the gains to ~1e-3.
+
+Units: ``Q`` weights ``[rad^2, (rad/s)^2]`` (1/s integrand), ``R`` weights ``rad^2``, ``tau``
+[s], ``phi0`` ``[rad, rad/s]``; the costs ``J`` are in ``rad^2 s`` for ``Q = I, R = 1``.
+"""
+from __future__ import annotations
+
+import time
+
+import cvxpy as cp
+import numpy as np
+
+from synthesis.lmi import Design, LMIProblem, SynthesisError, eye, solve, sym, sym_bmat
+
+__all__ = ["lateral_data", "rgcsc", "rgcc", "cost_bound", "closed_loop_corners",
+           "check_weights", "PHI0", "SynthesisError"]
+
+PHI0 = np.array([0.02, 0.1])
+"""Initial function of the cost (spec/004 ambiguity 7): constant ``[beta, r] = [0.02 rad,
+0.1 rad/s]`` on ``[-tau, 0]``."""
+
+
+# --------------------------------------------------------------------------------------
+# data and validation
+
+
+def _mat(name, X, shape):
+    X = np.asarray(X, dtype=float)
+    if X.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise ValueError(f"{name} must be finite")
+    return X
+
+
+def check_weights(Q, R, n: int = 2, m: int = 1):
+    """Validated ``(Q (n, n), R (m, m))``: symmetric positive definite, finite.
+
+    Raises ``ValueError`` naming the weight (a negative ``R`` or an indefinite ``Q`` makes the
+    cost meaningless and the Schur blocks ``-Q^-1``, ``-R^-1`` undefined).
+    """
+    Q = np.atleast_2d(np.asarray(Q, dtype=float))
+    R = np.atleast_2d(np.asarray(R, dtype=float))
+    for name, X, k in (("Q", Q, n), ("R", R, m)):
+        if X.shape != (k, k):
+            raise ValueError(f"{name} must have shape {(k, k)}, got {X.shape}")
+        if not np.all(np.isfinite(X)):
+            raise ValueError(f"{name} must be finite, got {X.tolist()}")
+        if np.max(np.abs(X - X.T)) > 1e-12 * max(1.0, np.max(np.abs(X))):
+            raise ValueError(f"{name} must be symmetric, got {X.tolist()}")
+        lam = np.linalg.eigvalsh(0.5 * (X + X.T))
+        if lam[0] <= 0:
+            raise ValueError(f"{name} must be positive definite (smallest eigenvalue "
+                             f"{lam[0]:.3g} <= 0), got {X.tolist()}")
+    return 0.5 * (Q + Q.T), 0.5 * (R + R.T)
+
+
+def lateral_data(plant, unc) -> dict[str, np.ndarray]:
+    """Numpy matrices of an unbatched ``bicycle_lateral`` plant and its uncertainty.
+
+    Returns ``A (2, 2)``, ``Ad (2, 2)``, ``B (2, 1)``, ``Aa (2, 2)``, ``Adt (2, 2)`` (the
+    paper's second "Ad", the delay-uncertainty direction), ``Bu (2, 1)``, SI units.
+    """
+    if plant.A_d is None:
+        raise ValueError("plant has no A_d: build it with jaxsusp.plants.bicycle_lateral")
+    if np.ndim(plant.A) != 2:
+        raise ValueError(f"one plant at a time (batch shape {np.shape(plant.A)[:-2]})")
+    return {"A": np.asarray(plant.A, float), "Ad": np.asarray(plant.A_d, float),
+            "B": np.asarray(plant.B_u, float), "Aa": np.asarray(unc.Aa, float),
+            "Adt": np.asarray(unc.Ad_tilde, float), "Bu": np.asarray(unc.Bu_tilde, float)}
+
+
+def _check_data(A, Ad, B, Aa, Adt, Bu):
+    n = np.asarray(A).shape[0]
+    A = _mat("A", A, (n, n))
+    Aa = _mat("Aa", Aa, (n, n))
+    B = _mat("B", B, (n, np.asarray(B).reshape(n, -1).shape[1]))
+    m = B.shape[1]
+    Bu = _mat("Bu", Bu, (n, m))
+    Ad = None if Ad is None else _mat("Ad", Ad, (n, n))
+    Adt = None if Adt is None else _mat("Adt", Adt, (n, n))
+    return A, Ad, B, Aa, Adt, Bu
+
+
+def _check_phi_tau(phi0, tau, n):
+    phi0 = _mat("phi0", np.asarray(phi0, float).reshape(-1), (n,))
+    tau = float(tau)
+    if not np.isfinite(tau) or tau < 0:
+        raise ValueError(f"tau must be finite and >= 0 s, got {tau!r}")
+    return phi0, tau
+
+
+def _objective_scale(Q, phi0, objective_scale):
+    """``1 / J0`` with ``J0 = 0.1 s * phi0' Q phi0`` unless given: puts the optimum at O(1)."""
+    if objective_scale is not None:
+        c = float(objective_scale)
+        if not np.isfinite(c) or c <= 0:
+            raise ValueError(f"objective_scale must be > 0, got {objective_scale!r}")
+        return c
+    J0 = 0.1 * float(phi0 @ Q @ phi0)
+    return 1.0 / J0 if J0 > 0 else 1.0
+
+
+# --------------------------------------------------------------------------------------
+# Theorem 1 / 2 (RGCSC) and the delay-free baseline (RGCC)
+
+
+def _lmi13(d, Qi, Ri):
+    """Builder of Theorem 1's LMI (13) (19x19 for n = 2, m = 1) plus Theorem 2's two cost
+    blocks. ``d``: data of :func:`_data`; ``Qi = Q^-1``, ``Ri = R^-1``."""
+    A, Ad, B, Aa, Adt, Bu = (d[k] for k in ("A", "Ad", "B", "Aa", "Adt", "Bu"))
+    phi, N = d["phi0"][:, None], d["N"]
+    n, m = B.shape
+    In, Im = eye(n), eye(m)
+
+    def build(v):
+        Z, H, W = v["Z"], v["H"], v["W"]
+        e1, e2, e3 = v["e1"], v["e2"], v["e3"]
+        Xi = sym(A @ Z + B @ W)
+        # block rows: x, x(t-tau), [Aa|Lam_a Z] (eps1), [Ad~|Lam_d H] (eps2), [Bu|Lam_u W]
+        # (eps3), then the Schur complements Z Q Z, W'RW and Z H^-1 Z (the S term of V).
+        lmi = sym_bmat([
+            # x      x_tau   e1 Aa     e2 Ad~     Lam_a Z  Lam_d H  e3 Bu     Lam_u W  Q^-1    R^-1   H
+            [Xi,     Ad @ H, e1 * Aa,  e2 * Adt,  Z,       None,    e3 * Bu,  W.T,     Z,      W.T,   Z],
+            [None,   -H,     None,     None,      None,    H,       None,     None,    None,   None,  None],
+            [None,   None,   -e1 * In, None,      None,    None,    None,     None,    None,   None,  None],
+            [None,   None,   None,     -e2 * In,  None,    None,    None,     None,    None,   None,  None],
+            [None,   None,   None,     None,      -e1 * In, None,   None,     None,    None,   None,  None],
+            [None,   None,   None,     None,      None,    -e2 * In, None,    None,    None,   None,  None],
+            [None,   None,   None,     None,      None,    None,    -e3 * Im, None,    None,   None,  None],
+            [None,   None,   None,     None,      None,    None,    None,     -e3 * Im, None,  None,  None],
+            [None,   None,   None,     None,      None,    None,    None,     None,    -Qi,    None,  None],
+            [None,   None,   None,     None,      None,    None,    None,     None,    None,   -Ri,   None],
+            [None,   None,   None,     None,      None,    None,    None,     None,    None,   None,  -H],
+        ])
+        return {
+            "thm1_lmi13": lmi,
+            # alpha >= phi0' Z^-1 phi0 and M >= N' H^-1 N (Theorem 2)
+            "alpha_phi0": sym_bmat([[-v["alpha"] * eye(1), phi.T], [None, -Z]]),
+            "M_N": sym_bmat([[-v["M"], N.T], [None, -H]]),
+        }
+
+    return build
+
+
+def _lmi27(d, Qi, Ri):
+    """Builder of the delay-free RGCC LMI (Eq. 27) and its cost block."""
+    A, B, Aa, Bu = (d[k] for k in ("A", "B", "Aa", "Bu"))
+    phi = d["phi0"][:, None]
+    n, m = B.shape
+    In, Im = eye(n), eye(m)
+
+    def build(v):
+        Z, W, e1, e3 = v["Z"], v["W"], v["e1"], v["e3"]
+        Xi = sym(A @ Z + B @ W)
+        lmi = sym_bmat([
+            # x      e1 Aa     Lam_a Z   e3 Bu     Lam_u W   Q^-1   R^-1
+            [Xi,     e1 * Aa,  Z,        e3 * Bu,  W.T,      Z,     W.T],
+            [None,   -e1 * In, None,     None,     None,     None,  None],
+            [None,   None,     -e1 * In, None,     None,     None,  None],
+            [None,   None,     None,     -e3 * Im, None,     None,  None],
+            [None,   None,     None,     None,     -e3 * Im, None,  None],
+            [None,   None,     None,     None,     None,     -Qi,   None],
+            [None,   None,     None,     None,     None,     None,  -Ri],
+        ])
+        return {"rgcc_lmi27": lmi,
+                "alpha_phi0": sym_bmat([[-v["alpha"] * eye(1), phi.T], [None, -Z]])}
+
+    return build
+
+
+def _data(A, Ad, B, Aa, Adt, Bu, Q, R, phi0, tau):
+    """The builders' data dict (SI units) and ``Q^-1``, ``R^-1``."""
+    d = {"A": A, "Ad": Ad, "Aa": Aa, "Adt": Adt, "B": B, "Bu": Bu, "phi0": phi0,
+         "N": np.sqrt(tau) * phi0[:, None]}  # int_{-tau}^0 phi phi' = tau phi0 phi0' = N N'
+    return d, np.linalg.inv(Q), np.linalg.inv(R)
+
+
+def _finish(point, cert, *, name, seconds):
+    Z, W = point["Z"], point["W"]
+    K = np.linalg.solve(Z.T, W.T).T                     # K = W Z^-1 (SI units)
+    info = {"Z": Z.tolist(), "W": W.tolist(), "wall_seconds": seconds,
+            "eps": {k: float(point[k]) for k in ("e1", "e2", "e3") if k in point},
+            "solver_notes": cert.notes}
+    if "H" in point:
+        info["H"] = point["H"].tolist()
+    return Design(name=name, structure="state_feedback", gain=K, certified=dict(cert.bounds),
+                  certificate=cert, info=info)
+
+
+def rgcsc(A, Ad, B, Aa, Adt, Bu, *, Q, R, phi0=PHI0, tau: float = 0.08, vx: float | None = None,
+          name: str = "rgcsc", objective_scale: float | None = None,
+          rel_margin: float = 1e-7) -> Design:
+    """Theorem 2 of seed 004: ``min alpha + tr(M)`` subject to LMI (13) and the cost blocks.
+
+    Args (SI units): ``A``, ``Ad``, ``Aa``, ``Adt`` ``(n, n)`` [1/s, 1/s^2 entries]; ``B``,
+    ``Bu`` ``(n, m)``; ``Q`` ``(n, n)``, ``R`` ``(m, m)`` positive definite; ``phi0`` ``(n,)``
+    constant initial function on ``[-tau, 0]`` [rad, rad/s]; ``tau`` >= 0 [s] (cost bound only:
+    the LMI does not contain it); ``vx`` design speed [m/s] (recorded in ``certified``).
+
+    Returns a verified :class:`~synthesis.lmi.Design`: ``gain`` ``K (m, n)`` with
+    ``u = K x``; ``certified`` = ``guaranteed_cost`` (alpha + tr(M)), ``alpha``, ``trace_M``,
+    ``cost_bound`` (:func:`cost_bound`, <= guaranteed_cost), ``tau``, ``vx``, ``Q``, ``R``,
+    ``phi0``, ``delay_independent: True``. Raises :class:`SynthesisError` when no certified
+    solution is found, ``ValueError`` for bad inputs.
+    """
+    A, Ad, B, Aa, Adt, Bu = _check_data(A, Ad, B, Aa, Adt, Bu)
+    if Ad is None or Adt is None:
+        raise ValueError("rgcsc needs Ad and Adt (use rgcc for the delay-free design)")
+    n, m = B.shape
+    Q, R = check_weights(Q, R, n, m)
+    phi0, tau = _check_phi_tau(phi0, tau, n)
+    if tau == 0:
+        raise ValueError("tau must be > 0 for Theorem 2 (the N N' = int phi phi' block)")
+    c = _objective_scale(Q, phi0, objective_scale)
+    d, Qi, Ri = _data(A, Ad, B, Aa, Adt, Bu, Q, R, phi0, tau)
+    V = {"Z": cp.Variable((n, n), symmetric=True), "H": cp.Variable((n, n), symmetric=True),
+         "W": cp.Variable((m, n)), "e1": cp.Variable(), "e2": cp.Variable(),
+         "e3": cp.Variable(), "alpha": cp.Variable(), "M": cp.Variable((1, 1), symmetric=True)}
+    problem = LMIProblem(
+        variables=V, build=_lmi13(d, Qi, Ri),
+        objective=lambda v: c * (v["alpha"] + cp.trace(v["M"])),
+        bounds=lambda p: {"guaranteed_cost": float(p["alpha"] + np.trace(p["M"])),
+                          "alpha": float(p["alpha"]), "trace_M": float(np.trace(p["M"]))},
+        rel_margin=rel_margin)
+    t0 = time.perf_counter()
+    point, cert = solve(problem)
+    des = _finish(point, cert, name=name, seconds=time.perf_counter() - t0)
+    Z, H = np.asarray(des.info["Z"]), np.asarray(des.info["H"])
+    des.certified.update(cost_bound=cost_bound(Z, H, phi0, tau), tau=tau,
+                         vx=None if vx is None else float(vx), Q=Q.tolist(), R=R.tolist(),
+                         phi0=phi0.tolist(), objective_scale=c, delay_independent=True,
+                         uncertainty="|Ne(t)| <= 1 on A, Ad, B (norm bounded)")
+    return des
+
+
+def rgcc(A, B, Aa, Bu, *, Q, R, phi0=PHI0, vx: float | None = None, name: str = "rgcc",
+         objective_scale: float | None = None, rel_margin: float = 1e-7) -> Design:
+    """Delay-free robust guaranteed-cost controller (seed 004's RGCC, Eq. 27): ``min alpha``
+    subject to the 7x7-block LMI and ``alpha >= phi0' Z^-1 phi0``.
+
+    Same arguments and units as :func:`rgcsc` without the delay terms. ``certified``:
+    ``guaranteed_cost = alpha`` (= ``cost_bound`` for ``x(0) = phi0``), valid for the
+    delay-free uncertain plant only (``tau = 0`` recorded); ``vx``, ``Q``, ``R``, ``phi0``.
+    """
+    A, _, B, Aa, _, Bu = _check_data(A, None, B, Aa, None, Bu)
+    n, m = B.shape
+    Q, R = check_weights(Q, R, n, m)
+    phi0, _ = _check_phi_tau(phi0, 0.0, n)
+    c = _objective_scale(Q, phi0, objective_scale)
+    d, Qi, Ri = _data(A, None, B, Aa, None, Bu, Q, R, phi0, 0.0)
+    V = {"Z": cp.Variable((n, n), symmetric=True), "W": cp.Variable((m, n)),
+         "e1": cp.Variable(), "e3": cp.Variable(), "alpha": cp.Variable()}
+    problem = LMIProblem(
+        variables=V, build=_lmi27(d, Qi, Ri), objective=lambda v: c * v["alpha"],
+        bounds=lambda p: {"guaranteed_cost": float(p["alpha"]), "alpha": float(p["alpha"]),
+                          "trace_M": 0.0},
+        rel_margin=rel_margin)
+    t0 = time.perf_counter()
+    point, cert = solve(problem)
+    des = _finish(point, cert, name=name, seconds=time.perf_counter() - t0)
+    Z = np.asarray(des.info["Z"])
+    des.certified.update(cost_bound=cost_bound(Z, None, phi0, 0.0), tau=0.0,
+                         vx=None if vx is None else float(vx), Q=Q.tolist(), R=R.tolist(),
+                         phi0=phi0.tolist(), objective_scale=c, delay_independent=None,
+                         uncertainty="|Ne(t)| <= 1 on A, B (norm bounded); delay ignored")
+    return des
+
+
+def cost_bound(Z, H, phi0, tau) -> float:
+    """``phi0' Z^-1 phi0 + tau phi0' H^-1 phi0`` (Eq. 15 for a constant initial function).
+
+    ``Z``, ``H`` ``(n, n)`` in SI units (``H = None``: delay-free, first term only), ``phi0``
+    ``(n,)``, ``tau`` [s]. Returns the bound on ``J`` [cost units, rad^2 s for unit weights].
+    """
+    phi0 = np.asarray(phi0, float).reshape(-1)
+    J = float(phi0 @ np.linalg.solve(Z, phi0))
+    if H is not None and tau > 0:
+        J += float(tau * phi0 @ np.linalg.solve(H, phi0))
+    return J
+
+
+def closed_loop_corners(A, Ad, B, Aa, Adt, Bu, K, corners=(-1.0, 0.0, 1.0)):
+    """Closed-loop matrices ``(Ne, A + Aa Ne + (B + Bu Ne) K, Ad + Adt Ne)`` at each corner.
+
+    ``K`` ``(m, n)``; ``Ad``/``Adt`` may be ``None`` (returned ``A_d`` is then zero).
+    """
+    n = A.shape[0]
+    out = []
+    for ne in corners:
+        Acl = A + ne * Aa + (B + ne * Bu) @ np.atleast_2d(K)
+        Adc = np.zeros((n, n)) if Ad is None else Ad + (0 if Adt is None else ne * Adt)
+        out.append((float(ne), Acl, Adc))
+    return out
+
+

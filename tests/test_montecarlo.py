@@ -1,0 +1,390 @@
+"""Monte-Carlo sampling, chunked/resumable runs and summary statistics."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from jaxsusp import controllers as C
+from jaxsusp import metrics, presets, roads
+from jaxsusp import montecarlo as mc
+from jaxsusp.simulate import simulate
+
+# --------------------------------------------------------------------------------------
+# distributions
+
+
+def test_moments_and_bounds():
+    n = 20000
+    d = mc.sample(0, {"u": mc.Uniform(2.0, 5.0), "g": mc.Normal(1.0, 0.5),
+                      "t": mc.TruncatedNormal(0.0, 1.0, -0.5, 2.0)}, n)
+    u, g, t = (np.asarray(d[k]) for k in ("u", "g", "t"))
+    assert all(a.shape == (n,) and a.dtype == np.float64 for a in (u, g, t))
+    # uniform: bounds and mean (4 standard errors)
+    assert u.min() >= 2.0 and u.max() < 5.0
+    assert abs(u.mean() - 3.5) < 4 * (3 / np.sqrt(12)) / np.sqrt(n)
+    # normal: mean and std (se of the std ~ std / sqrt(2 n))
+    assert abs(g.mean() - 1.0) < 4 * 0.5 / np.sqrt(n)
+    assert abs(g.std(ddof=1) - 0.5) < 4 * 0.5 / np.sqrt(2 * n)
+    # truncated: inside [lo, hi], both edges reached, mean/std of scipy's truncnorm
+    assert t.min() >= -0.5 and t.max() <= 2.0
+    assert t.min() < -0.49 and t.max() > 1.9
+    ref = stats.truncnorm(-0.5, 2.0)
+    assert abs(t.mean() - ref.mean()) < 4 * ref.std() / np.sqrt(n)
+    assert abs(t.std() - ref.std()) < 4 * ref.std() / np.sqrt(2 * n)
+
+
+def test_latin_hypercube_hits_every_stratum_once():
+    n = 37
+    ranges = {"ms": (256.0, 384.0), "mu": (35.0, 45.0), "tau": (0.0, 0.02)}
+    d = mc.latin_hypercube(jax.random.key(3), ranges, n)
+    strata = {}
+    for k, (lo, hi) in ranges.items():
+        x = np.asarray(d[k])
+        assert x.min() >= lo and x.max() < hi
+        j = np.floor((x - lo) / (hi - lo) * n).astype(int)
+        assert sorted(j.tolist()) == list(range(n)), k
+        strata[k] = j
+    # dimensions permuted independently (not the same order on every axis)
+    assert not np.array_equal(strata["ms"], strata["mu"])
+    # plain uniform draws do not have this property (the test could fail)
+    x = np.asarray(mc.sample(3, {"ms": mc.Uniform(256.0, 384.0)}, n)["ms"])
+    assert len(set(np.floor((x - 256.0) / 128.0 * n).astype(int))) < n
+
+
+def test_determinism_and_independent_names():
+    spec = {"ms": mc.Uniform(256.0, 384.0), "kt": mc.Normal(2e5, 1e4),
+            "tau": mc.LatinHypercube(0.0, 0.02)}
+    a = mc.sample(jax.random.key(7), spec, 50)
+    b = mc.sample(7, spec, 50)                     # int seed == typed key
+    c = mc.sample(jax.random.PRNGKey(7), spec, 50)  # legacy key == typed key
+    more = mc.sample(7, {"cs": mc.Uniform(900.0, 1100.0), **spec, "h": mc.Fixed(0.05)}, 50)
+    fewer = mc.sample(7, {"tau": spec["tau"]}, 50)
+    for k in spec:
+        np.testing.assert_array_equal(a[k], b[k])
+        np.testing.assert_array_equal(a[k], c[k])
+        np.testing.assert_array_equal(a[k], more[k])
+    np.testing.assert_array_equal(a["tau"], fewer["tau"])
+    other = mc.sample(8, spec, 50)
+    assert not np.array_equal(a["ms"], other["ms"])
+    np.testing.assert_array_equal(more["h"], np.full(50, 0.05))
+    # a number is shorthand for Fixed
+    np.testing.assert_array_equal(mc.sample(0, {"x": 2.5}, 3)["x"], [2.5, 2.5, 2.5])
+
+
+def test_grid_product_blocks_and_random_draws_unchanged():
+    spec = {"tau": mc.Grid([0.0, 0.01]), "ms": mc.Uniform(256.0, 384.0),
+            "cls": mc.Grid([0, 1, 2])}
+    d = mc.sample(1, spec, 12)
+    assert mc.grid_shape(spec) == (2, 3)
+    pairs = list(zip(np.asarray(d["tau"]).tolist(), np.asarray(d["cls"]).tolist()))
+    expect = [(t, c) for t in (0.0, 0.01) for c in (0, 1, 2) for _ in range(2)]
+    assert pairs == expect
+    assert np.asarray(d["cls"]).dtype.kind == "i"  # integer grid (road class index) stays int
+    # the grids do not change the random draws
+    np.testing.assert_array_equal(d["ms"], mc.sample(1, {"ms": spec["ms"]}, 12)["ms"])
+    # reshape by grid point
+    assert np.asarray(d["tau"]).reshape(mc.grid_shape(spec) + (-1,))[1, 2, 0] == 0.01
+    with pytest.raises(ValueError, match="multiple of the grid size 6"):
+        mc.sample(1, spec, 10)
+
+
+@pytest.mark.parametrize("spec, match", [
+    ({"ms": mc.Uniform(300.0, 300.0)}, "'ms'.*lo < hi"),
+    ({"kt": mc.Uniform(1.0, float("inf"))}, "'kt'.*finite"),
+    ({"cs": mc.Normal(1000.0, 0.0)}, "'cs'.*std > 0"),
+    ({"mu": mc.TruncatedNormal(40.0, -1.0, 35.0, 45.0)}, "'mu'.*std > 0"),
+    ({"mu": mc.TruncatedNormal(40.0, 1.0, 45.0, 35.0)}, "'mu'.*lo < hi"),
+    ({"mu": mc.TruncatedNormal(40.0, 0.1, 100.0, 200.0)}, "'mu'.*probability mass"),
+    ({"tau": mc.LatinHypercube(0.02, 0.0)}, "'tau'.*lo < hi"),
+    ({"cls": mc.Grid([])}, "'cls'.*at least one"),
+    ({"v": mc.Grid([1.0, float("nan")])}, "'v'.*finite"),
+    ({"h": mc.Fixed(float("nan"))}, "'h'.*NaN"),
+])
+def test_invalid_distributions_name_the_parameter(spec, match):
+    with pytest.raises(ValueError, match=match):
+        mc.sample(0, spec, 4)
+
+
+def test_bad_spec_entries():
+    with pytest.raises(TypeError, match="'ms'"):
+        mc.sample(0, {"ms": (256.0, 384.0)}, 4)
+    with pytest.raises(ValueError, match="n must be a positive int"):
+        mc.sample(0, {"ms": mc.Uniform(1.0, 2.0)}, 0)
+
+
+def test_sample_keys_depend_only_on_the_global_index():
+    k = jax.random.key(5)
+    full = jax.random.key_data(mc.sample_keys(k, 0, 10))
+    part = jax.random.key_data(mc.sample_keys(k, 3, 4))
+    np.testing.assert_array_equal(part, full[3:7])
+    np.testing.assert_array_equal(full[2], jax.random.key_data(jax.random.fold_in(k, 2)))
+    assert len({tuple(r) for r in np.asarray(full).tolist()}) == 10
+
+
+# --------------------------------------------------------------------------------------
+# chunked runs: a cheap fn first, then the real simulator
+
+
+def _toy(p, key):
+    noise = jax.vmap(lambda k: jax.random.normal(k))(key)
+    return {"y": p["a"] * 2.0 + noise, "vec": jnp.stack([p["a"], -p["a"]], axis=-1)}
+
+
+def _toy_chunk(p, key):
+    return {"y": p["a"] + jax.random.normal(key, p["a"].shape)}
+
+
+def test_toy_run_chunk_invariance_padding_and_progress():
+    a = jnp.arange(11.0)
+    ref = mc.run(_toy, {"a": a}, chunk_size=11, key=0)
+    assert ref["y"].shape == (11,) and ref["vec"].shape == (11, 2)
+    np.testing.assert_array_equal(ref["vec"][:, 1], -np.arange(11.0))
+    seen = []
+    got = mc.run(_toy, {"a": a}, chunk_size=4, key=0, progress=seen.append)
+    for k in ref:
+        np.testing.assert_array_equal(got[k], ref[k])
+    assert [s.chunks_done for s in seen] == [1, 2, 3] and seen[-1].n_chunks == 3
+    assert [s.samples_done for s in seen] == [4, 8, 11] and all(s.computed for s in seen)
+    assert seen[-1].samples_per_s > 0
+    # per-chunk keys: chunking changes the draws (documented), per-sample keys do not
+    c11 = mc.run(_toy_chunk, {"a": a}, chunk_size=11, key=0, keys="chunk")
+    c4 = mc.run(_toy_chunk, {"a": a}, chunk_size=4, key=0, keys="chunk")
+    assert not np.array_equal(c11["y"], c4["y"])
+    # tqdm bar path
+    np.testing.assert_array_equal(
+        mc.run(_toy, {"a": a}, chunk_size=4, key=0, progress=True)["y"], ref["y"])
+
+
+def test_run_input_errors():
+    with pytest.raises(ValueError, match="disagree"):
+        mc.run(_toy, {"a": jnp.ones(3), "b": jnp.ones(4)}, chunk_size=2, key=0)
+    with pytest.raises(ValueError, match="chunk_size"):
+        mc.run(_toy, {"a": jnp.ones(3)}, chunk_size=0, key=0)
+    with pytest.raises(ValueError, match="'bad'.*leading sample axis"):
+        mc.run(lambda p, k: {"bad": jnp.sum(p["a"])}, {"a": jnp.ones(3)}, chunk_size=2)
+
+
+DT = 1e-3
+T = roads.time_grid(DT, 0.5)
+K_QC = jnp.asarray([[-8000.0, -3000.0, 1000.0, 200.0]])
+
+
+def qc_fn(p, keys):
+    """Quarter car of seed 001 with sampled ms, mu, bump height (jittered by a per-sample
+    key) and gain scale ``g`` (u = g K x); metrics.summary per sample."""
+    jitter = jax.vmap(lambda k: jax.random.uniform(k, minval=0.9, maxval=1.1))(keys)
+    h = p["h"] * jitter
+    _, w = roads.bump(T[:, None], h[None, :], 3.0, 15.0)  # (T, c) road velocity [m/s]
+    w = jnp.moveaxis(w, 0, -1)[..., None]                 # (c, T, 1)
+    plant = presets.build("quarter_it2_nonfragile", ms=p["ms"], mu=p["mu"])
+    res = simulate(plant, C.StateFeedback(p["g"][:, None, None] * K_QC), w, dt=DT)
+    out = metrics.summary(res)
+    out["h"] = h
+    return out
+
+
+N_QC = 10
+
+
+@pytest.fixture(scope="module")
+def qc_params():
+    spec = {"ms": mc.Uniform(256.0, 384.0), "mu": mc.LatinHypercube(35.0, 45.0),
+            "h": mc.TruncatedNormal(0.05, 0.01, 0.03, 0.07), "g": mc.Uniform(0.5, 1.5)}
+    return {k: np.asarray(v) for k, v in mc.sample(11, spec, N_QC).items()}
+
+
+@pytest.fixture(scope="module")
+def qc_reference(qc_params):
+    return mc.run(qc_fn, qc_params, chunk_size=N_QC, key=jax.random.key(2))
+
+
+@pytest.mark.parametrize("chunk_size", [1, 7, N_QC])
+def test_chunked_simulation_equals_one_batch_bitwise(qc_params, qc_reference, chunk_size):
+    key = jax.random.key(2)
+    got = mc.run(qc_fn, qc_params, chunk_size=chunk_size, key=key)
+    assert sorted(got) == sorted(qc_reference)
+    for k in qc_reference:
+        np.testing.assert_array_equal(got[k], qc_reference[k], err_msg=k)
+    # and the batch itself is the plain single call of fn (no hidden reordering)
+    direct = jax.jit(qc_fn)({k: jnp.asarray(v) for k, v in qc_params.items()},
+                            mc.sample_keys(key, 0, N_QC))
+    for k in qc_reference:
+        np.testing.assert_array_equal(np.asarray(direct[k]), qc_reference[k], err_msg=k)
+    assert np.all(np.isfinite(got["rms_body_acc"])) and not got["diverged"].any()
+    assert np.all((got["h"] >= 0.9 * qc_params["h"]) & (got["h"] <= 1.1 * qc_params["h"]))
+    assert not np.allclose(got["h"], qc_params["h"])  # the per-sample keys are really used
+
+
+class Killed(Exception):
+    pass
+
+
+def test_resume_after_interruption(qc_params, qc_reference, tmp_path):
+    key = jax.random.key(2)
+    jf = jax.jit(qc_fn)  # shares the compilation cache with run()'s jit of qc_fn
+    calls = []
+
+    def counting(p, k, kill_after=None):
+        if kill_after is not None and len(calls) == kill_after:
+            raise Killed
+        calls.append(int(np.asarray(p["ms"])[0] == qc_params["ms"][0]))
+        return jf(p, k)
+
+    ckpt = tmp_path / "sweep"
+    with pytest.raises(Killed):
+        mc.run(lambda p, k: counting(p, k, kill_after=4), qc_params, chunk_size=1, key=key,
+               checkpoint_dir=ckpt, jit=False)
+    assert len(calls) == 4
+    assert sorted(f.name for f in ckpt.glob("chunk_*.npz")) == [
+        f"chunk_{i:06d}.npz" for i in range(4)]
+    manifest = json.loads((ckpt / "manifest.json").read_text())
+    assert manifest["fingerprint"]["n_samples"] == N_QC
+    assert manifest["fingerprint"]["chunk_size"] == 1
+    # a write killed half-way leaves only a temp file: ignored (and cleaned) on resume
+    (ckpt / ".chunk_000004.npz.abc.tmp").write_bytes(b"partial")
+
+    calls.clear()
+    seen = []
+    out = mc.run(counting, qc_params, chunk_size=1, key=key, checkpoint_dir=ckpt, jit=False,
+                 progress=seen.append)
+    assert len(calls) == N_QC - 4                    # only the remaining chunks ran
+    assert [s.computed for s in seen] == [False] * 4 + [True] * (N_QC - 4)
+    assert not list(ckpt.glob("*.tmp"))
+    for k in qc_reference:
+        np.testing.assert_array_equal(out[k], qc_reference[k], err_msg=k)
+
+    # a finished sweep is only read back
+    calls.clear()
+    again = mc.run(counting, qc_params, chunk_size=1, key=key, checkpoint_dir=ckpt, jit=False)
+    assert calls == []
+    np.testing.assert_array_equal(again["rms_body_acc"], qc_reference["rms_body_acc"])
+
+    # never mix runs: other parameters, chunk size, key or tag
+    changed = dict(qc_params, ms=qc_params["ms"] + 1.0)
+    for kw, what in ((dict(params=changed), "params_sha256"), (dict(chunk_size=2), "chunk_size"),
+                     (dict(key=jax.random.key(3)), "key_sha256"), (dict(tag="v2"), "tag")):
+        args = {**dict(params=qc_params, chunk_size=1, key=key), **kw}
+        with pytest.raises(mc.CheckpointMismatchError, match=what):
+            mc.run(counting, args.pop("params"), checkpoint_dir=ckpt, jit=False, **args)
+    assert calls == []
+
+
+def test_chunk_file_from_another_run_is_rejected(tmp_path):
+    a = {"a": jnp.arange(4.0)}
+    mc.run(_toy, a, chunk_size=2, key=0, checkpoint_dir=tmp_path / "r1")
+    mc.run(_toy, a, chunk_size=2, key=1, checkpoint_dir=tmp_path / "r2")
+    os.replace(tmp_path / "r2" / "chunk_000001.npz", tmp_path / "r1" / "chunk_000001.npz")
+    with pytest.raises(mc.CheckpointMismatchError, match="does not belong"):
+        mc.run(_toy, a, chunk_size=2, key=0, checkpoint_dir=tmp_path / "r1")
+    # chunk files without a manifest
+    os.remove(tmp_path / "r2" / "manifest.json")
+    with pytest.raises(mc.CheckpointMismatchError, match="no manifest"):
+        mc.run(_toy, a, chunk_size=2, key=1, checkpoint_dir=tmp_path / "r2")
+
+
+# --------------------------------------------------------------------------------------
+# statistics
+
+
+def test_summary_excludes_diverged_samples(qc_params):
+    # positive feedback (g = -10: closed-loop pole near +122 1/s) on three samples
+    p = dict(qc_params)
+    g = np.array(p["g"])
+    bad = np.zeros(N_QC, bool)
+    bad[[1, 4, 8]] = True
+    g[bad] = -10.0
+    p["g"] = g
+    out = mc.run(qc_fn, p, chunk_size=N_QC, key=2)
+    np.testing.assert_array_equal(out["diverged"], bad)
+    assert np.all(np.isinf(out["rms_body_acc"][bad]))
+    s = mc.summarize(out)
+    assert s["n"] == N_QC and s["n_diverged"] == 3 and s["failure_rate"] == pytest.approx(0.3)
+    st = s["metrics"]["rms_body_acc"]
+    good = out["rms_body_acc"][~bad]
+    assert np.isfinite(st["mean"]) and st["n_used"] == 7 and st["n_nonfinite"] == 0
+    np.testing.assert_allclose(st["mean"], good.mean(), rtol=1e-14)
+    np.testing.assert_allclose(st["std"], good.std(ddof=1), rtol=1e-12)
+    np.testing.assert_allclose(st["max"], good.max(), rtol=0)
+    np.testing.assert_allclose([st["p5"], st["p50"], st["p95"]],
+                               np.percentile(good, [5, 50, 95]), rtol=1e-14)
+    assert "diverged" not in s["metrics"]
+    # stable samples match the all-stable run
+    stable = mc.run(qc_fn, qc_params, chunk_size=N_QC, key=2)
+    np.testing.assert_array_equal(out["rms_body_acc"][~bad], stable["rms_body_acc"][~bad])
+    cs = mc.constraint_stats(mc.peak_ratios(out), out["diverged"])
+    assert {"peak_defl_ratio", "peak_tyre_load_ratio", "peak_force_ratio"} <= set(
+        cs["per_constraint"])
+    assert cs["n_diverged"] == 3 and cs["fraction_satisfied"] <= 0.7
+    assert np.isfinite(cs["worst_ratio"])
+
+
+def test_summarize_nonfinite_and_vector_metrics():
+    x = np.array([1.0, 2.0, np.nan, 4.0, np.inf, 100.0])
+    div = np.array([False, False, False, False, False, True])
+    v = np.stack([np.arange(6.0), -np.arange(6.0)], axis=1)
+    s = mc.summarize({"x": x, "v": v, "flag": x > 1.5}, div)
+    st = s["metrics"]["x"]
+    assert st["n_used"] == 3 and st["n_nonfinite"] == 2
+    assert st["mean"] == pytest.approx(7 / 3) and st["max"] == 4.0
+    assert s["failure_rate"] == pytest.approx(1 / 6)
+    np.testing.assert_allclose(s["metrics"]["v"]["max"], [4.0, 0.0])
+    np.testing.assert_allclose(s["metrics"]["v"]["mean"], [2.0, -2.0])
+    assert s["metrics"]["flag"]["mean"] == pytest.approx(3 / 5)
+    # nothing usable: NaN, not an exception
+    s0 = mc.summarize({"x": np.array([np.inf, 1.0])}, np.array([False, True]))
+    assert np.isnan(s0["metrics"]["x"]["mean"]) and s0["metrics"]["x"]["n_used"] == 0
+    with pytest.raises(ValueError, match="diverged has 2"):
+        mc.summarize({"x": np.ones(3)}, np.zeros(2, bool))
+
+
+def test_constraint_stats():
+    r = {"peak_defl_ratio": np.array([0.5, 1.0, 1.2, 0.3, 50.0]),
+         "peak_force_ratio": np.array([0.9, 0.2, 0.1, np.nan, 0.1])}
+    div = np.array([False, False, False, False, True])
+    cs = mc.constraint_stats(r, div)
+    # sample 0, 1 satisfy both; 2 violates defl; 3 has a NaN ratio; 4 diverged
+    assert cs["fraction_satisfied"] == pytest.approx(2 / 5)
+    assert cs["worst_ratio"] == 1.2 and cs["worst_constraint"] == "peak_defl_ratio"
+    assert cs["per_constraint"]["peak_force_ratio"]["fraction_satisfied"] == pytest.approx(3 / 5)
+    assert cs["per_constraint"]["peak_force_ratio"]["worst_ratio"] == 0.9
+
+
+# --------------------------------------------------------------------------------------
+# sharding over (forced) CPU devices
+
+
+def test_sharded_run_equals_single_device():
+    code = textwrap.dedent("""
+        import os
+        os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+        import jax, jax.numpy as jnp, numpy as np
+        import jaxsusp
+        from jaxsusp import montecarlo as mc
+        assert jax.device_count() == 2
+        def fn(p, keys):
+            z = jax.vmap(lambda k: jax.random.normal(k, (3,)))(keys)
+            return {"y": jnp.sin(p["a"])[:, None] * z, "s": p["a"] ** 2}
+        a = {"a": mc.sample(0, {"a": mc.Uniform(0.0, 1.0)}, 13)["a"]}
+        one = mc.run(fn, a, chunk_size=13, key=1)
+        two = mc.run(fn, a, chunk_size=4, key=1, sharding=mc.batch_sharding())
+        for k in one:
+            np.testing.assert_array_equal(one[k], two[k])
+        try:
+            mc.run(fn, a, chunk_size=3, key=1, sharding=mc.batch_sharding())
+        except ValueError as e:
+            assert "multiple of the 2 devices" in str(e)
+        else:
+            raise AssertionError("no error")
+        print("OK")
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 0 and "OK" in r.stdout, r.stderr[-3000:]
