@@ -9,16 +9,25 @@ What runs (``default_config``):
    constraints as peak LMIs, ``rho = 0.9435``: the value at which Corollary 3 gives the
    paper's conventional gamma 8.875): conventional H-inf at 340 kg (Corollary 3), fuzzy H-inf
    over [238, 442] kg (Corollary 2), reliable fuzzy H-inf with M_a in [0.1, 1] (Theorem 1,
-   Lemma 1). The paper's printed gains are evaluated too, as designs ``paper_Kc``,
-   ``paper_Kf`` and ``paper_Krf`` (certified ``{}``).
+   Lemma 1). The same three again without the tyre-load row and with ``rho = 2.584`` (the
+   rho at which that set gives 8.875), designs ``*_no_tyre``: the constraint set the paper
+   appears to have used (its reliable gamma, gains, Table 2 and Fig. 9 come out close; see
+   ``docs/reproduction.md``). The paper's printed gains are evaluated too, as designs
+   ``paper_Kc``, ``paper_Kf`` and ``paper_Krf`` (certified ``{}``).
 2. Independent verification of every design (:mod:`synthesis.analysis`): closed-loop H-inf
    norm over a mass grid (and an effectiveness grid), energy-to-peak gains, delay margins,
    stability at the (ms, M_a) vertices; the certificate's largest LMI eigenvalue.
 3. Bump (eq. 54) at ms = 238, 340, 442 kg and 0/30/60/90 % thrust loss for every design, with
-   the 3000 N saturation; figures as in the paper's Figs. 6-8, 11.
+   the 3000 N saturation of the commanded force (the fault scales what the actuator delivers);
+   figures as in the paper's Figs. 6-8, 11. ``bump_hard_constraints``: every hard peak ratio
+   per case. ``bump_certificate_scope``: the peak certificates hold only for road energies
+   ``||w||_2^2 < rho / gamma^2``; this records that energy level per design, the bump's
+   energy (about 15 times larger than any design of these LMIs can certify: a Corollary-3
+   solve at large rho), and checks the bound the certificate does give for any input,
+   ``|z2_q| / b_q <= gamma / sqrt(rho) ||w||_2``, on the covered, unsaturated cases.
 4. Random road: white-noise road velocity (stated convention below) at 340 kg, every design at
    the four fault levels (Table 2, Table 3 analogue), raw and relative to passive, plus the
-   analytic stationary RMS from the H2 norm.
+   analytic stationary RMS from the H2 norm; time histories as the paper's Figs. 12-14.
 5. Fig. 9: closed-loop H-inf norm versus ms for Kf and Krf at each thrust loss (dense batch,
    :func:`jaxsusp.metrics.closed_loop_frequency_response`), cross-checked by Hamiltonian
    bisection at a few points. Frequency responses passive / Kc / Kf (Fig. 5).
@@ -75,11 +84,28 @@ TABLE2 = {  # paper Table 2, RMS under the random road
 }
 TABLE2_KEYS = tuple(TABLE2["passive"])
 HARD = ("defl", "motor_force", "tyre_load", "force")  # outputs with a hard peak bound
+# one compilation per shape instead of one per primitive in eager mode (about 4 s saved each)
+_freq_resp = jax.jit(metrics.closed_loop_frequency_response, static_argnames=("outputs",))
 # design -> the paper's printed counterpart
 PAPER_OF = {"conventional_hinf": "paper_Kc", "fuzzy_hinf": "paper_Kf",
             "reliable_fuzzy_hinf": "paper_Krf"}
+# the same three designs with the constraint set the paper appears to have used (no tyre row)
+NT = "_no_tyre"
+PAPER_OF.update({k + NT: v for k, v in list(PAPER_OF.items())})
 COLORS = {"passive": "k", "conventional_hinf": "C0", "fuzzy_hinf": "C1",
-          "reliable_fuzzy_hinf": "C2", "paper_Kc": "C3", "paper_Kf": "C4", "paper_Krf": "C5"}
+          "reliable_fuzzy_hinf": "C2", "paper_Kc": "C3", "paper_Kf": "C4", "paper_Krf": "C5",
+          "conventional_hinf_no_tyre": "C6", "fuzzy_hinf_no_tyre": "C8",
+          "reliable_fuzzy_hinf_no_tyre": "C9"}
+
+
+def _kind(name: str) -> str:
+    """What a design's certificate covers: 'conventional' (ms = 340 kg, healthy actuator),
+    'fuzzy' (ms range, healthy) or 'reliable' (ms range x effectiveness range)."""
+    if "reliable" in name or name == "paper_Krf":
+        return "reliable"
+    if "fuzzy" in name or name == "paper_Kf":
+        return "fuzzy"
+    return "conventional"
 LINESTYLES = {1.0: "-", 0.7: "--", 0.4: "-.", 0.1: ":"}
 UNITS = {"body_acc": "m/s$^2$", "defl": "m", "motor_force": "N", "tyre_load": "N",
          "force": "N", "motor_acc": "m/s$^2$"}
@@ -94,7 +120,10 @@ def default_config(quick: bool) -> dict:
         "plant": p,
         "ms_range": [238.0, 442.0],
         "design": {"rho": 0.9435, "effectiveness": [0.1, 1.0], "relaxation": "all_pairs",
-                   "fault_model": "lemma1"},
+                   "fault_model": "lemma1",
+                   # the paper's apparent set: no tyre-load row; rho solved so that
+                   # Corollary 3 gives 8.875 with it (docs/reproduction_002.md)
+                   "no_tyre": {"rho": 2.584, "peak_outputs": ["defl", "motor_force", "force"]}},
         "faults": [1.0, 0.7, 0.4, 0.1],
         "sim": {"dt": 1e-3, "u_max": 3000.0, "save_every": 5, "chunk": 32 if quick else 256},
         "bump": {"height": 0.1, "length": 2.0, "speed": 30.0 / 3.6, "start": 0.5,
@@ -102,6 +131,7 @@ def default_config(quick: bool) -> dict:
         "random_road": {"ms": 340.0, "horizon": 3.0 if quick else 20.0, "psd_unit": 1.0,
                         "psd_paper": 0.005},
         "schedule": {"n": 21},
+        "scope": {"rho": 1000.0},
         "verify": {"n_mass": 21 if quick else 201, "n_eff": 4 if quick else 10},
         "fig9": {"n_mass": 40 if quick else 200, "n_omega": 600 if quick else 3000,
                  "omega_min": 0.5, "omega_max": 2000.0, "n_check": 3},
@@ -130,6 +160,15 @@ def _np_plant(cfg, ms):
     return hinf.plant_arrays(_plant(cfg, float(ms)))
 
 
+def _np_plants(cfg, ms) -> list[dict]:
+    """NumPy matrices of the plants at masses ``ms`` ``(N,)``: one batched build (one
+    jax -> numpy transfer per matrix instead of one per mass)."""
+    b = _plant(cfg, np.asarray(ms, float))
+    arr = {k: np.asarray(getattr(b, k), np.float64)
+           for k in ("A", "B_u", "B_w", "C_z", "D_zu", "D_zw", "bounds")}
+    return [{k: v[i] for k, v in arr.items()} for i in range(len(ms))]
+
+
 class Controller:
     """A design as a function of the (frozen) sprung mass: ``gains(ms) -> (N, 1, 6)``."""
 
@@ -150,24 +189,30 @@ class Controller:
 
 def _designs(cfg):
     dc, rng = cfg["design"], tuple(cfg["ms_range"])
-    rho = float(dc["rho"])
     rules = _plant(cfg, np.asarray(rng))
     nom = hinf.mass_memberships(cfg["plant"]["ms"], rng)
-    t = {}
-    t0 = time.perf_counter()
-    conv = hinf.hinf_state_feedback(_plant(cfg), rho=rho, name="conventional_hinf")
-    t["conventional_hinf"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    fz = hinf.fuzzy_hinf_state_feedback(rules, rho=rho, relaxation=dc["relaxation"],
-                                        nominal_memberships=nom, name="fuzzy_hinf")
-    t["fuzzy_hinf"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    rel = hinf.reliable_fuzzy_hinf_state_feedback(
-        rules, rho=rho, effectiveness=tuple(dc["effectiveness"]),
-        relaxation=dc["relaxation"], fault_model=dc["fault_model"],
-        nominal_memberships=nom, name="reliable_fuzzy_hinf")
-    t["reliable_fuzzy_hinf"] = time.perf_counter() - t0
-    ctrls = {d.name: Controller(d.name, d, ms_range=rng) for d in (conv, fz, rel)}
+    t, ds = {}, []
+    # spec/002 constraint set (all four peak rows), then the paper's apparent set
+    for suffix, rho, peaks in (("", float(dc["rho"]), None),
+                               (NT, float(dc["no_tyre"]["rho"]),
+                                list(dc["no_tyre"]["peak_outputs"]))):
+        common_kw = {"rho": rho, "peak_outputs": peaks}
+        t0 = time.perf_counter()
+        ds.append(hinf.hinf_state_feedback(_plant(cfg), name="conventional_hinf" + suffix,
+                                           **common_kw))
+        t["conventional_hinf" + suffix] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ds.append(hinf.fuzzy_hinf_state_feedback(rules, relaxation=dc["relaxation"],
+                                                 nominal_memberships=nom,
+                                                 name="fuzzy_hinf" + suffix, **common_kw))
+        t["fuzzy_hinf" + suffix] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ds.append(hinf.reliable_fuzzy_hinf_state_feedback(
+            rules, effectiveness=tuple(dc["effectiveness"]), relaxation=dc["relaxation"],
+            fault_model=dc["fault_model"], nominal_memberships=nom,
+            name="reliable_fuzzy_hinf" + suffix, **common_kw))
+        t["reliable_fuzzy_hinf" + suffix] = time.perf_counter() - t0
+    ctrls = {d.name: Controller(d.name, d, ms_range=rng) for d in ds}
     ctrls["paper_Kc"] = Controller("paper_Kc", gain=PAPER_KC)
     ctrls["paper_Kf"] = Controller("paper_Kf", gain=PAPER_KF)
     ctrls["paper_Krf"] = Controller("paper_Krf", gain=PAPER_KRF)
@@ -183,9 +228,9 @@ def _verify(cfg, c: Controller, wall_s=None) -> dict:
     ms_grid = np.unique(np.concatenate([np.linspace(rng[0], rng[1], int(vc["n_mass"])),
                                         [cfg["plant"]["ms"]]]))
     eff_lo, eff_hi = cfg["design"]["effectiveness"]
-    reliable = c.name in ("reliable_fuzzy_hinf", "paper_Krf")
+    reliable = _kind(c.name) == "reliable"
     effs = np.linspace(eff_lo, eff_hi, int(vc["n_eff"])) if reliable else np.array([1.0])
-    point = c.name in ("conventional_hinf", "paper_Kc")  # designed for 340 kg only
+    point = _kind(c.name) == "conventional"  # designed for 340 kg only
     if point:
         ms_grid_c = np.array([cfg["plant"]["ms"]])
     else:
@@ -194,9 +239,8 @@ def _verify(cfg, c: Controller, wall_s=None) -> dict:
     Ks = c.gains(ms_grid)
     norms = np.full((len(ms_grid), len(effs)), np.inf)
     e2p = {o: np.zeros((len(ms_grid), len(effs))) for o in HARD}
-    for i, ms in enumerate(ms_grid):
-        pa = _np_plant(cfg, ms)
-        names = _plant(cfg).output_names
+    names = _plant(cfg).output_names
+    for i, pa in enumerate(_np_plants(cfg, ms_grid)):
         for j, e in enumerate(effs):
             A = pa["A"] + e * pa["B_u"] @ Ks[i]
             C = pa["C_z"] + e * pa["D_zu"] @ Ks[i]
@@ -230,7 +274,7 @@ def _verify(cfg, c: Controller, wall_s=None) -> dict:
         bnd = cert["energy_to_peak_bound"]
         out["energy_to_peak_below_certified"] = bool(all(
             out["energy_to_peak_over_bound_max"][o] * cert["peak_bounds"][o] < bnd[o]
-            for o in HARD))
+            for o in bnd))
     # delay margins at the nominal point and at the mass extremes (healthy actuator)
     dm = {}
     for ms in (rng[0], cfg["plant"]["ms"], rng[1]):
@@ -403,6 +447,61 @@ def _bump(cfg, ctrls):
     return scen, traces, ts
 
 
+def _bump_scope(cfg, ctrls, bump_scen):
+    """What the peak certificates say about the bump.
+
+    The peak LMIs bound ``|z2_q| < b_q`` only for road inputs of energy ``||w||_2^2 <
+    rho / gamma^2`` and, for any input, give ``|z2_q| / b_q <= gamma / sqrt(rho) ||w||_2``
+    (certified energy-to-peak gain over the bound). Both are compared here with the bump's
+    energy and with the simulated peak ratios on the cases the certificate covers (design
+    mass set, effectiveness range, no saturation: a clipped force is not the linear loop).
+    ``largest_certifiable_energy``: ``rho / gamma^2`` of Corollary 3 at a large ``rho``
+    (it saturates at ``(b_q / worst energy-to-peak gain)^2`` as rho grows), i.e. the largest
+    road-velocity energy any conventional design of this LMI family can certify.
+    """
+    w_l2 = float(bump_scen[0]["disturbance"]["w_l2_norm"])
+    rng, eff_rng = cfg["ms_range"], cfg["design"]["effectiveness"]
+    rho_big = float(cfg["scope"]["rho"])
+    big = hinf.hinf_state_feedback(_plant(cfg), rho=rho_big, name="scope_limit")
+    out = {"bump_w_l2_norm": w_l2, "bump_w_energy": w_l2 ** 2, "units": "m^2/s (road velocity "
+           "energy int w^2 dt)",
+           "largest_certifiable_energy": {
+               "value": rho_big / big.certified["hinf_gamma"] ** 2, "rho": rho_big,
+               "gamma": big.certified["hinf_gamma"],
+               "method": "Corollary 3 at ms = 340 kg, all four peak constraints, large rho"},
+           "designs": {}}
+    for nm, c in ctrls.items():
+        if c.design is None:
+            continue
+        cert = c.design.certified
+        gam, rho = cert["hinf_gamma"], cert["rho"]
+        bound = gam / np.sqrt(rho) * w_l2
+        worst, n_cases, holds = 0.0, 0, True
+        kind = _kind(nm)
+        for sc in bump_scen:
+            ms, e = sc["plant_params"]["ms"], sc["actuator_effectiveness"]
+            covered = (ms == cfg["plant"]["ms"] if kind == "conventional" else
+                       rng[0] <= ms <= rng[1])
+            covered &= (eff_rng[0] <= e <= eff_rng[1]) if kind == "reliable" else e == 1.0
+            mm = sc["metrics"][nm]
+            if not covered or mm["peak_force_ratio"] >= e * (1 - 1e-9):  # saturated
+                continue
+            # only the rows the design bounds (the no-tyre variants leave tyre_load out);
+            # a fuzzy design's tyre bound is the 238 kg value, below the case's own bound
+            r = max(mm[f"peak_{o}_ratio"] for o in cert["peak_bounds"])
+            worst, n_cases = max(worst, r), n_cases + 1
+            holds &= r <= bound
+        out["designs"][nm] = {
+            "certified_energy_level": rho / gam ** 2,
+            "bump_covered_by_certificate": bool(w_l2 ** 2 < rho / gam ** 2),
+            "certified_peak_ratio_bound_on_bump": float(bound),
+            "bounded_outputs": list(cert["peak_bounds"]),
+            "simulated_worst_peak_ratio_covered_cases": float(worst),
+            "n_covered_unsaturated_cases": n_cases,
+            "bound_holds": bool(holds)}
+    return out
+
+
 def _hard_ok(mm: dict) -> bool:
     return bool((not mm.get("diverged", False)) and all(
         mm[f"peak_{o}_ratio"] is not None and mm[f"peak_{o}_ratio"] <= 1.0 for o in HARD))
@@ -419,7 +518,7 @@ def _random_road(cfg, ctrls):
     pa = _np_plant(cfg, ms)
     out_names = _plant(cfg).output_names
     bounds = pa["bounds"]
-    scen = []
+    scen, traces, ts = [], {}, None
     for variant, psd, umax in (("unit_psd", rr["psd_unit"], np.inf),
                                ("paper_scale", rr["psd_paper"], sc["u_max"])):
         w = np.sqrt(psd / (2 * dt)) * xi
@@ -427,8 +526,14 @@ def _random_road(cfg, ctrls):
                 if not (nm == "passive" and e != 1.0)]
         K = np.stack([np.zeros((1, 6)) if nm == "passive" else ctrls[nm].gains(ms)[0]
                       for nm, e in rows])
+        save = variant == "paper_scale"  # the traces of Figs. 12-14
         m = _sim(cfg, np.full(len(rows), ms), K, np.array([e for _, e in rows]),
-                 np.full(len(rows), umax), w)
+                 np.full(len(rows), umax), w, save=save)
+        if save:
+            m, z, ts = m
+            traces = {(nm, ms, e): z[i] for i, (nm, e) in enumerate(rows)}
+            for e in cfg["faults"]:  # passive is fault-free: one run serves every panel
+                traces[("passive", ms, e)] = z[rows.index(("passive", 1.0))]
         desc = {"kind": "white_noise", "signal": "road velocity w = xg'",
                 "one_sided_psd": psd, "units": "(m/s)^2/Hz",
                 "sampling": "w_k = sqrt(psd / (2 dt)) * xi_k, xi = jax.random.normal("
@@ -442,7 +547,8 @@ def _random_road(cfg, ctrls):
             s = _scenario_base(cfg, f"random_road_{variant}_loss{loss}", desc, rr["horizon"],
                                ms, e, None if not np.isfinite(umax) else umax, n)
             s["metrics"]["passive"] = mp
-            ratio, expected = {"passive": {k: 1.0 for k in TABLE2_KEYS if k != "rms_force_ratio"}}, {}
+            ratio = {"passive": {k: 1.0 for k in TABLE2_KEYS if k != "rms_force_ratio"}}
+            expected = {}
             for i, (nm, e_i) in enumerate(rows):
                 if e_i != e or nm == "passive":
                     continue
@@ -468,7 +574,7 @@ def _random_road(cfg, ctrls):
             s["rms_ratio_to_passive"] = ratio
             s["expected_stationary_rms_linear"] = expected
             scen.append(s)
-    return scen
+    return scen, traces, ts
 
 
 def _mc(cfg, ctrls):
@@ -530,6 +636,11 @@ def _mc(cfg, ctrls):
 # frequency domain
 
 
+FIG9_PAIRS = (("fuzzy_hinf", "reliable_fuzzy_hinf"),
+              ("fuzzy_hinf" + NT, "reliable_fuzzy_hinf" + NT),
+              ("paper_Kf", "paper_Krf"))
+
+
 def _fig9(cfg, ctrls):
     f9, rng = cfg["fig9"], cfg["ms_range"]
     ms = np.linspace(rng[0], rng[1], int(f9["n_mass"]))
@@ -543,10 +654,9 @@ def _fig9(cfg, ctrls):
     ms_b = np.tile(ms, len(faults))  # fault-major batch (n_faults * n_mass,)
     pl = _plant(cfg, ms_b)
     A_b, Bu_b = np.asarray(pl.A), np.asarray(pl.B_u)
-    for nm in ("fuzzy_hinf", "reliable_fuzzy_hinf", "paper_Kf", "paper_Krf"):
+    for nm in FIG9_PAIRS[0] + FIG9_PAIRS[1] + FIG9_PAIRS[2]:
         Ks = np.concatenate([e * ctrls[nm].gains(ms) for e in faults])  # delivered M_a K
-        T = metrics.closed_loop_frequency_response(pl, jnp.asarray(Ks), om,
-                                                   outputs=("body_acc",))
+        T = _freq_resp(pl, jnp.asarray(Ks), jnp.asarray(om), outputs=("body_acc",))
         mag = np.abs(np.asarray(T)[..., 0, 0]).reshape(len(faults), len(ms), -1)
         # unstable loops: report inf (the sweep alone would not see it)
         stable = (np.max(np.linalg.eigvals(A_b + Bu_b @ Ks).real, axis=-1) < 0).reshape(
@@ -577,7 +687,7 @@ def _fig9(cfg, ctrls):
                                      "rel_gap": rel})
     out["check_max_rel_gap"] = worst
     # the paper's claim: Krf below Kf at every mass and loss
-    for a, b in (("reliable_fuzzy_hinf", "fuzzy_hinf"), ("paper_Krf", "paper_Kf")):
+    for b, a in FIG9_PAIRS:
         below = {k: bool(np.all(np.asarray(out["norms"][a][k]) < np.asarray(out["norms"][b][k])))
                  for k in out["norms"][a]}
         out[f"{a}_below_{b}"] = below
@@ -587,17 +697,21 @@ def _fig9(cfg, ctrls):
     return out
 
 
+FREQ_DESIGNS = ("passive", "conventional_hinf", "fuzzy_hinf", "conventional_hinf" + NT,
+                "fuzzy_hinf" + NT, "paper_Kc", "paper_Kf")
+
+
 def _freq(cfg, ctrls):
     om = np.geomspace(0.5, 2000.0, int(cfg["freq"]["n_omega"]))
     outs = ("body_acc", "defl", "tyre_load")
     res = {"omega": om, "outputs": outs, "mag": {}}
     masses = (cfg["ms_range"][0], cfg["plant"]["ms"], cfg["ms_range"][1])
-    names = ("passive", "conventional_hinf", "fuzzy_hinf", "paper_Kc", "paper_Kf")
+    names = FREQ_DESIGNS
     rows = [(nm, ms) for nm in names for ms in masses]
     K = np.stack([np.zeros((1, 6)) if nm == "passive" else ctrls[nm].gains(ms)[0]
                   for nm, ms in rows])
-    T = np.asarray(metrics.closed_loop_frequency_response(
-        _plant(cfg, np.array([ms for _, ms in rows])), jnp.asarray(K), om, outputs=outs))
+    T = np.asarray(_freq_resp(_plant(cfg, np.array([ms for _, ms in rows])), jnp.asarray(K),
+                              jnp.asarray(om), outputs=outs))
     for i, r in enumerate(rows):
         res["mag"][r] = np.abs(T[i, :, :, 0])  # (F, 3)
     peaks = {f"{nm}@{ms:g}": {o: float(v[:, k].max()) for k, o in enumerate(outs)}
@@ -609,7 +723,8 @@ def _freq(cfg, ctrls):
 # figures
 
 
-def _fig_bump(cfg, traces, ts, names, faults, ms, fname, title):
+def _fig_bump(cfg, traces, ts, names, faults, ms, fname, title, xlim=None):
+    """Six panels (the paper's Figs. 6-8, 11-14): traces ``{(design, ms, M_a): (T, 6)}``."""
     import matplotlib.pyplot as plt
 
     order = ("body_acc", "defl", "force", "tyre_load", "motor_acc", "motor_force")
@@ -633,7 +748,7 @@ def _fig_bump(cfg, traces, ts, names, faults, ms, fname, title):
                            label="bound" if sgn == 1 else None)
         ax.set_title(LABELS[o])
         ax.set_ylabel(f"{o} [{UNITS[o]}]")
-        ax.set_xlim(cfg["bump"]["start"] - 0.2, cfg["bump"]["start"] + 1.8)
+        ax.set_xlim(*(xlim or (cfg["bump"]["start"] - 0.2, cfg["bump"]["start"] + 1.8)))
         ax.grid(alpha=0.3)
     for ax in axs[-1]:
         ax.set_xlabel("time t [s]")
@@ -645,16 +760,19 @@ def _fig_bump(cfg, traces, ts, names, faults, ms, fname, title):
 def _fig_fig9(cfg, f9, fname):
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    fig, axs = plt.subplots(1, 3, figsize=(17, 4.8), sharey=True)
     ms = np.asarray(f9["ms"])
-    for ax, pair in zip(axs, (("fuzzy_hinf", "reliable_fuzzy_hinf"), ("paper_Kf", "paper_Krf"))):
+    titles = ("ours, spec/002 constraints (rho = %g)" % cfg["design"]["rho"],
+              "ours, no tyre-load row (rho = %g)" % cfg["design"]["no_tyre"]["rho"],
+              "paper's printed gains")
+    for ax, pair, title in zip(axs, FIG9_PAIRS, titles):
         for nm in pair:
             for e in cfg["faults"]:
                 key = f"loss_{int(round((1 - e) * 100))}pct"
                 ax.plot(ms, f9["norms"][nm][key], color=COLORS[nm], ls=LINESTYLES[e],
                         label=f"{nm}, {key.replace('loss_', '').replace('pct', ' %')} loss")
         ax.set_xlabel("sprung mass ms [kg]")
-        ax.set_title("ours" if pair[0] == "fuzzy_hinf" else "paper's printed gains")
+        ax.set_title(title)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     axs[0].set_ylabel("||T_zw||_inf, road velocity -> body acc. [(m/s^2)/(m/s)]")
@@ -671,13 +789,13 @@ def _fig_freq(cfg, fr, fname):
     for row, ms in enumerate((cfg["plant"]["ms"], None)):
         for k, o in enumerate(fr["outputs"]):
             ax = axs[row, k]
-            for nm in ("passive", "conventional_hinf", "fuzzy_hinf", "paper_Kc", "paper_Kf"):
+            for nm in FREQ_DESIGNS:
                 if row == 0:
                     ax.loglog(om / (2 * np.pi), fr["mag"][(nm, ms)][:, k], color=COLORS[nm],
                               lw=1.1, label=nm)
                 else:
                     for mm, ls in ((cfg["ms_range"][0], "--"), (cfg["ms_range"][1], ":")):
-                        if nm in ("paper_Kc", "paper_Kf"):
+                        if nm not in ("passive", "conventional_hinf", "fuzzy_hinf"):
                             continue
                         ax.loglog(om / (2 * np.pi), fr["mag"][(nm, mm)][:, k],
                                   color=COLORS[nm], ls=ls, lw=1.0, label=f"{nm}, ms={mm:g}")
@@ -714,7 +832,7 @@ def _fig_mc(cfg, ms, eff, arrays, fname):
 
 
 def _reported():
-    return {
+    rep = {
         "conventional_hinf": {"hinf_gamma": 8.875, "gain": PAPER_KC.tolist(),
                               "table2": TABLE2["conventional_hinf"]},
         "fuzzy_hinf": {"hinf_gamma": 8.73, "gain": PAPER_KF.tolist(),
@@ -731,7 +849,18 @@ def _reported():
         "bump": "deflection, tyre dynamic force and control force constraints hold "
                 "(Figs. 6-8, 11)",
         "rho": "not stated",
+        "constraint_set": "printed (34) bounds only z_max; the opening of Section 3 names "
+                          "stroke, motor dynamic force and control force, the proof after "
+                          "(42) adds the dynamic tyre force",
+        "krf_90pct_printed": "the paper prints Krf4 = 1e3 x [-0.386, 0.993, -2.095, -0.041, "
+                             "-1.540, 0.013]: 0.1 x Krf1 except the last entry (0.013e3 vs "
+                             "0.130e3 = 0.1 x 0.130e4), a misprint; Krf2, Krf3 are 0.7, 0.4 x "
+                             "Krf1 to print precision",
     }
+    # the no-tyre designs answer to the same paper numbers
+    for nm in ("conventional_hinf", "fuzzy_hinf", "reliable_fuzzy_hinf"):
+        rep[nm + NT] = rep[nm]
+    return rep
 
 
 def _side_by_side(res, ctrls):
@@ -739,26 +868,33 @@ def _side_by_side(res, ctrls):
     rep = res["reported"]
     sbs = {}
     for nm, pn in PAPER_OF.items():
-        d = designs[nm]
-        sbs[nm] = {"hinf_gamma": {"paper": rep[nm]["hinf_gamma"],
+        d, base = designs[nm], nm.removesuffix(NT)
+        sbs[nm] = {"hinf_gamma": {"paper": rep[base]["hinf_gamma"],
                                   "ours": d["certified"]["hinf_gamma"]},
-                   "gain_nominal": {"paper": rep[nm]["gain"], "ours": d["gain"]},
+                   "rho": d["certified"]["rho"],
+                   "bounded_outputs": list(d["certified"]["peak_bounds"]),
+                   "gain_nominal": {"paper": rep[base]["gain"], "ours": d["gain"]},
+                   "gain_rel_diff_2norm": float(np.linalg.norm(np.subtract(d["gain"],
+                                                                           rep[base]["gain"]))
+                                                / np.linalg.norm(rep[base]["gain"])),
                    "verified_hinf_norm_of_paper_gain": designs[pn]["verified"]["hinf_norm"],
                    "verified_hinf_norm_of_our_gain": d["verified"]["hinf_norm"]}
     rr = next(s for s in res["scenarios"] if s["name"] == "random_road_paper_scale_loss0")
     ru = next(s for s in res["scenarios"] if s["name"] == "random_road_unit_psd_loss0")
     t2 = {}
-    for nm in ("passive", "conventional_hinf", "fuzzy_hinf"):
+    for nm in ("passive", "conventional_hinf", "fuzzy_hinf", "conventional_hinf" + NT,
+               "fuzzy_hinf" + NT):
         t2[nm] = {}
+        base = nm.removesuffix(NT)
         for k in TABLE2_KEYS:
             alt = PAPER_OF.get(nm)
             t2[nm][k] = {
-                "paper": TABLE2[nm][k],
+                "paper": TABLE2[base][k],
                 "ours_paper_scale": rr["metrics"][nm].get(k),
                 "paper_gain_paper_scale": rr["metrics"][alt].get(k) if alt else None,
                 "ours_unit_psd": ru["metrics"][nm].get(k),
-                "ratio_to_passive_paper": (TABLE2[nm][k] / TABLE2["passive"][k]
-                                           if TABLE2[nm][k] is not None and
+                "ratio_to_passive_paper": (TABLE2[base][k] / TABLE2["passive"][k]
+                                           if TABLE2[base][k] is not None and
                                            TABLE2["passive"][k] else None),
                 "ratio_to_passive_ours": ru["rms_ratio_to_passive"].get(nm, {}).get(k),
                 "ratio_to_passive_paper_gain": (ru["rms_ratio_to_passive"].get(alt, {}).get(k)
@@ -766,7 +902,7 @@ def _side_by_side(res, ctrls):
             }
     sbs["table2"] = t2
     t3 = {}
-    for nm in ("fuzzy_hinf", "reliable_fuzzy_hinf", "paper_Kf", "paper_Krf"):
+    for nm in sum(FIG9_PAIRS, ()):
         t3[nm] = {}
         for l in FAULT_LOSS:
             s = next(x for x in res["scenarios"] if x["name"] == f"random_road_unit_psd_loss{l}")
@@ -809,7 +945,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     timings["bump"] = time.perf_counter() - t0
     progress(1)
     t0 = time.perf_counter()
-    rr_scen = _random_road(cfg, ctrls)
+    rr_scen, rr_traces, rr_ts = _random_road(cfg, ctrls)
     timings["random_road"] = time.perf_counter() - t0
     progress(1)
     res["scenarios"] = bump_scen + rr_scen
@@ -825,8 +961,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     progress(1)
     # hard constraints on the bump: reliable design, both mass extremes, all faults
     hc = {}
-    for nm in ("reliable_fuzzy_hinf", "fuzzy_hinf", "conventional_hinf", "paper_Krf",
-               "paper_Kf", "paper_Kc", "passive"):
+    for nm in ["passive"] + list(ctrls):
         cases = {}
         for s in bump_scen:
             if s["plant_params"]["ms"] in cfg["ms_range"]:
@@ -835,11 +970,12 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                     f"peak_{o}_ratio": mm[f"peak_{o}_ratio"] for o in HARD}}
         hc[nm] = {"all_ok": all(c["ok"] for c in cases.values()), "cases": cases}
     res["bump_hard_constraints"] = hc
+    res["bump_certificate_scope"] = _bump_scope(cfg, ctrls, bump_scen)
     res["reported"] = _reported()
     res["paper_vs_ours"] = _side_by_side(res, ctrls)
     t0 = time.perf_counter()
     figs = []
-    nominal = ["passive", "conventional_hinf", "fuzzy_hinf", "paper_Kc", "paper_Kf"]
+    nominal = list(FREQ_DESIGNS)
     for ms in cfg["bump"]["masses"]:
         figs.append(_fig_bump(cfg, traces, ts, nominal, [1.0], ms,
                               out_dir / f"bump_designs_ms{ms:g}.png",
@@ -855,6 +991,17 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                               out_dir / f"bump_faults_paper_gains_ms{ms:g}.png",
                               f"Bump, ms = {ms:g} kg: paper's printed Kf vs Krf at "
                               "0/30/60/90 % thrust loss"))
+    rr = cfg["random_road"]
+    rr_title = (f"Random road (white-noise road velocity, one-sided PSD {rr['psd_paper']:g} "
+                f"(m/s)$^2$/Hz, u_max = {cfg['sim']['u_max']:g} N), ms = {rr['ms']:g} kg")
+    figs.append(_fig_bump(cfg, rr_traces, rr_ts, nominal, [1.0], rr["ms"],
+                          out_dir / "random_road_designs.png",
+                          rr_title + ", healthy actuator (Figs. 12-13)",
+                          xlim=(0, min(rr_ts[-1], 5.0))))
+    figs.append(_fig_bump(cfg, rr_traces, rr_ts, ["passive", "fuzzy_hinf", "reliable_fuzzy_hinf"],
+                          list(cfg["faults"]), rr["ms"], out_dir / "random_road_faults.png",
+                          rr_title + ":\nKf vs reliable Krf at 0/30/60/90 % thrust loss "
+                          "(Fig. 14)", xlim=(0, min(rr_ts[-1], 3.0))))
     figs.append(_fig_fig9(cfg, res["fig9"], out_dir / "fig9_hinf_vs_ms.png"))
     figs.append(_fig_freq(cfg, fr, out_dir / "freq_response.png"))
     figs.append(_fig_mc(cfg, mc_ms, mc_eff, mc_arr, out_dir / "monte_carlo_worst_ratio.png"))
@@ -870,6 +1017,11 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                                      if d["solver"]),
         "reliable_bump_hard_constraints_hold_at_mass_extremes_all_faults":
             hc["reliable_fuzzy_hinf"]["all_ok"],
+        "bump_within_certified_energy_of_any_design": any(
+            d["bump_covered_by_certificate"]
+            for d in res["bump_certificate_scope"]["designs"].values()),
+        "certified_peak_bounds_hold_on_bump": all(
+            d["bound_holds"] for d in res["bump_certificate_scope"]["designs"].values()),
     }
     res["timings"] = timings
     res["run_seconds"] = time.perf_counter() - t_all

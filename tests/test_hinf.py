@@ -179,7 +179,15 @@ def test_bad_inputs(rules):
     with pytest.raises(ValueError, match="not stabilisable"):
         hinf.hinf_state_feedback(bad)
     # bounds no controller can meet: the solver's answer is not certifiable -> SynthesisError
-    with pytest.raises(SynthesisError):
+    with pytest.raises(SynthesisError, match="infeasible"):
         hinf.hinf_state_feedback(plant, peak_bounds={"defl": 1e-7, "tyre_load": 1e-3})
+    # rho is checked before any solve by every design, also NaN; and M_lo must be >= 0
+    for bad_rho in (-0.5, 0.0, float("nan")):
+        with pytest.raises(ValueError, match="rho must be positive"):
+            hinf.fuzzy_hinf_state_feedback(rules, rho=bad_rho)
+        with pytest.raises(ValueError, match="rho must be positive"):
+            hinf.reliable_fuzzy_hinf_state_feedback(rules, rho=bad_rho)
+    with pytest.raises(ValueError, match="M_lo"):
+        hinf.reliable_fuzzy_hinf_state_feedback(rules, effectiveness=(-0.1, 1.0))
     with pytest.raises(ValueError, match="ms must lie"):
         hinf.mass_memberships(500.0, MS_RANGE)

@@ -169,6 +169,7 @@ def test_certified_gamma_bounds_independent_hinf_norm(res):
     checks = {"conventional_hinf": ([340.0], [1.0]),
               "fuzzy_hinf": ([238.0, 340.0, 442.0], [1.0]),
               "reliable_fuzzy_hinf": ([238.0, 340.0, 442.0], [0.1, 0.55, 1.0])}
+    checks.update({k + "_no_tyre": v for k, v in list(checks.items())})
     for nm, (masses, effs) in checks.items():
         gamma = d[nm]["certified"]["hinf_gamma"]
         for ms in masses:
@@ -183,6 +184,26 @@ def test_certified_gamma_bounds_independent_hinf_norm(res):
     # the middle schedule entry is the nominal mass, where `gain` is stated
     for nm in ("fuzzy_hinf", "reliable_fuzzy_hinf"):
         np.testing.assert_allclose(gain_at_ms(d[nm], 340.0), d[nm]["gain"], rtol=1e-9)
+
+
+def test_paper_constraint_set_reproduces_paper_gammas(res):
+    """Without the tyre-load row and with rho fitted to the conventional gamma only, the
+    reliable design lands on the paper's 29.6 (within 1 %) and the fuzzy one within 10 % of
+    8.73 (it cannot go below the worst single-mass conventional gamma, module docs)."""
+    d = _designs(res)
+    for nm in ("conventional_hinf_no_tyre", "fuzzy_hinf_no_tyre", "reliable_fuzzy_hinf_no_tyre"):
+        assert "tyre_load" not in d[nm]["certified"]["peak_bounds"]
+        assert d[nm]["certified"]["rho"] == pytest.approx(2.584)
+    assert d["conventional_hinf_no_tyre"]["certified"]["hinf_gamma"] == pytest.approx(8.875,
+                                                                                    rel=1e-3)
+    assert d["reliable_fuzzy_hinf_no_tyre"]["certified"]["hinf_gamma"] == pytest.approx(
+        29.6, rel=1e-2)
+    assert d["fuzzy_hinf_no_tyre"]["certified"]["hinf_gamma"] == pytest.approx(8.73, rel=0.1)
+    # and its nominal gain is within 15 % (2-norm) of the printed Kc / Kf
+    for nm, ref in (("conventional_hinf_no_tyre", "paper_Kc"), ("fuzzy_hinf_no_tyre",
+                                                                 "paper_Kf")):
+        K, Kp = np.asarray(d[nm]["gain"]), np.asarray(d[ref]["gain"])
+        assert np.linalg.norm(K - Kp) / np.linalg.norm(Kp) < 0.15, nm
 
 
 def test_conventional_bump_metrics_match_numpy_zoh_loop(res):
@@ -237,3 +258,65 @@ def test_reliable_bump_hard_constraints_as_stated(res):
     assert stated["all_ok"] == all(flags)
     assert res["targets"]["reliable_bump_hard_constraints_hold_at_mass_extremes_all_faults"] \
         == all(flags)
+
+
+def test_bump_certificate_scope_is_consistent_with_independent_loop(res):
+    """The peak certificates bound |z2_q| / b_q by gamma / sqrt(rho) * ||w||_2 for any road
+    input (and by 1 only when ||w||_2^2 < rho / gamma^2): recomputed here from the gammas,
+    the bump formula and the NumPy ZOH loop, not from the experiment's own checks."""
+    d = _designs(res)
+    scope = res["bump_certificate_scope"]
+    scen = _scenario(res, "bump_ms238_loss0")
+    dist = scen["disturbance"]
+    om = 2 * np.pi * dist["speed"] / dist["length"]
+    # closed form: int_0^{l/v} (h om / 2)^2 sin^2 = (h om / 2)^2 l / (2 v)
+    energy = (0.5 * dist["height"] * om) ** 2 * dist["length"] / (2 * dist["speed"])
+    assert scope["bump_w_energy"] == pytest.approx(energy, rel=2e-2)  # sampled at 1 ms
+    for nm in ("conventional_hinf", "fuzzy_hinf", "reliable_fuzzy_hinf"):
+        c = d[nm]["certified"]
+        level = c["rho"] / c["hinf_gamma"] ** 2
+        s = scope["designs"][nm]
+        assert s["certified_energy_level"] == pytest.approx(level, rel=1e-9)
+        assert s["bump_covered_by_certificate"] == (energy < level)
+        assert level < scope["largest_certifiable_energy"]["value"] * 1.01
+    # the reliable certificate covers both mass extremes and every fault level: its bound
+    # must hold on every case where the commanded force stays inside the clip
+    c = d["reliable_fuzzy_hinf"]["certified"]
+    bound = c["hinf_gamma"] / math.sqrt(c["rho"]) * math.sqrt(energy)
+    n = 0
+    for ms in (238, 442):
+        for loss in (0, 30, 60, 90):
+            scen = _scenario(res, f"bump_ms{ms}_loss{loss}")
+            ref = numpy_bump(scen, gain_at_ms(d["reliable_fuzzy_hinf"], float(ms)))
+            if ref["peak_force_ratio"] < scen["actuator_effectiveness"] * (1 - 1e-9):
+                n += 1
+                assert max(ref[f"peak_{o}_ratio"] for o in HARD) <= bound
+    assert n >= 2
+    assert res["targets"]["bump_within_certified_energy_of_any_design"] == any(
+        s["bump_covered_by_certificate"] for s in scope["designs"].values())
+
+
+def test_random_road_figures_and_fig9_claims(res):
+    for f in ("random_road_designs.png", "random_road_faults.png", "fig9_hinf_vs_ms.png",
+              "freq_response.png", "bump_faults_ms238.png", "bump_faults_ms442.png"):
+        assert f in res["figures"]
+    # Fig. 9 data against Hamiltonian bisection of the stated gains at the fault levels
+    d = _designs(res)
+    f9 = res["fig9"]
+    p0 = res["plant"]["params"]
+    ms = np.asarray(f9["ms"])
+    for nm in ("fuzzy_hinf", "reliable_fuzzy_hinf"):
+        e = d[nm]
+        for i in (0, len(ms) - 1):  # the vertices: rule gains
+            A, Bu, Bw, C, D, _ = spec_plant({**p0, "ms": ms[i]})
+            K = np.asarray(next(r["gain"] for r in e["rule_gains"]
+                                if abs(r["params"]["ms"] - ms[i]) < 1e-9))
+            for loss in (0, 30, 60, 90):
+                m = 1 - loss / 100
+                ref = an.hinf_norm(A + m * Bu @ K, Bw, (C + m * D @ K)[[0]], np.zeros((1, 1)))
+                got = f9["norms"][nm][f"loss_{loss}pct"][i]
+                assert got <= ref * (1 + 1e-9) and got >= ref * (1 - 5e-3), (nm, loss)
+    # the paper's Fig. 9 claim, as stated, follows from the arrays
+    for k, v in f9["reliable_fuzzy_hinf_below_fuzzy_hinf"].items():
+        assert v == bool(np.all(np.asarray(f9["norms"]["reliable_fuzzy_hinf"][k])
+                                < np.asarray(f9["norms"]["fuzzy_hinf"][k])))
