@@ -43,6 +43,20 @@ PAPER = ("Jin, Yin, Bian, Li (ACC 2015), robust guaranteed-cost state-delayed AF
 DEG = 180.0 / math.pi
 KMH = 3.6
 
+STATE = ("side_slip [rad]", "yaw_rate [rad/s]")
+INPUT = "AFS correction of the front road-wheel angle [rad]"
+# one colour per design family in every figure (the paper's curve names)
+COLOURS = {"rgcsc": "tab:blue", "rgcc": "tab:orange", "no_afs": "tab:gray"}
+
+
+def label(name: str) -> str:
+    """Paper's curve name of a design key: ``rgcsc_100kmh_R1`` -> ``RGCSC (R = 1)``."""
+    if name == "no_afs":
+        return "no AFS"
+    parts = name.split("_")
+    return f"{parts[0].upper()} (R = {parts[-1][1:]})"
+
+
 # spec/004 Table 1 (m used as the total mass, ambiguity 11)
 VEHICLE = dict(m=1000.0, Iz=781.6, lf=1.1, lr=1.3, Cf=25325.0, Cr=27280.0)
 
@@ -50,8 +64,8 @@ VEHICLE = dict(m=1000.0, Iz=781.6, lf=1.1, lr=1.3, Cf=25325.0, Cr=27280.0)
 def default_config(quick: bool) -> dict:
     return {
         "sim": {"dt": 1e-3, "horizon": 10.0, "save_every": 10,
-                "cost_dt": 2e-4 if quick else 1e-4,
-                "cost_horizon": 2.0},
+                "cost_dt": 5e-4 if quick else 1e-4,
+                "cost_horizon": 1.5 if quick else 2.0},
         "vehicle": {**VEHICLE, "Cf_spread": 0.2, "Cr_spread": 0.2, "h": 0.5, "T_act": 0.05,
                     "k_speed": 2.0, "mu": 1.0},
         "design": {"speeds_kmh": [30.0, 100.0], "R_values": [1.0, 1000.0], "Q_diag": [1.0, 1.0],
@@ -68,7 +82,10 @@ def default_config(quick: bool) -> dict:
                "stiffness_spread": 0.2, "mu": [0.5, 1.0], "delay": [0.0, 0.12],
                "tyre": "dugoff", "tail_rms_deg_s": 0.5, "beta_max_deg": 20.0},
         "sweep": {"R_values": [1.0, 10.0, 100.0, 1000.0] if quick else
-                  [1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0]},
+                  [1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0],
+                  "Q_diags": [[1.0, 1.0], [100.0, 1.0], [1.0, 100.0]] if quick else
+                  [[1.0, 1.0], [100.0, 1.0], [1.0, 100.0], [0.01, 1.0], [1.0, 0.01]],
+                  "min_yaw_gain": 0.05},
     }
 
 
@@ -81,15 +98,24 @@ def n_units(cfg) -> int:
 
 
 def _linear(cfg, vx, sign=1.0):
+    """``(LinearPlant, LateralUncertainty)`` of the paper's model at ``vx`` [m/s]."""
     v = cfg["vehicle"]
-    return plants.bicycle_lateral(v["m"], v["Iz"], v["lf"], v["lr"], v["Cf"], v["Cr"], vx,
-                                  Cf_spread=v["Cf_spread"], Cr_spread=v["Cr_spread"],
-                                  delay_sign=sign)
+    key = (tuple(float(v[k]) for k in ("m", "Iz", "lf", "lr", "Cf", "Cr", "Cf_spread",
+                                       "Cr_spread")), float(vx), float(sign))
+    if key not in _LINEAR_CACHE:  # the weight sweep asks for the same two plants ~60 times
+        _LINEAR_CACHE[key] = plants.bicycle_lateral(
+            v["m"], v["Iz"], v["lf"], v["lr"], v["Cf"], v["Cr"], vx, Cf_spread=v["Cf_spread"],
+            Cr_spread=v["Cr_spread"], delay_sign=sign)
+    return _LINEAR_CACHE[key]
 
 
-def _design_pair(cfg, vx, R):
+_LINEAR_CACHE: dict = {}
+
+
+def _design_pair(cfg, vx, R, Q_diag=None):
+    """``(data, RGCSC design, RGCC design)`` at ``vx`` [m/s] with ``Q = diag(Q_diag)``."""
     d = gc.lateral_data(*_linear(cfg, vx))
-    Q = np.diag(cfg["design"]["Q_diag"])
+    Q = np.diag(cfg["design"]["Q_diag"] if Q_diag is None else Q_diag)
     phi0 = np.asarray(cfg["design"]["phi0"])
     kw = dict(Q=Q, R=R, phi0=phi0, vx=vx)
     tag = f"{vx * KMH:.0f}kmh_R{R:g}"
@@ -97,6 +123,16 @@ def _design_pair(cfg, vx, R):
                  name=f"rgcsc_{tag}", **kw)
     b = gc.rgcc(d["A"], d["B"], d["Aa"], d["Bu"], name=f"rgcc_{tag}", **kw)
     return d, a, b
+
+
+def _margin_row(d, K, T_act, corners=(-1.0, 0.0, 1.0), tau=0.08):
+    """Transport-delay margins [s] of gain ``K`` (min over the corners, with and without the
+    actuator lag ``T_act`` [s]) and whether they exceed ``tau``."""
+    m = min(transport_delay_margin(d, K, T_act, ne) for ne in corners)
+    m0 = min(transport_delay_margin(d, K, 0.0, ne) for ne in corners)
+    return {"gain": np.asarray(K).tolist(), "transport_delay_margin_s": m,
+            "delay_independent_stable": bool(np.isinf(m)), "stable_80ms": bool(m > tau),
+            "transport_delay_margin_no_lag_s": m0, "stable_80ms_no_lag": bool(m0 > tau)}
 
 
 def transport_delay_margin(d, K, T_act, ne=0.0):
@@ -155,20 +191,23 @@ def _verify_design(des, d, cfg):
 
 def _stack_plants(items):
     """Batch of LinearPlant from a list (same structure): stacks the array fields."""
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *items)
+    # numpy stacking: one device transfer per field instead of an eager jnp op per leaf
+    return jax.tree_util.tree_map(lambda *a: jnp.asarray(np.stack([np.asarray(x) for x in a])),
+                                  *items)
 
 
 def _cost_plant(plant, unc, ne, Q, R, with_delay=True):
     """Corner plant ``Ne`` with outputs ``[Q^1/2 x; R^1/2 u]`` so ``J = dt sum z'z``."""
     Qh = np.linalg.cholesky(Q).T
     Rh = np.sqrt(np.atleast_2d(R))
-    A = plant.A + ne * unc.Aa
-    Ad = (plant.A_d + ne * unc.Ad_tilde) if with_delay else jnp.zeros_like(plant.A)
-    B = plant.B_u + ne * unc.Bu_tilde
-    C = jnp.vstack([jnp.asarray(Qh), jnp.zeros((1, 2))])
-    D = jnp.vstack([jnp.zeros((2, 1)), jnp.asarray(Rh)])
-    return plants.LinearPlant(A, B, jnp.zeros((2, 1)), C, D, jnp.zeros((3, 1)),
-                              jnp.full((3,), jnp.inf), A_d=Ad,
+    A = np.asarray(plant.A) + ne * np.asarray(unc.Aa)   # numpy: no eager jax ops per corner
+    Ad = (np.asarray(plant.A_d) + ne * np.asarray(unc.Ad_tilde)) if with_delay \
+        else np.zeros((2, 2))
+    B = np.asarray(plant.B_u) + ne * np.asarray(unc.Bu_tilde)
+    C = np.vstack([Qh, np.zeros((1, 2))])
+    D = np.vstack([np.zeros((2, 1)), Rh])
+    return plants.LinearPlant(A, B, np.zeros((2, 1)), C, D, np.zeros((3, 1)),
+                              np.full((3,), np.inf), A_d=Ad,
                               output_names=("Qx1", "Qx2", "Ru"), model="bicycle_lateral")
 
 
@@ -233,14 +272,14 @@ def _manoeuvre(cfg, kind, t):
 def _tracking_linear_plant(plant, unc, ne):
     """Corner ``ne`` of the state-delayed model with ``w = [delta_drv, r_ref]`` and outputs
     side_slip, yaw_rate, yaw_rate_error, steer_afs, steer_front."""
-    A = plant.A + ne * unc.Aa
-    Ad = plant.A_d + ne * unc.Ad_tilde
-    B = plant.B_u + ne * unc.Bu_tilde
-    Bw = jnp.hstack([B, jnp.zeros((2, 1))])
-    C = jnp.array([[1.0, 0], [0, 1], [0, 1], [0, 0], [0, 0]])
-    Du = jnp.array([[0.0], [0], [0], [1], [1]])
-    Dw = jnp.array([[0.0, 0], [0, 0], [0, -1], [0, 0], [1, 0]])
-    return plants.LinearPlant(A, B, Bw, C, Du, Dw, jnp.full((5,), jnp.inf), A_d=Ad,
+    A = np.asarray(plant.A) + ne * np.asarray(unc.Aa)
+    Ad = np.asarray(plant.A_d) + ne * np.asarray(unc.Ad_tilde)
+    B = np.asarray(plant.B_u) + ne * np.asarray(unc.Bu_tilde)
+    Bw = np.hstack([B, np.zeros((2, 1))])
+    C = np.array([[1.0, 0], [0, 1], [0, 1], [0, 0], [0, 0]])
+    Du = np.array([[0.0], [0], [0], [1], [1]])
+    Dw = np.array([[0.0, 0], [0, 0], [0, -1], [0, 0], [1, 0]])
+    return plants.LinearPlant(A, B, Bw, C, Du, Dw, np.full((5,), np.inf), A_d=Ad,
                               output_names=("side_slip", "yaw_rate", "yaw_rate_error",
                                             "steer_afs", "steer_front"),
                               model="bicycle_lateral")
@@ -357,9 +396,16 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
         entry = des.to_dict()
         cert = des.certified
         entry["certified"] = {k: cert[k] for k in ("guaranteed_cost", "alpha", "trace_M",
-                                                    "cost_bound", "vx", "tau", "Q", "R",
-                                                    "phi0", "delay_independent",
+                                                    "cost_bound", "vx", "tau", "tau_bar", "Q",
+                                                    "R", "phi0", "delay_independent",
                                                     "uncertainty", "objective_scale")}
+        entry["certified"]["tau_bar_meaning"] = (
+            "state delay [s] of the cost bound; stability certified for every constant state "
+            "delay" if name.startswith("rgcsc") else "delay ignored: certified for tau = 0 only")
+        entry["state"] = list(STATE)
+        entry["input"] = INPUT
+        entry["gain_units"] = ["rad/rad", "rad/(rad/s)"]
+        entry["law"] = "delta_f = delta_drv + K (x - [0, r_ref]), x = [beta, r]"
         ver = _verify_design(des, data[name], cfg)
         ver["simulated_cost"] = J
         kind = "delayed" if name.startswith("rgcsc") else "delay_free"
@@ -484,6 +530,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                                         "transport delay")):
                 for dn, style in zip(names, ("-", "--")):
                     lab = dn.split("_")[0].upper()
+                    col_ = COLOURS[dn.split("_")[0]]
                     if col == 0:
                         j = rows1.index((mk, dn, 0.0))
                         zz = z1[j]
@@ -494,15 +541,20 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                         zz = nl_traj[ty0][j]
                         steer, yaw = zz[:, i2["steer_front"]], zz[:, i2["yaw_rate"]]
                         speed = zz[:, i2["speed"]]
-                    ax[0, col].plot(ts, np.clip(steer * DEG, -60, 60), style,
+                    ax[0, col].plot(ts, np.clip(steer * DEG, -60, 60), style, color=col_,
                                     label=f"{lab} front wheel")
-                    ax[1, col].plot(ts, speed * KMH, style, label=lab)
-                    ax[2, col].plot(ts, np.clip(yaw * DEG, -60, 60), style, label=lab)
+                    ax[1, col].plot(ts, speed * KMH, style, color=col_, label=lab)
+                    ax[2, col].plot(ts, np.clip(yaw * DEG, -60, 60), style, color=col_,
+                                    label=lab)
                 ax[0, col].plot(t, delta * DEG, "k:", label="driver (road wheel)")
                 ax[2, col].plot(t, np.asarray(r_ref) * DEG, "k:", label="reference (Eq. 28)")
                 ax[0, col].set_title(tier, fontsize=9)
                 ax[0, col].set_ylabel("steering angle [deg]")
                 ax[1, col].set_ylabel("speed [km/h]")
+                ax[1, col].ticklabel_format(axis="y", useOffset=False)
+                lo, hi = ax[1, col].get_ylim()
+                mid = 0.5 * (lo + hi)
+                ax[1, col].set_ylim(min(lo, mid - 1.0), max(hi, mid + 1.0))
                 ax[2, col].set_ylabel("yaw rate [deg/s]")
                 ax[2, col].set_xlabel("time [s]")
                 for a in ax[:, col]:
@@ -591,61 +643,118 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                                                               0, 5), cmap="viridis", vmin=0,
                         vmax=5, s=10, label="stable (colour: RMS error)")
         a.scatter(mu_s[~st], tau_s[~st] * 1e3, marker="x", c="red", s=12, label="unstable")
-        a.axhline(80, color="k", ls=":", lw=0.8)
-        a.set_title(f"{dn}\nfailures {mc_summary[dn]['failure_rate'] * 100:.1f} %", fontsize=9)
+        a.axhline(80, color="k", ls=":", lw=0.8, label="80 ms (paper)")
+        a.set_title(f"{label(dn)}\nunstable {mc_summary[dn]['failure_rate'] * 100:.1f} %",
+                    fontsize=9)
         a.set_xlabel("friction coefficient mu [-]")
-        a.legend(fontsize=7, loc="upper right")
+        a.set_ylim(0, mcfg["delay"][1] * 1e3 * 1.35)
+        a.legend(fontsize=7, loc="upper center", ncol=2)
     axs[0, 0].set_ylabel("transport delay [ms]")
     fig.colorbar(sc_, ax=axs[0, -1], label="RMS yaw-rate error [deg/s]")
     fig.suptitle(f"Monte Carlo, lane change 100 km/h, {N} samples per design "
                  f"(Cf, Cr +-{sp * 100:.0f} %, {mcfg['tyre']} tyres)", y=1.08)
     figures.append(common.save_figure(fig, f"{out_dir}/stability_map.png"))
 
-    # ---- 5. weight sweep: transport-delay margin vs R ----------------------------------
+    # ---- 5. weight sweep: transport-delay margin vs (Q, R) -----------------------------
     t0 = time.perf_counter()
+    sw = cfg["sweep"]
+    tau_phys = max(cfg["tier2"]["transport_delays"])
     sweep = []
     for kmh in cfg["design"]["speeds_kmh"]:
         vx = kmh / KMH
-        for R in cfg["sweep"]["R_values"]:
-            d, a, b = _design_pair(cfg, vx, R)
-            row = {"vx": vx, "R": R}
-            for des, lab in ((a, "rgcsc"), (b, "rgcc")):
-                margins = [transport_delay_margin(d, des.gain, v["T_act"], ne)
-                           for ne in corners]
-                m0 = [transport_delay_margin(d, des.gain, 0.0, ne) for ne in corners]
-                row[lab] = {"gain": des.gain.tolist(),
-                            "guaranteed_cost": des.certified["guaranteed_cost"],
-                            "transport_delay_margin_s": min(margins),
-                            "delay_independent_stable": bool(np.isinf(min(margins))),
-                            "stable_80ms": bool(min(margins) > 0.08),
-                            "transport_delay_margin_no_lag_s": min(m0),
-                            "stable_80ms_no_lag": bool(min(m0) > 0.08)}
-            sweep.append(row)
+        for qd in sw["Q_diags"]:
+            for R in sw["R_values"]:
+                row = {"vx": vx, "Q_diag": list(qd), "R": R}
+                try:
+                    d, a, b = _design_pair(cfg, vx, R, qd)
+                except gc.SynthesisError as e:  # reported, not skipped silently
+                    row["solver_failed"] = str(e)[:200]
+                    sweep.append(row)
+                    continue
+                for des, lab in ((a, "rgcsc"), (b, "rgcc")):
+                    row[lab] = {**_margin_row(d, des.gain, v["T_act"], corners, tau_phys),
+                                "guaranteed_cost": des.certified["guaranteed_cost"]}
+                sweep.append(row)
     timings["weight_sweep"] = time.perf_counter() - t0
+    ok_rows = [r for r in sweep if "rgcsc" in r]
     meaningful = {}
     for kmh in cfg["design"]["speeds_kmh"]:
-        ok = [r["R"] for r in sweep if abs(r["vx"] * KMH - kmh) < 1e-6
-              and r["rgcsc"]["stable_80ms"] and r["rgcc"]["stable_80ms"]]
-        meaningful[f"{kmh:.0f}kmh"] = {"smallest_R_both_stable_80ms": min(ok) if ok else None}
-    res["weight_sweep"] = {"Q": "I", "rows": sweep, "summary": meaningful,
+        at = [r for r in ok_rows if abs(r["vx"] * KMH - kmh) < 1e-6]
+        qi = [r for r in at if r["Q_diag"] == [1.0, 1.0]]
+        both = [r for r in at if r["rgcsc"]["stable_80ms"] and r["rgcc"]["stable_80ms"]]
+        # "meaningful": both survive the physical delay and both still steer (|K_r| large
+        # enough that the two designs differ in more than a negligible correction)
+        kr = sw["min_yaw_gain"]
+        mean = [r for r in both if abs(r["rgcsc"]["gain"][0][1]) >= kr
+                and abs(r["rgcc"]["gain"][0][1]) >= kr]
+        meaningful[f"{kmh:.0f}kmh"] = {
+            "smallest_R_both_stable_80ms_Q_I": min((r["R"] for r in qi if r in both),
+                                                   default=None),
+            "weights_both_stable_80ms": [{"Q_diag": r["Q_diag"], "R": r["R"]} for r in both],
+            "weights_meaningful": [{"Q_diag": r["Q_diag"], "R": r["R"],
+                                    "rgcsc_gain": r["rgcsc"]["gain"],
+                                    "rgcc_gain": r["rgcc"]["gain"]} for r in mean],
+            "rgcsc_max_margin_s": max(r["rgcsc"]["transport_delay_margin_s"] for r in at),
+            "rgcsc_stable_80ms_for_some_weight": any(r["rgcsc"]["stable_80ms"] for r in at),
+            "n_weights": len(at), "n_solver_failed": sum(1 for r in sweep if "rgcsc" not in r
+                                                         and abs(r["vx"] * KMH - kmh) < 1e-6),
+        }
+    # why the RGCSC gain has a floor: Theorem 1's stability part without feedback
+    structure = {}
+    for kmh in cfg["design"]["speeds_kmh"]:
+        d = gc.lateral_data(*_linear(cfg, kmh / KMH))
+        op = [analysis.delay_crossings(d["A"] + ne * d["Aa"], d["Ad"] + ne * d["Adt"])
+              for ne in corners]
+        structure[f"{kmh:.0f}kmh"] = {
+            "open_loop_stable_every_state_delay_all_corners": all(len(c) == 0 for c in op),
+            "thm1_open_loop_feasible_nominal": gc.delay_independent_lmi_feasible(d["A"],
+                                                                                 d["Ad"]),
+            "thm1_open_loop_feasible_robust": gc.delay_independent_lmi_feasible(
+                d["A"], d["Ad"], d["Aa"], d["Adt"]),
+        }
+    res["weight_sweep"] = {"rows": sweep, "summary": meaningful, "open_loop": structure,
+                           "min_yaw_gain_meaningful": sw["min_yaw_gain"],
+                           "delay_s": tau_phys, "T_act": v["T_act"],
                            "note": "margin = exact delay margin of the linearised physical "
                                    "loop (no state delay) with the actuator lag, min over "
-                                   "Ne = -1, 0, 1"}
+                                   "Ne = -1, 0, 1 (JSON null = infinite: delay independent)"}
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for kmh, mk in zip(cfg["design"]["speeds_kmh"], ("o", "s")):
-        rows = [r for r in sweep if abs(r["vx"] * KMH - kmh) < 1e-6]
+        rows = [r for r in ok_rows if abs(r["vx"] * KMH - kmh) < 1e-6
+                and r["Q_diag"] == [1.0, 1.0]]
         Rs = [r["R"] for r in rows]
         for lab, ls in (("rgcsc", "-"), ("rgcc", "--")):
             mm = [min(r[lab]["transport_delay_margin_s"], 1.0) * 1e3 for r in rows]
-            ax.semilogx(Rs, mm, ls, marker=mk, label=f"{lab.upper()} {kmh:.0f} km/h")
-    ax.axhline(80, color="k", ls=":", label="80 ms")
+            ax.semilogx(Rs, mm, ls, marker=mk, color=COLOURS[lab],
+                        label=f"{lab.upper()} {kmh:.0f} km/h")
+    ax.axhline(tau_phys * 1e3, color="k", ls=":", label=f"{tau_phys * 1e3:.0f} ms")
     ax.set_xlabel("control weight R (Q = I) [-]")
-    ax.set_ylabel("transport-delay margin [ms] (clipped at 1000)")
+    ax.set_ylabel("transport-delay margin [ms]\n(1000 = delay independent)")
     ax.set_yscale("log")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    ax.set_title("Delay margin of the physical loop (50 ms actuator lag)")
+    ax.set_title(f"Delay margin of the physical loop ({v['T_act'] * 1e3:.0f} ms actuator lag)")
     figures.append(common.save_figure(fig, f"{out_dir}/delay_margin_vs_R.png"))
+
+    # guaranteed cost vs simulated J on the linear state-delayed plant (Eq. 15)
+    fig, ax = plt.subplots(figsize=(9, 4.2))
+    names_ = list(by_name)
+    xs = np.arange(len(names_))
+    bound = [by_name[n]["certified"]["guaranteed_cost"] for n in names_]
+    jmax = [max(by_name[n]["verified"]["simulated_cost"]["delayed"].values()) for n in names_]
+    ax.bar(xs - 0.2, bound, 0.4, label="guaranteed cost alpha + tr(M) (RGCC: alpha)",
+           color=[COLOURS[n.split("_")[0]] for n in names_], alpha=0.45)
+    ax.bar(xs + 0.2, jmax, 0.4, label="simulated J, state-delayed plant, worst Ne",
+           color=[COLOURS[n.split("_")[0]] for n in names_])
+    ax.set_yscale("log")
+    ax.set_xticks(xs, [f"{n.split('_')[0].upper()}\nR = {n.split('_')[-1][1:]}\n"
+                       f"{n.split('_')[1].replace('kmh', ' km/h')}" for n in names_], fontsize=7)
+    ax.set_ylabel("cost J [rad^2 s] (Q = I weights)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y", which="both")
+    ax.set_title(f"Cost bound vs simulated cost from phi0 = {cfg['design']['phi0']}, "
+                 f"tau = {cfg['design']['tau'] * 1e3:.0f} ms", fontsize=9)
+    figures.append(common.save_figure(fig, f"{out_dir}/cost_bound.png"))
     tick(1)
 
     # ---- findings --------------------------------------------------------------------
@@ -665,6 +774,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
         "confirmed": all(all(v_.values()) for v_ in
                          (tier2_unstable(mk, tau80, R1) for mk in man)),
         "meaningful_weights": meaningful,
+        "rgcsc_gain_floor": structure,
         "tier2_80ms_unstable_all_weights": {
             f"R{R:g}": {mk: tier2_unstable(mk, tau80, R) for mk in man}
             for R in cfg["design"]["R_values"]},

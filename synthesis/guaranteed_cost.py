@@ -41,7 +41,7 @@ import numpy as np
 from synthesis.lmi import Design, LMIProblem, SynthesisError, eye, solve, sym, sym_bmat
 
 __all__ = ["lateral_data", "rgcsc", "rgcc", "cost_bound", "closed_loop_corners",
-           "check_weights", "PHI0", "SynthesisError"]
+           "check_weights", "delay_independent_lmi_feasible", "PHI0", "SynthesisError"]
 
 PHI0 = np.array([0.02, 0.1])
 """Initial function of the cost (spec/004 ambiguity 7): constant ``[beta, r] = [0.02 rad,
@@ -255,7 +255,9 @@ def rgcsc(A, Ad, B, Aa, Adt, Bu, *, Q, R, phi0=PHI0, tau: float = 0.08, vx: floa
     point, cert = solve(problem)
     des = _finish(point, cert, name=name, seconds=time.perf_counter() - t0)
     Z, H = np.asarray(des.info["Z"]), np.asarray(des.info["H"])
-    des.certified.update(cost_bound=cost_bound(Z, H, phi0, tau), tau=tau,
+    # tau_bar: the state delay the cost bound is certified for; stability itself is
+    # certified for every constant tau >= 0 (tau is absent from LMI (13)).
+    des.certified.update(cost_bound=cost_bound(Z, H, phi0, tau), tau=tau, tau_bar=tau,
                          vx=None if vx is None else float(vx), Q=Q.tolist(), R=R.tolist(),
                          phi0=phi0.tolist(), objective_scale=c, delay_independent=True,
                          uncertainty="|Ne(t)| <= 1 on A, Ad, B (norm bounded)")
@@ -288,11 +290,70 @@ def rgcc(A, B, Aa, Bu, *, Q, R, phi0=PHI0, vx: float | None = None, name: str = 
     point, cert = solve(problem)
     des = _finish(point, cert, name=name, seconds=time.perf_counter() - t0)
     Z = np.asarray(des.info["Z"])
-    des.certified.update(cost_bound=cost_bound(Z, None, phi0, 0.0), tau=0.0,
+    des.certified.update(cost_bound=cost_bound(Z, None, phi0, 0.0), tau=0.0, tau_bar=0.0,
                          vx=None if vx is None else float(vx), Q=Q.tolist(), R=R.tolist(),
                          phi0=phi0.tolist(), objective_scale=c, delay_independent=None,
                          uncertainty="|Ne(t)| <= 1 on A, B (norm bounded); delay ignored")
     return des
+
+
+def delay_independent_lmi_feasible(A, Ad, Aa=None, Adt=None) -> bool:
+    """Is the stability part of Theorem 1 feasible for ``x' = (A + Aa Ne) x + (Ad + Ad~ Ne)
+    x(t - tau)`` (an open loop, or a closed loop passed as ``A + B K``, ``Aa + Bu K``)?
+
+    The LMI is (13) for a fixed gain (its ``B W`` and ``Bu`` terms folded into ``A`` and
+    ``Aa``) with the ``Q``, ``R`` Schur blocks dropped::
+
+        [ Xi  Ad H  e1 Aa  e2 Ad~  Z  0  Z ]
+        [ *   -H    0      0       0  H  0 ]    < 0,   Xi = A Z + Z A'
+        [ ...  -e1 I, -e2 I, -e1 I, -e2 I, -H ]
+
+    (``Aa = Adt = None``: the nominal condition, uncertainty rows dropped). ``A`` must be
+    passed as ``A + B K`` and ``Aa`` as ``Aa + Bu K`` (the norm-bounded form then lumps the
+    input uncertainty into the state one, which is exact for ``Nu = Ne``). Homogeneous in
+    ``(Z, H, e)``, so ``Z >= I`` normalises it. Feasible means ``x' = A x + Ad x(t - tau)``
+    is stable for every constant ``tau`` and every ``|Ne| <= 1`` by the Lyapunov-Krasovskii
+    functional of Eq. 16; infeasible means only that this sufficient test fails.
+
+    ``A``, ``Ad``, ``Aa``, ``Adt``: ``(n, n)`` [1/s]. Returns ``True`` iff a verified point
+    exists (seed 004 at 100 km/h: nominal open loop feasible, robust open loop infeasible,
+    which is why the RGCSC gain does not vanish as ``R`` grows).
+    """
+    n = np.asarray(A).shape[0]
+    A = _mat("A", A, (n, n))
+    Ad = _mat("Ad", Ad, (n, n))
+    robust = Aa is not None
+    if robust:
+        Aa = _mat("Aa", Aa, (n, n))
+        Adt = _mat("Adt", np.zeros((n, n)) if Adt is None else Adt, (n, n))
+    In = eye(n)
+    V = {"Z": cp.Variable((n, n), symmetric=True), "H": cp.Variable((n, n), symmetric=True)}
+    if robust:
+        V.update(e1=cp.Variable(), e2=cp.Variable())
+
+    def build(v):
+        Z, H = v["Z"], v["H"]
+        if not robust:
+            return {"di": sym_bmat([[sym(A @ Z), Ad @ H, Z],
+                                    [None, -H, None],
+                                    [None, None, -H]])}
+        e1, e2 = v["e1"], v["e2"]
+        return {"di": sym_bmat([
+            [sym(A @ Z), Ad @ H, e1 * Aa, e2 * Adt, Z, None, Z],
+            [None, -H, None, None, None, H, None],
+            [None, None, -e1 * In, None, None, None, None],
+            [None, None, None, -e2 * In, None, None, None],
+            [None, None, None, None, -e1 * In, None, None],
+            [None, None, None, None, None, -e2 * In, None],
+            [None, None, None, None, None, None, -H]])}
+
+    problem = LMIProblem(variables=V, build=build, rel_margin=1e-7,
+                         constraints=lambda v: [v["Z"] >> np.eye(n)])
+    try:
+        solve(problem)
+    except SynthesisError:
+        return False
+    return True
 
 
 def cost_bound(Z, H, phi0, tau) -> float:

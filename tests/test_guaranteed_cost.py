@@ -162,3 +162,22 @@ def test_infeasible_raises_synthesis_error(d100):
     with pytest.raises(SynthesisError):
         gc.rgcc(d100["A"] + 50 * np.eye(2), d100["B"], 50 * d100["Aa"], 10 * d100["B"],
                 Q=Q, R=1.0)
+
+
+def test_delay_independent_feasibility_and_the_rgcsc_gain_floor(d100, designs100):
+    """Theorem 1's stability part: feasible => no imaginary-axis crossing for any state delay
+    (independent pencil test). At 100 km/h the robust open loop fails it although the plant
+    is stable for every delay at every corner, so RGCSC must keep a gain as R grows: the
+    R = 1000 gain is not small (the RGCC one, with no such condition, is)."""
+    A, Ad, Aa, Adt = d100["A"], d100["Ad"], d100["Aa"], d100["Adt"]
+    assert gc.delay_independent_lmi_feasible(A, Ad)
+    assert not gc.delay_independent_lmi_feasible(A, Ad, Aa, Adt)
+    for ne in (-1.0, 0.0, 1.0):
+        assert analysis.delay_crossings(A + ne * Aa, Ad + ne * Adt) == []
+    K = designs100[("rgcsc", 1000.0)].gain
+    assert gc.delay_independent_lmi_feasible(A + d100["B"] @ K, Ad, Aa + d100["Bu"] @ K, Adt)
+    assert np.linalg.norm(K) > 0.3 > 30 * np.linalg.norm(designs100[("rgcc", 1000.0)].gain)
+    # a loop that is not delay-independently stable cannot pass: A + Ad with a crossing
+    bad = np.array([[0.0, 1.0], [-1.0, -0.1]])
+    assert analysis.delay_crossings(bad, -0.5 * np.eye(2)) != []
+    assert not gc.delay_independent_lmi_feasible(bad, -0.5 * np.eye(2))
