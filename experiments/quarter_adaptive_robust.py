@@ -7,10 +7,11 @@ What runs (every number lands in ``results.json``, ``RESULTS.md`` schema):
 1. **Nominal scenario**: Table 1 plant (ms = 253 kg) driven by the calibrated road
    ``0.05 sin(2 pi 1.4 t)`` m for 10 s; the laws use the Table 2 nominal ``a0`` (ms = 303 kg).
    Designs: passive, ``adaptive`` (Zuo, ``a_hat' = -Gamma Y^T s``), ``adaptive_robust``
-   (Burkan) and, beyond the paper, ``hinf`` (state-feedback H-inf of :mod:`synthesis.hinf` on
-   the Table 2 plant). Figures 4-8 of the paper (sprung displacement with the targeted
+   (Burkan) and, beyond the paper, ``hinf`` (state-feedback H-inf of :mod:`synthesis.hinf`
+   with one Lyapunov matrix for the 8 corners of the uncertainty box, so certified on it). Figures 4-8 of the paper (sprung displacement with the targeted
    dynamics, manifold, acceleration, gap, force).
-2. **Convergence in dt**: the nominal scenario of both laws at ``dt`` and ``dt / 2``.
+2. **Convergence in dt**: both laws at ``dt`` and ``dt / 2`` (and at the Monte-Carlo step
+   if it differs) on the Table 1 plant and the corner.
 3. **Linearised loop** (5 states ``[x2, x2', x1, x1', zeta]``, nominal law ``u = Y a0 - K_D s``,
    numpy): eigenvalues at the nominal plant and at the corner (ms = 253, ks +10 %, cs -10 %),
    frequency responses ``X2 / X_r`` and ``s^2 X2 / X_r`` (Figs. 9-10), checked by
@@ -47,14 +48,18 @@ TRUE = dict(presets.PRESETS["quarter_burkan2017"].params)
 NOMINAL = dict(presets.PRESETS["quarter_burkan2017_nominal"].params)
 CORNER = {"ms": 253.0, "ks": 1.1 * 16434.0, "cs": 0.9 * 1345.0}
 
-# the paper's own numbers (Sec. 4, Figs. 4-8, Table 3, Eq. 39-40)
+# the paper's own numbers (Sec. 4, Figs. 4-8, Table 3, Eq. 39-40); numbers only, the
+# qualitative claims are in REPORTED_TEXT
 REPORTED = {
     "passive": {"peak_sprung_disp": 0.095, "peak_body_acc": 7.5},
-    "adaptive": {"peak_sprung_disp": "nearly 0", "peak_body_acc": "nearly 0",
-                 "peak_force_axis": 2000.0},
-    "adaptive_robust": {"peak_sprung_disp": "nearly 0", "peak_body_acc": "nearly 0",
-                        "peak_force_axis": 2000.0, "peak_manifold_fig5": 0.2,
-                        "rho": 1649.65, "K_D": 5000.0},
+    "adaptive_robust": {"peak_manifold": 0.2, "rho": 1649.65, "K_D": 5000.0},
+}
+REPORTED_TEXT = {
+    "adaptive": "Fig. 4/6: sprung displacement and acceleration 'nearly 0'; Fig. 8: force "
+                "within the +-2000 N axis",
+    "adaptive_robust": "Figs. 4-8: as adaptive, slightly closer to the target; Fig. 5: "
+                       "manifold s up to about 0.2 (read off the plot); Figs. 9-10: "
+                       "tyre-axle resonance grows under model reaching",
 }
 
 
@@ -69,8 +74,9 @@ def default_config(quick: bool) -> dict:
                   "robust": "saturated"},
         "road": dict(roads.PAPER_SINES[NAME]),
         # quick: a shorter record of its own; full: reuses the nominal 10 s run at dt
-        "convergence": {"enabled": True, "horizon": 3.0 if quick else 10.0},
-        "mc": {"n": 32 if quick else 1000, "dt": 1e-4 if quick else 5e-5, "horizon": 10.0},
+        "convergence": {"enabled": True, "horizon": 2.5 if quick else 10.0},
+        # 5e-5 s: halving it changes the robust law's metrics by ~0.5 % (1e-4 s: 1.2 %)
+        "mc": {"n": 24 if quick else 1000, "dt": 5e-5, "horizon": 4.0 if quick else 10.0},
         # sweeps share the nominal run's step and horizon (one batched scan)
         "sweep": {"n_freq": 6 if quick else 14, "f_min": 0.5, "f_max": 15.0,
                   "amplitude": 1e-3, "ramp": 2.0},
@@ -237,6 +243,55 @@ def freq_response(A, B, C, D, omega):
     return np.stack([(C @ np.linalg.solve(1j * w * np.eye(n) - A, B) + D)[:, 0] for w in omega])
 
 
+def sampled_loop(params, Ku, Dr, dt):
+    """The *sampled* linear loop the simulator runs (exact ZOH plant, law sampled every
+    ``dt`` [s], exact ``zeta`` filter step, road velocity held over a step).
+
+    ``Ku``, ``Dr`` as in :func:`linear_loop` (``Ku[0] + Ku[2] + Dr = 0`` required: the law
+    must not read the road). State ``[x2 - x1, x2', x1 - x_r, x1', zeta]``, input the road
+    velocity. Returns ``(Acl (5, 5), Bcl (5,), C (2, 5))``, outputs ``x2 - x_r`` [m] and
+    ``x2''`` [m/s^2]. Its continuous-equivalent poles are ``log(eig(Acl)) / dt``.
+    """
+    from scipy.linalg import expm
+
+    ms, mu, ks, cs, kt = (float(params[k]) for k in ("ms", "mu", "ks", "cs", "kt"))
+    C_t, K_t = float(params.get("C_t", 1.67)), float(params.get("K_t", 1.44))
+    Ku = np.zeros(5) if Ku is None else np.asarray(Ku, float)
+    if abs(Ku[0] + Ku[2] + Dr) > 1e-9 * (1 + abs(Ku[0])):
+        raise ValueError("the law reads the road displacement: Ku[0] + Ku[2] + Dr != 0")
+    A = np.array([[0, 1, 0, -1], [-ks / ms, -cs / ms, 0, cs / ms], [0, 0, 0, 1],
+                  [ks / mu, cs / mu, -kt / mu, -cs / mu]])
+    Bu = np.array([0, 1 / ms, 0, -1 / mu])
+    Bw = np.array([0, 0, -1.0, 0])
+    M = np.zeros((6, 6))
+    M[:4, :4], M[:4, 4], M[:4, 5] = A, Bu, Bw
+    E = expm(M * dt)
+    Phi, Gu, Gw = E[:4, :4], E[:4, 4], E[:4, 5]
+    Kx = np.array([Ku[0], Ku[1], Ku[0] + Ku[2], Ku[3]])  # over [gap, x2', tyre, x1']
+    e = math.exp(-C_t * dt)
+    Acl = np.zeros((5, 5))
+    Acl[:4, :4] = Phi + np.outer(Gu, Kx)
+    Acl[:4, 4] = Gu * Ku[4]
+    Acl[4, 0], Acl[4, 4] = (1 - e) / C_t * K_t, e
+    Bcl = np.concatenate([Gw, [0.0]])
+    C = np.vstack([[1.0, 0, 1.0, 0, 0],  # x2 - x_r
+                   np.concatenate([[-ks / ms, -cs / ms, 0, cs / ms] + Kx / ms, [Ku[4] / ms]])])
+    return Acl, Bcl, C
+
+
+def sampled_freq_response(params, Ku, Dr, dt, omega):
+    """Frequency response of :func:`sampled_loop`: ``(F, 2)`` complex ``[X2 / Z_r,
+    X2'' / Z_r]`` at ``z = exp(j omega dt)`` with ``Z_r = dt W / (z - 1)``, the road the
+    plant felt (``omega`` [rad/s])."""
+    Acl, Bcl, C = sampled_loop(params, Ku, Dr, dt)
+    out = []
+    for w in omega:
+        z = np.exp(1j * w * dt)
+        H = C @ np.linalg.solve(z * np.eye(5) - Acl, Bcl) * (z - 1) / dt
+        out.append([H[0] + 1.0, H[1]])
+    return np.asarray(out)
+
+
 def _lin_params(cfg, p):
     return {**cfg["plant"], **p, "C_t": cfg["gains"]["C_t"], "K_t": cfg["gains"]["K_t"]}
 
@@ -261,20 +316,104 @@ def _sine_desc(cfg):
             "profile": "z_r = A sin(2 pi f t) [m], w = z_r' (analytic), zero-order hold"}
 
 
+BOX = {"ms": (253.0, 353.0), "ks": (0.9 * 16434.0, 1.1 * 16434.0),
+       "cs": (0.9 * 1345.0, 1.1 * 1345.0)}
+"""Eq. 38's uncertainty box (0 <= dms <= 100 kg, ks and cs +-10 % about Table 1)."""
+
+
+def box_corners():
+    """The 8 corners ``(ms, ks, cs)`` of :data:`BOX`, ``(8, 3)``."""
+    import itertools
+
+    return np.array(list(itertools.product(BOX["ms"], BOX["ks"], BOX["cs"])))
+
+
 def _hinf_design(cfg):
-    """State-feedback H-inf (body_acc from road velocity; peaks defl, tyre_load, force) on the
-    Table 2 nominal plant; ``None`` (with the reason) if the synthesis core is unavailable."""
+    """Robust state-feedback H-inf over the whole box: one common Lyapunov matrix for the 8
+    corner plants (``fuzzy_hinf_state_feedback``, all-pairs relaxation). The quarter car's
+    matrices are multilinear in ``(1/ms, ks, cs)``, so every plant of the box is a convex
+    combination of the corners and the certificate covers it. ``None`` (with the reason) if
+    the synthesis core is unavailable or fails."""
     try:
         from synthesis import hinf
     except Exception as e:  # the synthesis core is optional for this experiment
         return None, f"synthesis.hinf unavailable: {type(e).__name__}: {e}"
-    p = plants.quarter_car(**{**NOMINAL, **cfg["nominal"]}, u_max=cfg["hinf"]["u_max"])
+    base = {**NOMINAL, **cfg["nominal"]}
+    rules = [plants.quarter_car(**{**base, "ms": a, "ks": b, "cs": c},
+                                u_max=cfg["hinf"]["u_max"]) for a, b, c in box_corners()]
     try:
-        d = hinf.hinf_state_feedback(p, rho=cfg["hinf"]["rho"], name="hinf",
-                                     peak_outputs=["defl", "tyre_load", "force"])
+        d = hinf.fuzzy_hinf_state_feedback(rules, rho=cfg["hinf"]["rho"], name="hinf",
+                                           peak_outputs=["defl", "tyre_load", "force"])
     except Exception as e:
-        return None, f"hinf_state_feedback failed: {type(e).__name__}: {e}"
+        return None, f"fuzzy_hinf_state_feedback failed: {type(e).__name__}: {e}"
+    # the all-pairs LMIs make every rule's (Q_j, Y_j) robust; the gain applied is the one at
+    # equal memberships (a convex combination, robust as well)
+    d.structure = "state_feedback"
     return d, None
+
+
+def hinf_verified_norms(K, samples, cfg):
+    """Independent check of the box certificate: Hamiltonian H-inf norm body_acc / road
+    velocity of ``u = K x`` at every ``(ms, ks, cs)`` row of ``samples`` (``inf`` where the
+    loop is not Hurwitz). Returns ``(N,)``."""
+    from synthesis import analysis, hinf
+
+    out = []
+    for a, b, c in samples:
+        p = plants.quarter_car(**{**cfg["plant"], "ms": a, "ks": b, "cs": c})
+        A, B, Cz, D = hinf.closed_loop(p, K, outputs=["body_acc"])
+        out.append(analysis.hinf_norm(A, B, Cz, D) if analysis.is_hurwitz(A) else np.inf)
+    return np.asarray(out)
+
+
+CONV_KEYS = ("rms_body_acc", "peak_body_acc", "peak_defl", "rms_defl", "peak_force",
+             "rms_force")
+
+
+def convergence_study(cfg, *, plant_pair, bound):
+    """Each law at ``dt`` and ``dt / 2`` on the nominal plant and the corner (batch of 2), at
+    the main step and at the Monte-Carlo step. Relative metric changes for samples bounded
+    at both steps; for a diverging sample the divergence time must agree within 5 %."""
+    Hv = float(cfg["convergence"]["horizon"])
+    conv = {"horizon": Hv, "plants": ["table1", "corner"], "keys": list(CONV_KEYS),
+            "cases": {}}
+    worst = 0.0
+    div_ok = True
+    steps = [("main", float(cfg["sim"]["dt"]))]
+    if abs(float(cfg["mc"]["dt"]) - steps[0][1]) > 1e-15:
+        steps.append(("montecarlo", float(cfg["mc"]["dt"])))
+    conv["montecarlo_dt_is_main_dt"] = len(steps) == 1
+    for label, step in steps:
+        res = {}
+        for h in (step, step / 2):
+            w = road(cfg, h, Hv)[2]
+            for name, ctrl in make_laws(cfg, h).items():
+                r = simulate(plant_pair, ctrl, w, dt=h, divergence_bound=bound)
+                sm = {k: np.asarray(v) for k, v in metrics.summary(r).items()}
+                res[(name, h)] = (sm, np.asarray(r.diverged_at) * h)
+        for name in make_laws(cfg, step):
+            (m1, d1), (m2, d2) = res[(name, step)], res[(name, step / 2)]
+            for i, pl in enumerate(conv["plants"]):
+                case = {"dt": step, "dt_half": step / 2,
+                        "diverged": [bool(m1["diverged"][i]), bool(m2["diverged"][i])]}
+                if not (m1["diverged"][i] or m2["diverged"][i]):
+                    rel = {k: float(abs(m2[k][i] - m1[k][i]) / abs(m1[k][i])) for k in CONV_KEYS}
+                    case["metrics_dt"] = {k: float(m1[k][i]) for k in CONV_KEYS}
+                    case["metrics_dt_half"] = {k: float(m2[k][i]) for k in CONV_KEYS}
+                    case["rel_change"] = rel
+                    case["max_rel_change"] = max(rel.values())
+                    worst = max(worst, case["max_rel_change"])
+                else:
+                    case["diverged_at_s"] = [float(d1[i]), float(d2[i])]
+                    ok = bool(m1["diverged"][i] and m2["diverged"][i]
+                              and abs(d1[i] - d2[i]) <= 0.05 * d2[i])
+                    case["divergence_agrees"] = ok
+                    div_ok &= ok
+                conv["cases"][f"{label}/{name}/{pl}"] = case
+    conv["max_rel_change"] = worst
+    conv["divergence_agrees"] = bool(div_ok)
+    conv["passes_1pct"] = bool(worst < 0.01 and div_ok)
+    return conv
 
 
 # --------------------------------------------------------------------------------------
@@ -329,9 +468,20 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     ]
     if hinf_d is not None:
         dd = hinf_d.to_dict()
-        dd["verified"] = {"max_lmi_eig": hinf_d.certificate.max_lmi_eig}
-        dd["design_plant"] = "Table 2 nominal (ms = 303 kg)"
+        Kh_ = np.asarray(hinf_d.gain)
+        vn = hinf_verified_norms(Kh_, np.vstack([box_corners(), [[TRUE["ms"], TRUE["ks"],
+                                                                  TRUE["cs"]]]]), cfg)
+        dd["verified"] = {"max_lmi_eig": hinf_d.certificate.max_lmi_eig,
+                          "hinf_norm_table1": float(vn[-1]),
+                          "hinf_norm_max_over_corners": float(vn[:-1].max())}
+        dd["design_plant"] = ("the 8 corners of the box 253 <= ms <= 353 kg, ks, cs +-10 % "
+                              "(common Lyapunov matrix; multilinear in 1/ms, ks, cs)")
+        dd["certified"]["box"] = {k: list(v) for k, v in BOX.items()}
         dd["note"] = "full state incl. tyre deflection x1 - x_r (not measurable in practice)"
+        # one gain serves the whole box (not gain-scheduled): the rule gains are not a schedule
+        dd["rule_gains"] = None
+        dd["rule_gains_spread"] = float(max(np.abs(np.asarray(k) - Kh_).max()
+                                            for k in hinf_d.rule_gains))
         out["designs"].append(dd)
     out["hinf_note"] = hinf_note
 
@@ -376,16 +526,21 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
         m_nom[name]["peak_sprung_disp"] = (traces[name]["peak_x2"] if name in traces
                                           else float(np.max(np.abs(x2[name]))))
         m_nom[name]["rms_sprung_disp"] = float(np.sqrt(np.mean(x2[name] ** 2)))
+    law_states = {}
     for name, tr in traces.items():
         m_nom[name]["peak_manifold"] = tr["peak_s"]
-        m_nom[name]["final_params"] = tr["a"][-1].tolist()
-        m_nom[name]["trace_matches_simulate"] = float(
-            np.max(np.abs(tr["x"] - np.asarray(sims[name].x[0]))))
+        law_states[name] = {
+            "final_effective_params": tr["a"][-1].tolist(),
+            "params_order": ["c [N s/m]", "k [N/m]", "m [kg]"],
+            # the law-signal rollout must retrace simulate() exactly (same step order)
+            "trace_vs_simulate_max_abs_state_diff": float(
+                np.max(np.abs(tr["x"] - np.asarray(sims[name].x[0]))))}
     target = controllers.SkyhookTarget(g["C_t"], g["K_t"])
     xt, _ = target.response(jnp.asarray(np.asarray(zr)[::se]), ts[1] - ts[0])
     xt = np.asarray(xt)
-    m_nom["targeted_dynamics"] = {"peak_sprung_disp": float(np.max(np.abs(xt))),
-                                  "base": "road x_r (spec/003 [A])"}
+    targeted = {"peak_sprung_disp": float(np.max(np.abs(xt))),
+                "model": f"x'' + {g['C_t']} x' + {g['K_t']} (x - x_r) = 0, base = road x_r "
+                         "(spec/003 [A]), first-order hold of the sampled road"}
     # corner: what happened before the divergence flag froze the sample
     for name, r in sims.items():
         m = corner_m[name]
@@ -399,28 +554,48 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
         last = tt >= H - 1.0
         m["defl_amplitude_last_1s"] = (float(np.max(np.abs(x[last & ok, 0])))
                                        if np.any(last & ok) else None)
-    # sweeps: least-squares sin/cos fit over whole periods of the second half of the record
+    # sweeps: least squares over the second half of the record of sin/cos at f plus the
+    # free (decaying) oscillation of every slow mode of the design's linearised loop. The
+    # laws' wheel-hop mode (-0.01 +- 48.4j) rings for ~100 s, longer than any affordable
+    # record, so a plain sin/cos fit near 7.7 Hz would measure the ringing, not the gain.
     sweep = {"frequency_hz": f_sw.tolist(), "amplitude": sw["amplitude"], "dt": dt,
              "horizon": H, "ramp": sw["ramp"],
              "profile": "z_r = A r(t) sin(2 pi f t), r = (1 - cos(pi t / ramp)) / 2 for "
-                        "t < ramp, else 1 (a soft start keeps the nearly undamped wheel-hop "
-                        "mode of the laws from ringing through the fit)",
-             "fit": "least squares sin/cos at f over whole periods of the second half of "
-                    "the record; x2 from the road the plant felt"}
+                        "t < ramp, else 1 (soft start)",
+             "fit": "least squares over whole periods of the second half of the record: "
+                    "sin/cos at f plus exp(sigma t) sin/cos(omega t) for each eigenvalue "
+                    "sigma + j omega of the design's linearised loop with sigma > -1/s; x2 "
+                    "from the road the plant felt"}
+    Ku = nominal_law_gain(cfg)
+    K5s = {"passive": (None, 0.0), "adaptive": (Ku, 0.0), "adaptive_robust": (Ku, 0.0)}
+    if hinf_d is not None:
+        K5s["hinf"] = state_feedback_gain5(hinf_d.gain)
     for name, r in sims.items():
         x = np.asarray(r.x[2:])
         tt = np.asarray(r.t)
         x2s = x[..., 0] + x[..., 2] + zr_felt[2:, ::se]
         acc = np.asarray(r.z[2:])[..., 0]
+        Acl = sampled_loop(_lin_params(cfg, {}), K5s[name][0], K5s[name][1], dt)[0]
+        ev = np.log(np.linalg.eigvals(Acl if name in laws else Acl[:4, :4]).astype(complex)) / dt
+        slow = [e for e in ev if e.real > -1.0 and e.imag >= 0]
         mags, maga = [], []
         for i, f in enumerate(f_sw):
             npd = max(1, int(np.floor((tt[-1] / 2) * f)))
             sel = tt >= tt[-1] - npd / f
-            M = np.stack([np.sin(2 * np.pi * f * tt[sel]), np.cos(2 * np.pi * f * tt[sel])], 1)
+            ts_ = tt[sel] - tt[sel][0]
+            cols = [np.sin(2 * np.pi * f * tt[sel]), np.cos(2 * np.pi * f * tt[sel])]
+            for e in slow:
+                if abs(e.imag - 2 * np.pi * f) < 2 * np.pi / (tt[-1] / 2):
+                    continue  # not separable from the forcing within the window
+                env = np.exp(e.real * ts_)
+                cols += [env * np.sin(e.imag * ts_), env * np.cos(e.imag * ts_)] \
+                    if e.imag > 0 else [env]
+            M = np.stack(cols, 1)
             for sig, lst in ((x2s[i], mags), (acc[i], maga)):
                 c, *_ = np.linalg.lstsq(M, sig[sel], rcond=None)
-                lst.append(float(np.hypot(*c) / sw["amplitude"]))
-        sweep[name] = {"disp_gain": mags, "acc_gain": maga}
+                lst.append(float(np.hypot(c[0], c[1]) / sw["amplitude"]))
+        sweep[name] = {"disp_gain": mags, "acc_gain": maga,
+                       "free_modes_fitted": [[float(e.real), float(e.imag)] for e in slow]}
     timings["nominal_corner_sweep"] = time.perf_counter() - t0
     tick(3)
 
@@ -428,41 +603,23 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     t0 = time.perf_counter()
     conv = None
     if cfg["convergence"]["enabled"]:
-        keys = ("rms_body_acc", "peak_body_acc", "peak_defl", "rms_defl", "peak_force",
-                "rms_force")
-        Hv = float(cfg["convergence"]["horizon"])
-        conv = {"dt": dt, "dt_half": dt / 2, "horizon": Hv, "metrics": {}, "rel_change": {},
-                "metrics_dt": {}}
-        worst = 0.0
-        laws_half = make_laws(cfg, dt / 2)
-        for name, ctrl in laws.items():
-            if abs(Hv - H) < 1e-12:
-                m1 = m_nom[name]
-            else:
-                m1 = _metrics(simulate(plant, ctrl, road(cfg, dt, Hv)[2], dt=dt,
-                                       divergence_bound=bound))
-            r2 = simulate(plant, laws_half[name], road(cfg, dt / 2, Hv)[2], dt=dt / 2,
-                          divergence_bound=bound)
-            mh = _metrics(r2)
-            rel = {k: abs(mh[k] - m1[k]) / abs(m1[k]) for k in keys}
-            conv["metrics_dt"][name] = {k: m1[k] for k in keys}
-            conv["metrics"][name] = {k: mh[k] for k in keys}
-            conv["rel_change"][name] = rel
-            worst = max(worst, max(rel.values()))
-        conv["max_rel_change"] = worst
-        conv["passes_1pct"] = bool(worst < 0.01)
+        conv = convergence_study(cfg, plant_pair=make_plant(
+            ms=jnp.asarray([TRUE["ms"], CORNER["ms"]]), ks=jnp.asarray([TRUE["ks"], CORNER["ks"]]),
+            cs=jnp.asarray([TRUE["cs"], CORNER["cs"]])), bound=bound)
     out["convergence"] = conv
     timings["convergence"] = time.perf_counter() - t0
     tick()
 
     # ---------------- 3. linearised loop ----------------------------------------------------
-    Ku = nominal_law_gain(cfg)
     lin = {}
     for label, p in (("nominal", {}), ("corner", CORNER)):
         A, *_ = linear_loop(_lin_params(cfg, p), Ku=Ku)
         ev = np.linalg.eigvals(A)
         ev = ev[np.argsort(-ev.real)]
+        evs = np.log(np.linalg.eigvals(sampled_loop(_lin_params(cfg, p), Ku, 0.0, dt)[0])
+                     .astype(complex)) / dt
         lin[label] = {"plant_params": {**cfg["plant"], **p},
+                      "sampled_spectral_abscissa": float(evs.real.max()), "sampled_dt": dt,
                       "eigenvalues": [[float(e.real), float(e.imag)] for e in ev],
                       "spectral_abscissa": float(ev.real.max()),
                       "stable": bool(ev.real.max() < 0)}
@@ -485,6 +642,8 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     if hinf_d is not None:
         lin_fr["hinf"] = freq_response(*linear_loop(_lin_params(cfg, {}), Ku=Kh, Dr=Dh), om_lin)
     jw = 1j * om_lin
+    lin_fr["nominal_law_sampled"] = sampled_freq_response(_lin_params(cfg, {}), Ku, 0.0, dt,
+                                                          om_lin)
     lin_fr["targeted_dynamics"] = np.stack(
         [g["K_t"] / (jw**2 + g["C_t"] * jw + g["K_t"]),
          jw**2 * g["K_t"] / (jw**2 + g["C_t"] * jw + g["K_t"])], axis=1)
@@ -494,11 +653,22 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
         checks.append(("hinf", Kh, Dh))
     for name, K5, D5 in checks:
         G = freq_response(*linear_loop(_lin_params(cfg, {}), Ku=K5, Dr=D5), 2 * np.pi * f_sw)
+        Gs = sampled_freq_response(_lin_params(cfg, {}), K5, D5, dt, 2 * np.pi * f_sw)
         rel = np.abs(np.abs(G[:, 0]) - sweep[name]["disp_gain"]) / np.abs(G[:, 0])
+        rels = np.abs(np.abs(Gs[:, 0]) - sweep[name]["disp_gain"]) / np.abs(Gs[:, 0])
+        rela = np.abs(np.abs(Gs[:, 1]) - sweep[name]["acc_gain"]) / np.abs(Gs[:, 1])
         out["frequency_response"]["linear_check"][name] = {
             "disp_gain_linear": np.abs(G[:, 0]).tolist(),
             "acc_gain_linear": np.abs(G[:, 1]).tolist(),
-            "rel_diff_disp": rel.tolist(), "max_rel_diff_disp": float(rel.max())}
+            "disp_gain_sampled_linear": np.abs(Gs[:, 0]).tolist(),
+            "rel_diff_disp": rel.tolist(), "max_rel_diff_disp": float(rel.max()),
+            "rel_diff_disp_sampled": rels.tolist(),
+            "max_rel_diff_disp_sampled": float(rels.max()),
+            # within 0.5 Hz of the laws' wheel hop (7.70 Hz, time constant ~140 s) a 10 s
+            # sweep is not in steady state; elsewhere the sweep must match the sampled loop
+            "max_rel_diff_disp_sampled_off_wheel_hop": float(
+                rels[np.abs(f_sw - 48.39 / (2 * np.pi)) > 0.5].max()),
+            "max_rel_diff_acc_sampled": float(rela.max())}
 
     # ---------------- 5. Monte Carlo ---------------------------------------------------------
     t0 = time.perf_counter()
@@ -542,17 +712,37 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                       "max": float(v.max()), "n": int(v.size)} if v.size else None)
         mc_out["designs"][name] = st
         mc_raw[name] = sm
+    if hinf_d is not None:
+        hn = hinf_verified_norms(np.asarray(hinf_d.gain), np.stack([ms_s, ks_s, cs_s], 1), cfg)
+        mc_out["designs"]["hinf"]["hinf_norm_max_over_samples"] = float(hn.max())
+        mc_out["designs"]["hinf"]["certified_hinf_gamma"] = float(hinf_d.certified["hinf_gamma"])
+        mc_out["designs"]["hinf"]["certificate_holds_on_all_samples"] = bool(
+            hn.max() <= hinf_d.certified["hinf_gamma"])
     out["montecarlo"] = mc_out
     timings["montecarlo"] = time.perf_counter() - t0
     tick()
 
     # ---------------- results ---------------------------------------------------------------
     out["scenarios"] = [
-        _scenario("sine_nominal", cfg, dt, H, dict(cfg["plant"]), _sine_desc(cfg), m_nom),
+        _scenario("sine_nominal", cfg, dt, H, dict(cfg["plant"]), _sine_desc(cfg), m_nom,
+                  targeted_dynamics=targeted, law_states=law_states,
+                  initial_state={"plant": [0.0, 0.0, 0.0, 0.0], "zeta": 0.0,
+                                 "a_hat": list(a0_of(cfg)), "psi": 0.0, "theta": 0.0}),
         _scenario("sine_corner", cfg, dt, H, {**cfg["plant"], **CORNER}, _sine_desc(cfg),
                   corner_m, linearised=lin["corner"]),
+        _scenario("montecarlo_box", cfg, dtm, Hm,
+                  {**cfg["plant"], "ms": {"uniform": list(BOX["ms"])},
+                   "ks": {"uniform": list(BOX["ks"])}, "cs": {"uniform": list(BOX["cs"])}},
+                  _sine_desc(cfg),
+                  {name: {"fraction_diverged": st["fraction_diverged"],
+                          **{f"{k}_{q}": (st[k][q] if st[k] else None)
+                             for k in ("peak_force", "peak_defl", "rms_body_acc")
+                             for q in ("median", "p95", "max")}}
+                   for name, st in mc_out["designs"].items()},
+                  n_samples=N, sampler=mc_out["sampler"]),
     ]
     out["reported"] = REPORTED
+    out["reported_text"] = REPORTED_TEXT
     out["rho_table3"] = rho
     out["timings_s"] = timings
 
@@ -600,10 +790,13 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
              "acc_gain"))):
         fig, ax = plt.subplots(figsize=(6.5, 4))
         for key, G in lin_fr.items():
-            c = {"passive": colors["passive"], "nominal_law": "C3", "hinf": "C2",
-                 "targeted_dynamics": "k"}[key]
-            ax.loglog(fhz, np.abs(G[:, j]), color=c, ls="--" if key == "targeted_dynamics"
-                      else "-", lw=1.0, label=f"linear: {key}")
+            c, ls, lab = {
+                "passive": (colors["passive"], "-", "linear: passive"),
+                "nominal_law": ("C3", "-", "linear: both laws at the origin (u = Y a0 - K_D s)"),
+                "nominal_law_sampled": ("C1", ":", f"linear, sampled at dt = {dt:g} s: laws"),
+                "hinf": ("C2", "-", "linear: H-inf"),
+                "targeted_dynamics": ("k", "--", "targeted dynamics")}[key]
+            ax.loglog(fhz, np.abs(G[:, j]), color=c, ls=ls, lw=1.0, label=lab)
         mk = {"passive": "o", "adaptive": "s", "adaptive_robust": "x", "hinf": "^"}
         for name in sims:
             ax.loglog(f_sw, sweep[name][skey], mk[name], color=colors[name], ms=5, mfc="none",

@@ -274,8 +274,48 @@ def robust_bound(a_lo, a_hi, a0):
     Returns: scalar ``rho`` (same units as the vector norm of ``a``).
     """
     a_lo, a_hi, a0 = (jnp.asarray(v, dtype=jnp.result_type(float)) for v in (a_lo, a_hi, a0))
+    if not any(isinstance(v, jax.core.Tracer) for v in (a_lo, a_hi, a0)):
+        if not (a_lo.shape == a_hi.shape == a0.shape and a0.ndim == 1):
+            raise ValueError(f"a_lo, a_hi, a0 must be (p,) vectors of one shape, got "
+                             f"{a_lo.shape}, {a_hi.shape}, {a0.shape}")
+        if not bool(jnp.all(jnp.isfinite(a_lo) & jnp.isfinite(a_hi) & jnp.isfinite(a0))):
+            raise ValueError("a_lo, a_hi and a0 must be finite")
+        if bool(jnp.any(a_lo > a_hi)):
+            raise ValueError(f"a_lo must be <= a_hi elementwise, got {a_lo} > {a_hi}")
     half = jnp.maximum(jnp.abs(a_lo - a0), jnp.abs(a_hi - a0))
     return jnp.sqrt(jnp.sum(half * half))
+
+
+def _check_gain(name, value, *, lo=0.0, strict=True, hi=None, what="") -> None:
+    """Raise ``ValueError`` naming ``name`` if a concrete ``value`` is NaN/inf or outside
+    ``(lo, hi)`` (``[lo, hi)`` when not ``strict``). Traced values are skipped (``jit``)."""
+    if isinstance(value, jax.core.Tracer):
+        return
+    v = np.asarray(value, dtype=float)
+    bad = ~np.isfinite(v) | ((v <= lo) if strict else (v < lo))
+    if hi is not None:
+        bad |= v >= hi
+    if np.any(bad):
+        rng = f"{'(' if strict else '['}{lo}, {hi if hi is not None else 'inf'})"
+        raise ValueError(f"{name} must be finite and in {rng}{what}, got {value!r}")
+
+
+def _check_dt(dt) -> float:
+    dt = float(dt)
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive step in s (the simulator's), got {dt!r}")
+    return dt
+
+
+def _check_common(K_D, C_t, K_t, a0):
+    _check_gain("K_D", K_D, what=" N s/m")
+    _check_gain("C_t", C_t, what=" 1/s (the manifold filter must be stable)")
+    _check_gain("K_t", K_t, what=" 1/s^2")
+    a0 = np.asarray(a0, dtype=float)
+    if a0.shape[-1:] != (3,):
+        raise ValueError(f"a0 must have shape (3,) = [c0 N s/m, k0 N/m, m0 kg], got {a0.shape}")
+    _check_gain("a0", a0, strict=False, what=" ([c0, k0, m0] >= 0)")
+    _check_gain("a0[2] (nominal mass m0)", a0[..., 2], what=" kg")
 
 
 def _safe_norm(v, axis=0):
@@ -344,6 +384,9 @@ class SkyhookTarget:
         """
         from jax.scipy.linalg import expm as _expm
 
+        _check_gain("C_t", self.C_t, what=" 1/s")
+        _check_gain("K_t", self.K_t, what=" 1/s^2")
+        _check_gain("dt", dt, what=" s")
         A, B = self.matrices()
         # augmented [x, x', x0, x0'] with x0 linear over the step: exact FOH propagation
         M = jnp.zeros((4, 4)).at[:2, :2].set(A).at[:2, 2:3].set(B).at[2, 3].set(1.0)
@@ -401,9 +444,23 @@ class ModelReachingAdaptive:
     @classmethod
     def burkan2017(cls, dt, *, a0=(1345.0, 16434.0, 303.0), K_D=5000.0, Gamma=1.0,
                    C_t=1.67, K_t=1.44):
-        """Seed 003's gains (Eq. 40, spec/003 row 7) and Table 2 nominal ``a0``."""
+        """Seed 003's gains (Eq. 40, spec/003 row 7) and Table 2 nominal ``a0``.
+
+        ``Gamma``: scalar, ``(3,)`` diagonal or ``(3, 3)`` symmetric positive definite.
+        Raises ``ValueError`` naming the parameter when a gain is out of range.
+        """
+        dt = _check_dt(dt)
+        _check_common(K_D, C_t, K_t, a0)
         G = jnp.asarray(Gamma, float)
         G = G * jnp.eye(3) if G.ndim == 0 else (jnp.diag(G) if G.ndim == 1 else G)
+        Gn = np.asarray(G)
+        if Gn.shape[-2:] != (3, 3):
+            raise ValueError(f"Gamma must be a scalar, (3,) or (3, 3) (or S + (3, 3)), got "
+                             f"shape {Gn.shape}")
+        GnT = np.swapaxes(Gn, -1, -2)
+        if (not np.all(np.isfinite(Gn)) or not np.allclose(Gn, GnT)
+                or np.linalg.eigvalsh(0.5 * (Gn + GnT)).min() <= 0):
+            raise ValueError(f"Gamma must be finite, symmetric and positive definite, got {Gn}")
         return cls(K_D=jnp.asarray(K_D, float), Gamma=G, C_t=jnp.asarray(C_t, float),
                    K_t=jnp.asarray(K_t, float), a0=jnp.asarray(a0, float), dt=float(dt))
 
@@ -473,10 +530,25 @@ class AdaptiveRobust:
     def burkan2017(cls, dt, *, a0=(1345.0, 16434.0, 303.0), K_D=5000.0, rho=None, eps=0.01,
                    alpha=-2.0, beta=5.0, gamma=5.0, C_t=1.67, K_t=1.44, eta=1e-6,
                    robust="saturated"):
-        """Seed 003's gains (Eq. 40); ``rho`` from Table 3 via :func:`robust_bound` if None."""
+        """Seed 003's gains (Eq. 40); ``rho`` from Table 3 via :func:`robust_bound` if None.
+
+        Ranges (``ValueError`` naming the parameter otherwise): ``K_D, C_t, K_t, rho, eps,
+        eta > 0``; ``alpha < 0 < beta, gamma`` (spec/003 section 3: ``Phi`` is real only for
+        ``alpha < 0 < gamma``); ``robust`` in ``{"saturated", "smooth"}``.
+        """
+        dt = _check_dt(dt)
+        _check_common(K_D, C_t, K_t, a0)
         a0 = jnp.asarray(a0, float)
         if rho is None:
             rho = burkan2017_rho()
+        _check_gain("rho", rho, what=" (bound on ||a - a0||)")
+        _check_gain("eps", eps, what=" (boundary layer on ||Y^T s||)")
+        _check_gain("eta", eta, what=" (regulariser of da3)")
+        _check_gain("-alpha", -np.asarray(alpha, float), what=" (alpha must be < 0)")
+        _check_gain("beta", beta)
+        _check_gain("gamma", gamma)
+        if robust not in ("saturated", "smooth"):
+            raise ValueError(f"robust must be 'saturated' or 'smooth', got {robust!r}")
         v3 = lambda g: jnp.broadcast_to(jnp.asarray(g, float), (3,))  # noqa: E731
         return cls(K_D=jnp.asarray(K_D, float), C_t=jnp.asarray(C_t, float),
                    K_t=jnp.asarray(K_t, float), a0=a0, rho=jnp.asarray(rho, float),
