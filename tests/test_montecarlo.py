@@ -388,3 +388,68 @@ def test_sharded_run_equals_single_device():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                        timeout=120)
     assert r.returncode == 0 and "OK" in r.stdout, r.stderr[-3000:]
+
+
+_SIM_FN = """
+import jax, jax.numpy as jnp, numpy as np
+import jaxsusp
+from jaxsusp import controllers, metrics, presets, roads
+from jaxsusp import montecarlo as mc
+from jaxsusp.simulate import simulate
+from jaxsusp.delays import PerSample
+K = jnp.array([[-8000.0, -3000.0, 1000.0, 200.0]])
+def fn(p, keys):
+    plant = presets.build("quarter_it2_nonfragile", ms=p["ms"], mu=p["mu"])
+    w = jax.vmap(lambda k: roads.iso_road(k, 1e-3, 300, 15.0, "C").w)(keys)
+    res = simulate(plant, controllers.StateFeedback(K), w, dt=1e-3,
+                   input_delay=PerSample(p["tau"], max_seconds=0.05),
+                   actuator=controllers.actuator(2500.0))
+    return metrics.summary(res)
+params = mc.sample(0, {"ms": mc.Uniform(256.0, 384.0), "mu": mc.Uniform(35.0, 45.0),
+                       "tau": mc.Uniform(0.0, 0.05)}, 12)
+"""
+
+
+def test_sharded_simulation_is_bitwise_equal_in_float64():
+    code = textwrap.dedent("""
+        import os
+        os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    """) + _SIM_FN + textwrap.dedent("""
+        assert jax.device_count() == 2
+        one = mc.run(fn, params, chunk_size=12, key=1)
+        two = mc.run(fn, params, chunk_size=6, key=1, sharding=mc.batch_sharding())
+        assert one["rms_body_acc"].dtype == np.float64
+        for k in one:
+            np.testing.assert_array_equal(one[k], two[k], err_msg=k)
+        print("OK", float(one["rms_body_acc"].mean()))
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert r.returncode == 0 and "OK" in r.stdout, r.stderr[-3000:]
+
+
+def test_resume_after_sigkill(tmp_path):
+    """A sweep process killed by SIGKILL after three chunks resumes from its checkpoint and
+    ends with the same numbers as an uninterrupted run."""
+    ckpt = tmp_path / "ckpt"
+    killer = _SIM_FN + textwrap.dedent(f"""
+        import os, signal
+        def die(pr):
+            if pr.chunks_done == 3:
+                os.kill(os.getpid(), signal.SIGKILL)
+        mc.run(fn, params, chunk_size=2, key=1, checkpoint_dir={str(ckpt)!r}, progress=die)
+    """)
+    r = subprocess.run([sys.executable, "-c", killer], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == -9, (r.returncode, r.stderr[-2000:])
+    assert len(list(ckpt.glob("chunk_*.npz"))) == 3
+    ns: dict = {}
+    exec(_SIM_FN, ns)
+    mc_, fn, params = ns["mc"], ns["fn"], ns["params"]
+    seen = []
+    resumed = mc_.run(fn, params, chunk_size=2, key=1, checkpoint_dir=ckpt, progress=seen.append)
+    assert [s.computed for s in seen] == [False] * 3 + [True] * 3
+    fresh = mc_.run(fn, params, chunk_size=2, key=1)
+    for k in fresh:
+        np.testing.assert_array_equal(resumed[k], fresh[k], err_msg=k)
