@@ -14,8 +14,9 @@ What runs (``default_config``; ``--set plant.kr=16000`` gives variant P2):
 3. Fig. 2: |z_c''| and |phi''| frequency responses for the three masses, ISO 2631 bands.
 4. Figs. 3-4: bump responses at tau = 0, 20, 120 ms.
 5. Figs. 5-8: class-B random road at 45 km/h: RMS ratios J_i(tau)/J_i^o of the six outputs
-   over a dense tau grid times sampled masses, one batched simulation; the tau where the
-   ratios cross 1 and where samples diverge.
+   over a dense tau grid times sampled masses, one batched simulation per design (and for the
+   paper's printed |K| read as all-negative, a reference only); the tau where the ratios
+   cross 1, where samples diverge, and the exact delay margins.
 """
 from __future__ import annotations
 
@@ -51,12 +52,16 @@ def default_config(quick: bool) -> dict:
         "design": {
             "tau_bar": dm.PAPER["tau_bar"], "gamma": dm.PAPER["gamma"],
             "gamma2": dm.PAPER["gamma2"], "max_iter": 30,
-            # Step 5 / minimum gamma: methods run ("ccl", "eta"); quick mode: eta only
+            # Step 5 / minimum gamma: methods run ("ccl", "eta"); quick mode: CCL only, two
+            # steps from gamma = 12 (the paper point compares CCL and eta in both modes)
             "min_gamma_methods": ["ccl"] if quick else ["ccl", "eta"],
             "min_gamma_rtol": 0.1 if quick else 0.02,
             "min_gamma_max_solves": 2 if quick else 10,
-            # largest tau_bar at gamma = tau_search_gamma_factor * (min gamma at 20 ms)
+            # largest tau_bar with a design at gamma = factor x (min gamma at 20 ms). At the
+            # paper's gamma (above the passive norm) K = 0 qualifies for every tau_bar, so
+            # only a binding gamma makes the search meaningful; factor 0: the paper's gamma
             "tau_search": not quick, "tau_search_gamma_factor": 1.1, "tau_search_hi": 0.2,
+            "tau_search_rtol": 0.05, "tau_search_max_solves": 8,
             "min_gamma_start": 12.0 if quick else dm.PAPER["gamma"],
             "min_gamma_factor": 0.8,
             "n_eta": 4 if quick else 7, "n_eta_refine": 1 if quick else 4,
@@ -94,13 +99,19 @@ def _design_entry(name, res, d, cfg, *, search=None):
         gmin = None
     ver = dm.verify(cfg["plant"], des.gain, tau_bar=tau_bar,
                     gamma=des.certified["hinf_gamma"], gamma2=des.certified["gamma2"],
-                    n_tau=cfgv["n_tau"], n_omega=cfgv["n_omega"])
+                    masses=d.masses, n_tau=cfgv["n_tau"], n_omega=cfgv["n_omega"])
+    # RESULTS.md name: the largest delayed-loop norm over the (ms, tau) grid
+    ver["hinf_norm"] = ver["delayed_hinf_norm"]
+    ver["hinf_grid_note"] = ("[ms kg, tau s, ||T_z1w||_inf by frequency sweep] for ms in the "
+                             "three masses x tau in linspace(0, tau_bar, n_tau)")
+    # an infinite margin (no imaginary-axis crossing) is written as null in strict JSON
+    ver["delay_independent_stable"] = bool(np.isinf(ver["delay_margin"]))
     ver["max_lmi_eig"] = des.certificate.max_lmi_eig
     ver["hinf_below_certified"] = bool(ver["delayed_hinf_norm"] < des.certified["hinf_gamma"])
     if gmin is not None:
         ver["hinf_below_min_certified"] = bool(ver["delayed_hinf_norm"] < gmin)
-    A = np.asarray(plants.half_car(**cfg["plant"]).A)
-    ev = np.linalg.eigvals(A + np.asarray(plants.half_car(**cfg["plant"]).B_u) @ des.gain)
+    pl = plants.half_car(**cfg["plant"])
+    ev = np.linalg.eigvals(np.asarray(pl.A) + np.asarray(pl.B_u) @ des.gain)
     ver["spectral_abscissa_tau0"] = float(np.max(ev.real))
     ver["min_damping_tau0"] = float(np.min(-ev.real / np.abs(ev)))
     certified = dict(des.certified)
@@ -152,20 +163,34 @@ def _designs(cfg, progress):
         progress(1)
     tau_info = None
     if dc["tau_search"]:
-        g = best_min["certified"]["hinf_gamma"] * dc["tau_search_gamma_factor"]
+        fac = float(dc["tau_search_gamma_factor"])
+        g = best_min["certified"]["hinf_gamma"] * fac if fac > 0 else dc["gamma"]
         method = "ccl"
         tau, r, log = dm.max_tau_bar(gamma=g, gamma2=dc["gamma2"], tau_lo=dc["tau_bar"],
                                      tau_hi=dc["tau_search_hi"], method=method, data=d,
+                                     rtol=dc["tau_search_rtol"],
+                                     max_solves=dc["tau_search_max_solves"],
                                      max_iter=dc["max_iter"])
         entries.append(_design_entry("rsfc_max_tau_bar", r, d, cfg, search=log))
-        tau_info = {"gamma": g, "tau_bar_max": tau, "method": method,
-                    "searched_up_to": dc["tau_search_hi"], "log": log}
+        tau_info = {"gamma": g, "gamma2": dc["gamma2"], "tau_bar_max": tau, "method": method,
+                    "searched_up_to": dc["tau_search_hi"], "rtol": dc["tau_search_rtol"],
+                    "note": "largest tau_bar with a certified CCL design found by bisection; "
+                            "a failed attempt (max_iter / solver_error) is not a proof of "
+                            "infeasibility", "log": log}
         progress(1)
     return entries, comparison, tau_info, best_min
 
 
 # --------------------------------------------------------------------------------------
 # simulations
+#
+# Every simulation below is one batched `simulate` call with per-sample gain, sprung mass,
+# input delay and saturation, so each figure costs one compilation (the scan's compile time,
+# not the arithmetic, dominates on CPU for these batch sizes).
+
+
+def _masses(cfg):
+    return dm.masses(cfg["plant"]["ms"], cfg["uncertainty"]["spread"])
 
 
 def _plant(cfg, ms=None):
@@ -173,6 +198,18 @@ def _plant(cfg, ms=None):
     if ms is not None:
         p["ms"] = jnp.asarray(ms)
     return plants.half_car(**p)
+
+
+def _batch(cfg, K, ms, tau, u_max, w, *, save_every=0, block_size=None):
+    """One batched closed-loop run. ``K`` ``(B, 2, 8)`` [N per state unit], ``ms`` ``(B,)``
+    [kg], ``tau`` ``(B,)`` [s] (whole steps of ``dt``), ``u_max`` ``(B,)`` [N] (``inf``: linear
+    loop), ``w`` ``(n_steps, 2)`` shared or ``(B, n_steps, 2)`` [m/s]."""
+    u = jnp.asarray(u_max, dtype=float)[:, None] * jnp.ones((1, 2))
+    return simulate(_plant(cfg, np.asarray(ms, float)),
+                    controllers.StateFeedback(jnp.asarray(K, dtype=float)), w,
+                    dt=cfg["sim"]["dt"], input_delay=jnp.asarray(tau, dtype=float),
+                    actuator=controllers.actuator(u), save_every=save_every,
+                    block_size=block_size)
 
 
 def _bump_w(cfg, t):
@@ -186,205 +223,324 @@ def _bump_desc(cfg):
     b, p = cfg["bump"], cfg["plant"]
     return {"kind": "bump", "height": b["height"], "length": b["length"], "speed": b["speed"],
             "start": b["start"], "rear_lag_s": (p["a"] + p["b"]) / b["speed"],
-            "profile": "(h/2)(1 - cos(2 pi v (t - start)/l)), rear wheel (a+b)/v later; "
-                       "w = road velocity"}
+            "profile": "z_r = (h/2)(1 - cos(2 pi v (t - start)/l)) for 0 <= t - start <= l/v, "
+                       "rear wheel (a+b)/v later; the plant input is w = dz_r/dt (analytic)"}
 
 
 def _bump(cfg, designs, main):
-    """Bump at the configured delays for passive + every design (with saturation), and the
-    gen.-H2 check (linear loop, no saturation) for every design at tau in {0, tau_bar} and
-    the three masses."""
+    """Bump for passive + every design at the configured delays (saturated at ``u_max``), and
+    the gen.-H2 check of every design (linear loop) at the three masses x {0, tau_bar}: one
+    batch. Returns (scenarios, traces of passive and the main design)."""
     dt, sc = cfg["sim"]["dt"], cfg["sim"]
     t = roads.time_grid(dt, cfg["bump"]["horizon"])
     w = _bump_w(cfg, t)
     wnorm = float(np.sqrt(np.sum(np.asarray(w) ** 2) * dt))  # ||w||_2 [m/s s^0.5]
     delays = [float(x) for x in cfg["bump"]["delays"]]
-    plant = _plant(cfg)
-    act = controllers.actuator(sc["u_max"])
-    res_p = simulate(plant, controllers.Passive(2), w, dt=dt, save_every=sc["save_every"])
-    traces = {"t": np.asarray(res_p.t), "passive": res_p}
-    scen = []
-    mp = common.metrics_to_floats(metrics.summary(res_p))
+    ms0 = cfg["plant"]["ms"]
+    rows = [("passive", np.zeros((2, 8)), ms0, 0.0, np.inf)]
     for e in designs:
-        K = jnp.asarray(e["gain"])
-        res = simulate(plant, controllers.StateFeedback(K), w, dt=dt,
-                       input_delay=jnp.asarray(delays), actuator=act,
-                       save_every=sc["save_every"])
-        summ = metrics.summary(res)
-        for i, tau in enumerate(delays):
-            m = common.metrics_to_floats({k: v[i] for k, v in summ.items()})
-            scen.append({"name": f"bump_tau{int(round(tau * 1e3))}ms_{e['name']}",
-                         "disturbance": _bump_desc(cfg), "dt": dt,
-                         "horizon": cfg["bump"]["horizon"], "plant_params": cfg["plant"],
-                         "delay": {"kind": "fixed", "seconds": tau}, "u_max": sc["u_max"],
-                         "metrics": {"passive": mp, e["name"]: m}})
-        if e is main:
-            traces["main"] = res
-        # gen.-H2 bound on the bump: linear loop (no saturation), every mass x {0, tau_bar}
-        tb = e["certified"]["tau_bar"]
-        ms = np.repeat(np.asarray(dm.MASSES), 2)
-        taus = np.tile([0.0, tb], 3)
-        r2 = simulate(_plant(cfg, ms), controllers.StateFeedback(K), w, dt=dt,
-                      input_delay=jnp.asarray(taus))
-        # normalised as the design's z2 (nominal static tyre loads), as the certificate states
-        pk = np.asarray(r2.peak) / np.asarray(plant.bounds)[None]  # (6, 8)
-        z2peak = float(np.max(pk[:, 2:]))
-        e["verified"]["bump_z2_peak"] = z2peak
-        e["verified"]["bump_w_norm"] = wnorm
-        e["verified"]["bump_gamma2_bound"] = e["certified"]["gamma2"] * wnorm
-        e["verified"]["bump_gamma2_ok"] = bool(z2peak < e["certified"]["gamma2"] * wnorm)
-        e["verified"]["bump_energy_to_peak_ratio"] = z2peak / wnorm
+        K = np.asarray(e["gain"])
+        rows += [(e["name"], K, ms0, tau, sc["u_max"]) for tau in delays]
+    n_sat = len(rows)
+    for e in designs:
+        K = np.asarray(e["gain"])
+        rows += [(e["name"], K, m, tau, np.inf) for m in _masses(cfg)
+                 for tau in (0.0, e["certified"]["tau_bar"])]
+    K_b, ms_b, tau_b, um_b = (np.array([r[i] for r in rows]) for i in range(1, 5))
+    res = _batch(cfg, K_b, ms_b, tau_b, um_b, w, save_every=sc["save_every"])
+    summ = metrics.summary(res)
+    row_metrics = [common.metrics_to_floats({k: v[i] for k, v in summ.items()})
+                   for i in range(n_sat)]
+    scen = []
+    for j, tau in enumerate(delays):
+        m = {"passive": row_metrics[0]}
+        for i, e in enumerate(designs):
+            m[e["name"]] = row_metrics[1 + i * len(delays) + j]
+        scen.append({"name": f"bump_tau{int(round(tau * 1e3))}ms",
+                     "disturbance": _bump_desc(cfg), "dt": dt,
+                     "horizon": cfg["bump"]["horizon"], "plant_params": cfg["plant"],
+                     "delay": {"kind": "fixed", "seconds": tau}, "u_max": sc["u_max"],
+                     "metrics": m})
+    # gen.-H2 bound on the bump: z2 normalised as the design's (nominal static tyre loads)
+    bnd = np.asarray(_plant(cfg).bounds)
+    pk = np.asarray(res.peak)[n_sat:] / bnd[None]
+    for i, e in enumerate(designs):
+        z2 = float(np.max(pk[6 * i:6 * (i + 1), 2:]))
+        v = e["verified"]
+        v["bump_z2_peak"] = z2
+        v["bump_w_norm"] = wnorm
+        v["bump_gamma2_bound"] = e["certified"]["gamma2"] * wnorm
+        v["bump_gamma2_ok"] = bool(z2 < e["certified"]["gamma2"] * wnorm)
+        v["bump_energy_to_peak_ratio"] = z2 / wnorm
+        v["bump_gamma2_check"] = ("linear loop, ms in {%s} kg x tau in {0, tau_bar}"
+                                  % ", ".join(f"{m:.1f}" for m in _masses(cfg)))
+    i0 = 1 + designs.index(main) * len(delays)
+    traces = {"t": np.asarray(res.t), "names": res.output_names, "bounds": bnd,
+              "passive": {"z": np.asarray(res.z)[0], "u": np.asarray(res.u)[0]},
+              "main": {"z": np.asarray(res.z)[i0:i0 + len(delays)],
+                       "u": np.asarray(res.u)[i0:i0 + len(delays)]},
+              "delays": delays, "main_name": main["name"]}
     return scen, traces
 
 
-def _road(cfg, K):
-    """One batched run: tau grid x sampled masses, each mass sample with its own road
-    (the passive reference uses the same road and mass). Returns the scenario and arrays."""
-    rc, sc = cfg["road"], cfg["sim"]
-    dt = sc["dt"]
+def _crossing(taus, r):
+    """Smallest ``tau`` [s] at which the curve ``r(tau)`` reaches 1, linearly interpolated
+    between grid points (0 if ``r(0) >= 1``, ``None`` if it never does)."""
+    r = np.asarray(r, dtype=float)
+    above = np.where(~(r < 1.0))[0]  # inf/nan (diverged) count as above
+    if not above.size:
+        return None
+    i = int(above[0])
+    if i == 0 or not np.isfinite(r[i]):
+        return float(taus[i])
+    return float(taus[i - 1] + (1.0 - r[i - 1]) / (r[i] - r[i - 1]) * (taus[i] - taus[i - 1]))
+
+
+def _road_inputs(cfg):
+    rc, dt = cfg["road"], cfg["sim"]["dt"]
     n_tau, n_mass = int(rc["n_tau"]), int(rc["n_mass"])
     taus = np.linspace(0.0, rc["tau_max"], n_tau)
-    rng = np.random.default_rng(cfg.get("seed", 0))
-    ms = rng.uniform(dm.MASSES[0], dm.MASSES[2], n_mass)
-    t = roads.time_grid(dt, rc["horizon"])
-    n_steps = int(t.shape[0])
+    ms_lo, _, ms_hi = _masses(cfg)
+    rng = np.random.default_rng(int(cfg.get("seed", 0)))
+    ms = rng.uniform(ms_lo, ms_hi, n_mass)
+    n_steps = int(roads.time_grid(dt, rc["horizon"]).shape[0])
     keys = jax.random.split(jax.random.key(int(cfg.get("seed", 0))), n_mass)
     p = cfg["plant"]
     w, _ = roads.half_car_iso_road(keys, dt, n_steps, rc["speed"], rc["road_class"], p["a"],
                                    p["b"], method=rc["method"], init=rc["init"])
-    w = jnp.moveaxis(w, -1, 0)  # (n_mass, n_steps, 2)
-    res_p = simulate(_plant(cfg, ms), controllers.Passive(2), w, dt=dt)
-    mp = metrics.summary(res_p)
-    # one batch of 2 * n_tau * n_mass samples: [saturated | linear] x tau x mass (tau-major).
-    # A saturated loop around this open-loop-stable plant stays bounded (limit cycle) past
-    # the delay margin, so divergence is read from the linear half (u_max = inf).
+    return taus, ms, jnp.moveaxis(w, -1, 0)  # w: (n_mass, n_steps, 2)
+
+
+def _road_desc(cfg):
+    rc, p = cfg["road"], cfg["plant"]
+    return {"kind": "iso8608", "road_class": rc["road_class"],
+            "G_q_n0": float(roads.iso_gq(rc["road_class"])), "n0": 0.1, "n00": 0.011,
+            "speed": rc["speed"], "seed": int(cfg.get("seed", 0)), "method": rc["method"],
+            "init": rc["init"],
+            "noise": "omega_k ~ N(0, 1/(2 dt)) (one-sided unit PSD); "
+                     "keys = jax.random.split(jax.random.key(seed), n_mass), one road per "
+                     "mass sample, shared by every delay and by the passive reference",
+            "rear_lag_s": (p["a"] + p["b"]) / rc["speed"]}
+
+
+def _road(cfg, gains):
+    """Class-B road, tau grid x sampled masses, for the passive car and every gain in
+    ``gains`` (name -> K ``(2, 8)``). Per gain one batched run of ``2 n_tau n_mass`` samples,
+    ``[u_max saturated | linear] x tau x ms`` (tau-major); a saturated loop around this
+    open-loop-stable plant stays bounded past its delay margin (a limit cycle), so divergence
+    is read from the linear half. Same batch shape for every gain: one compilation."""
+    rc, sc = cfg["road"], cfg["sim"]
+    taus, ms, w = _road_inputs(cfg)
+    n_tau, n_mass = taus.size, ms.size
+    half = n_tau * n_mass
     ms_b = np.tile(ms, 2 * n_tau)
     tau_b = np.tile(np.repeat(taus, n_mass), 2)
-    umax_b = np.repeat([sc["u_max"], np.inf], n_tau * n_mass)
+    um_b = np.repeat([sc["u_max"], np.inf], half)
     w_b = jnp.tile(w, (2 * n_tau, 1, 1))
-    act = controllers.actuator(jnp.asarray(umax_b)[:, None] * jnp.ones((1, 2)))
-    t0 = time.perf_counter()
-    res = simulate(_plant(cfg, ms_b), controllers.StateFeedback(jnp.asarray(K)), w_b, dt=dt,
-                   input_delay=jnp.asarray(tau_b), actuator=act)
-    sim_s = time.perf_counter() - t0
-    m = metrics.summary(res)
-    half = n_tau * n_mass
-    ratios, ratios_lin = {}, {}
-    for o in OUTPUTS:
-        rr = np.asarray(m[f"rms_{o}"]) / np.tile(np.asarray(mp[f"rms_{o}"]), 2 * n_tau)
-        ratios[o] = rr[:half].reshape(n_tau, n_mass)
-        ratios_lin[o] = rr[half:].reshape(n_tau, n_mass)
-    div = np.asarray(m["diverged"])[half:].reshape(n_tau, n_mass)
-    crossing = {}
-    for o, r in ratios.items():
-        worst = np.max(np.where(np.isfinite(r), r, np.inf), axis=1)
-        above = np.where(worst >= 1.0)[0]
-        crossing[o] = float(taus[above[0]]) if above.size else None
-    crossing_lin = {}
-    for o, r in ratios_lin.items():
-        worst = np.max(np.where(np.isfinite(r), r, np.inf), axis=1)
-        above = np.where(worst >= 1.0)[0]
-        crossing_lin[o] = float(taus[above[0]]) if above.size else None
-    div_tau = np.where(div.any(axis=1))[0]
-    scen = {
-        "name": "random_road_tau_sweep",
-        "disturbance": {"kind": "iso8608", "road_class": rc["road_class"],
-                        "G_q_n0": float(roads.iso_gq(rc["road_class"])), "n0": 0.1,
-                        "n00": 0.011, "speed": rc["speed"], "seed": int(cfg.get("seed", 0)),
-                        "method": rc["method"], "init": rc["init"],
-                        "noise": "omega_k ~ N(0, 1/(2 dt)) (one-sided unit PSD), "
-                                 "jax.random.split(key(seed), n_mass), one road per mass",
-                        "rear_lag_s": (p["a"] + p["b"]) / rc["speed"]},
-        "dt": dt, "horizon": rc["horizon"], "plant_params": cfg["plant"],
-        "sampled": {"ms": {"dist": "uniform", "range": [dm.MASSES[0], dm.MASSES[2]],
-                           "n": n_mass, "rng": "numpy default_rng(seed)"}},
-        "delay": {"kind": "fixed per sample", "grid_seconds": taus.tolist()},
-        "u_max": sc["u_max"], "n_samples": int(2 * n_tau * n_mass), "sim_seconds": sim_s,
-        "batch": "[u_max = 1500 N saturated | linear] x tau grid x sampled ms, one simulate call",
-        "metrics": {
-            "rms_ratio_mean": {o: np.mean(r, axis=1).tolist() for o, r in ratios.items()},
-            "rms_ratio_max": {o: np.max(r, axis=1).tolist() for o, r in ratios.items()},
-            "ratio_crosses_1_at_tau": crossing,
-            "rms_ratio_mean_linear": {o: np.mean(np.where(np.isfinite(r), r, np.nan), axis=1)
-                                      .tolist() for o, r in ratios_lin.items()},
-            "ratio_crosses_1_at_tau_linear": crossing_lin,
-            "diverged_fraction_linear": div.mean(axis=1).tolist(),
-            "first_divergence_tau_linear": float(taus[div_tau[0]]) if div_tau.size else None,
-            "passive": {f"rms_{o}": float(np.mean(np.asarray(mp[f"rms_{o}"]))) for o in OUTPUTS},
-        },
-    }
-    return scen, taus, ms, ratios, div
+    bs = rc.get("block_size") or None
+
+    def run(K):
+        K_b = np.broadcast_to(np.asarray(K, float), (2 * half, 2, 8))
+        t0 = time.perf_counter()
+        m = metrics.summary(_batch(cfg, K_b, ms_b, tau_b, um_b, w_b, block_size=bs))
+        return {k: np.asarray(v) for k, v in m.items()}, time.perf_counter() - t0
+
+    mp, sp = run(np.zeros((2, 8)))
+    J0 = {o: mp[f"rms_{o}"][:n_mass] for o in OUTPUTS}  # passive, per mass sample
+    out = {"taus": taus, "ms": ms, "ratios": {}, "diverged": {}, "margins": {},
+           "sim_seconds": {"passive": sp}}
+    scen = []
+    for name, K in gains.items():
+        m, secs = run(K)
+        out["sim_seconds"][name] = secs
+        ratios = {o: (m[f"rms_{o}"] / np.tile(J0[o], 2 * n_tau)).reshape(2, n_tau, n_mass)
+                  for o in OUTPUTS}
+        div = m["diverged"].reshape(2, n_tau, n_mass)
+        out["ratios"][name], out["diverged"][name] = ratios, div
+        summ = {}
+        for lab, h in (("", 0), ("_linear", 1)):
+            anyd = div[h].any(axis=1)
+            # a delay with any diverged sample has no mean: reported unstable (None), not averaged
+            mean = {o: np.where(anyd, np.inf, np.mean(np.where(div[h], 0.0, r[h]), axis=1))
+                    for o, r in ratios.items()}
+            worst = {o: np.where(anyd, np.inf, np.max(np.where(div[h], 0.0, r[h]), axis=1))
+                     for o, r in ratios.items()}
+            summ[f"rms_ratio_mean{lab}"] = {o: v.tolist() for o, v in mean.items()}
+            summ[f"rms_ratio_max{lab}"] = {o: v.tolist() for o, v in worst.items()}
+            summ[f"ratio_mean_crosses_1_at_tau{lab}"] = {o: _crossing(taus, v)
+                                                          for o, v in mean.items()}
+            summ[f"ratio_max_crosses_1_at_tau{lab}"] = {o: _crossing(taus, v)
+                                                         for o, v in worst.items()}
+            summ[f"diverged_fraction{lab}"] = div[h].mean(axis=1).tolist()
+            first = np.where(anyd)[0]
+            summ[f"first_divergence_tau{lab}"] = float(taus[first[0]]) if first.size else None
+        # exact stability (not the simulator's |x| > bound flag, which misses slow growth
+        # within the horizon): the first imaginary-axis crossing at the three masses
+        margins = {}
+        for mm in _masses(cfg):
+            mat = dm.physical_matrices({**cfg["plant"], "ms": float(mm)},
+                                       uncertain_output=False)
+            try:
+                margins[f"{mm:.1f}"] = float(an.delay_margin(mat["A"], mat["B2"], K))
+            except ValueError:  # unstable already at tau = 0
+                margins[f"{mm:.1f}"] = 0.0
+        mmin = min(margins.values())
+        summ["delay_margin_exact_by_mass"] = margins
+        out["margins"][name] = mmin
+        unst = np.where(taus >= mmin)[0]
+        summ["first_grid_tau_beyond_exact_margin"] = float(taus[unst[0]]) if unst.size else None
+        sel = taus <= 0.02 + 1e-12
+        summ["all_six_below_1_at_tau_le_20ms"] = bool(all(
+            np.all(ratios[o][0][sel] < 1.0) for o in OUTPUTS))
+        summ["outputs_not_below_1_at_tau_le_20ms"] = [
+            o for o in OUTPUTS if not np.all(ratios[o][0][sel] < 1.0)]
+        scen.append({
+            "name": f"random_road_tau_sweep_{name}", "design": name,
+            "disturbance": _road_desc(cfg), "dt": sc["dt"], "horizon": rc["horizon"],
+            "plant_params": cfg["plant"],
+            "sampled": {"ms": {"dist": "uniform", "range": [float(_masses(cfg)[0]),
+                                                             float(_masses(cfg)[2])],
+                               "n": int(n_mass), "rng": "numpy default_rng(seed).uniform",
+                               "values": ms.tolist()}},
+            "delay": {"kind": "fixed per sample (simulate input_delay array)",
+                      "grid_seconds": taus.tolist(), "rounding": "whole steps of dt"},
+            "u_max": sc["u_max"], "n_samples": int(2 * half), "sim_seconds": secs,
+            "batch": "[u_max saturated | linear] x tau grid x sampled ms, one simulate call; "
+                     "ratios J_i(tau)/J_i^o against the passive car on the same road and mass",
+            "metrics": {"passive": {f"rms_{o}": float(np.mean(J0[o])) for o in OUTPUTS},
+                        name: summ}})
+    return scen, out
 
 
 # --------------------------------------------------------------------------------------
-# figures
+# figures (one colour per design, everywhere; line style = delay; shade = sprung mass)
+
+_COLOURS = {"rsfc_paper_point_ccl": "C0", "rsfc_paper_point_eta": "C1",
+            "rsfc_min_gamma_ccl": "C2", "rsfc_min_gamma_eta": "C3", "rsfc_max_tau_bar": "C4",
+            "printed_K_all_negative": "0.5"}
+_DELAY_LS = ("-", "--", "-.", ":")
+_LABELS = {"body_acc": ("heave acceleration z_c''", "m/s^2"),
+           "pitch_acc": ("pitch acceleration phi''", "rad/s^2"),
+           "defl_front": ("front suspension deflection", "m"),
+           "defl_rear": ("rear suspension deflection", "m"),
+           "tyre_load_front": ("front tyre load ratio F_radio,f", "-"),
+           "tyre_load_rear": ("rear tyre load ratio F_radio,r", "-"),
+           "force_front": ("front actuator force u_f", "N"),
+           "force_rear": ("rear actuator force u_r", "N")}
 
 
-def _fig_freq(cfg, K, tau_bar, out_dir):
+def _colour(name):
+    return _COLOURS.get(name, "C5")
+
+
+def _shade(colour, k):
+    """``k`` in {0, 1, 2}: lighter, as is, darker (the three sprung masses)."""
+    from matplotlib.colors import to_rgb
+
+    c = np.asarray(to_rgb(colour))
+    return tuple((c + (1 - c) * 0.5) if k == 0 else (c * 0.55 if k == 2 else c))
+
+
+def _fig_freq(cfg, main, out_dir):
     import matplotlib.pyplot as plt
 
+    K, tau_bar = np.asarray(main["gain"]), main["certified"]["tau_bar"]
     f = np.geomspace(0.1, 30, 600)
     om = 2 * np.pi * f
-    pl = _plant(cfg, np.asarray(dm.MASSES))
-    fig, axs = plt.subplots(1, 2, figsize=(11, 4))
+    mss = _masses(cfg)
+    pl = _plant(cfg, np.asarray(mss))
+    fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
     for j, (o, band) in enumerate((("body_acc", (4, 8)), ("pitch_acc", (1, 2)))):
         ax = axs[j]
-        for lab, KK, tau, ls in (("passive", np.zeros((2, 8)), 0.0, ":"),
-                                 ("RSFC tau=0", K, 0.0, "-"),
-                                 (f"RSFC tau={tau_bar * 1e3:.0f} ms", K, tau_bar, "--")):
+        ax.axvspan(*band, color="0.9", zorder=0, label=f"ISO 2631 band {band[0]}-{band[1]} Hz")
+        for lab, KK, tau, colour, ls in (("passive", np.zeros((2, 8)), 0.0, "k", ":"),
+                                         ("RSFC, tau = 0", K, 0.0, _colour(main["name"]), "-"),
+                                         (f"RSFC, tau = {tau_bar * 1e3:.0f} ms", K, tau_bar,
+                                          _colour(main["name"]), "--")):
             T = np.asarray(metrics.closed_loop_frequency_response(pl, jnp.asarray(KK), om,
                                                                  input_delay=tau, outputs=(o,)))
-            mag = np.linalg.norm(T[:, :, 0, :], axis=-1)  # (3 masses, F): row 2-norm
-            for i, ms in enumerate(dm.MASSES):
-                ax.loglog(f, mag[i], ls, color=f"C{i}", label=f"{lab}, ms={ms:.1f}")
-        ax.axvspan(*band, color="0.85", zorder=0)
+            mag = np.linalg.norm(T[:, :, 0, :], axis=-1)  # (3 masses, F): |row| over both wheels
+            for i, ms in enumerate(mss):
+                c = _shade(colour, i) if colour != "k" else str(0.6 - 0.3 * i)
+                ax.loglog(f, mag[i], ls=ls, color=c, lw=1.3, label=f"{lab}, m_s = {ms:.1f} kg")
+        name, unit = _LABELS[o]
         ax.set_xlabel("frequency [Hz]")
-        ax.set_ylabel(f"|{o}| / |w| [{'m/s^2' if j == 0 else 'rad/s^2'} per m/s]")
-        ax.set_title(f"{o} (ISO 2631 band {band[0]}-{band[1]} Hz shaded)")
-    axs[0].legend(fontsize=6)
+        ax.set_ylabel(f"|{name}| / |road velocity| [{unit} per m/s]")
+        ax.set_title(f"Fig. 2{'ab'[j]}: {name}")
+        ax.grid(True, which="both", lw=0.3)
+    axs[1].legend(fontsize=7, loc="lower center", ncol=1)
+    fig.suptitle(f"Frequency response, passive vs RSFC ({main['name']}, "
+                 f"gamma = {main['certified']['hinf_gamma']:.2f})", fontsize=10)
     return common.save_figure(fig, out_dir / "freq_response.png")
 
 
 def _fig_bump(traces, cfg, out_dir):
     import matplotlib.pyplot as plt
 
-    t = traces["t"]
-    rp, rm = traces["passive"], traces["main"]
-    names = rp.output_names
-    bnd = np.asarray(rp.bounds)
-    fig, axs = plt.subplots(4, 2, figsize=(11, 11), sharex=True)
+    t, names, bnd = traces["t"], traces["names"], traces["bounds"]
+    colour = _colour(traces["main_name"])
+    fig, axs = plt.subplots(4, 2, figsize=(12, 12), sharex=True)
     for k, o in enumerate(names):
         ax = axs.flat[k]
         scale = 1.0 / bnd[k] if "tyre" in o else 1.0
         if "force" not in o:
-            ax.plot(t, np.asarray(rp.z)[:, k] * scale, "k:", label="passive")
-        for i, tau in enumerate(cfg["bump"]["delays"]):
-            ax.plot(t, np.asarray(rm.z)[i, :, k] * scale, label=f"tau={tau * 1e3:.0f} ms")
-        ax.set_title(o + (" ratio" if "tyre" in o else ""))
+            ax.plot(t, traces["passive"]["z"][:, k] * scale, color="k", ls=":", label="passive")
+        for i, tau in enumerate(traces["delays"]):
+            ax.plot(t, traces["main"]["z"][i, :, k] * scale, color=colour,
+                    ls=_DELAY_LS[i % 4], lw=1.5 if i == 0 else 1.1,
+                    label=f"RSFC, tau = {tau * 1e3:.0f} ms")
+        name, unit = _LABELS[o]
+        ax.set_ylabel(f"{name} [{unit}]", fontsize=8)
         if "force" in o:
-            ax.axhline(cfg["sim"]["u_max"], color="r", lw=0.5)
-            ax.axhline(-cfg["sim"]["u_max"], color="r", lw=0.5)
-    axs.flat[0].legend(fontsize=7)
+            for s in (1, -1):
+                ax.axhline(s * cfg["sim"]["u_max"], color="r", lw=0.6,
+                           label="u_max" if s == 1 else None)
+        if "tyre" in o:
+            for s in (1, -1):
+                ax.axhline(s, color="r", lw=0.6, label="F_radio = 1" if s == 1 else None)
+        ax.grid(True, lw=0.3)
+        ax.legend(fontsize=6, loc="upper right")
     for ax in axs[-1]:
-        ax.set_xlabel("t [s]")
+        ax.set_xlabel("time t [s]")
+    b = cfg["bump"]
+    fig.suptitle(f"Figs. 3-4: bump h = {b['height']} m, l = {b['length']} m, "
+                 f"v = {b['speed']} m/s from t = {b['start']} s ({traces['main_name']})",
+                 fontsize=10)
     return common.save_figure(fig, out_dir / "bump_response.png")
 
 
-def _fig_road(taus, ratios, div, out_dir):
+def _fig_road(road, cfg, out_dir):
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(2, 3, figsize=(12, 6), sharex=True)
-    for ax, (o, r) in zip(axs.flat, ratios.items()):
-        rr = np.where(np.isfinite(r), r, np.nan)
-        ax.fill_between(taus * 1e3, np.nanmin(rr, 1), np.nanmax(rr, 1), alpha=0.3)
-        ax.plot(taus * 1e3, np.nanmean(rr, 1), "o-", ms=3)
+    taus = road["taus"] * 1e3
+    margins = road["margins"]  # exact, worst of the three masses [s]
+    fig, axs = plt.subplots(2, 3, figsize=(13, 7), sharex=True)
+    for ax, o in zip(axs.flat, OUTPUTS):
+        for name, ratios in road["ratios"].items():
+            r, div = ratios[o][0], road["diverged"][name][0]
+            r = np.where(div, np.nan, r)
+            c = _colour(name)
+            ax.fill_between(taus, np.nanmin(r, 1), np.nanmax(r, 1), color=c, alpha=0.15, lw=0)
+            mg = margins.get(name, np.inf)
+            ax.plot(taus, np.nanmean(r, 1), "o-", ms=2.5, color=c, lw=1.2,
+                    label=name + (" (no delay margin)" if np.isinf(mg)
+                                  else f" (delay margin {mg * 1e3:.0f} ms)"))
+            if mg <= taus[-1] / 1e3:
+                ax.axvline(mg * 1e3, color=c, ls="--", lw=0.8)
         ax.axhline(1.0, color="k", lw=0.7)
-        ax.set_yscale("log")
-        ax.set_title(f"J({o}) / J_passive")
-        if div.any():
-            ax.axvline(taus[np.where(div.any(1))[0][0]] * 1e3, color="r", ls="--", lw=0.7)
+        ax.axvline(120, color="r", ls=":", lw=0.8, label="paper: unstable near 0.12 s")
+        name, _ = _LABELS[o]
+        ax.set_title(name, fontsize=9)
+        ax.set_ylabel("J(tau) / J_passive [-]", fontsize=8)
+        ax.grid(True, lw=0.3)
     for ax in axs[-1]:
         ax.set_xlabel("input delay tau [ms]")
+    axs.flat[0].legend(fontsize=6)
+    rc = cfg["road"]
+    fig.suptitle(f"Figs. 5-8: RMS ratios, ISO class {rc['road_class']} road at "
+                 f"{rc['speed'] * 3.6:.0f} km/h, u_max = {cfg['sim']['u_max']:.0f} N; "
+                 f"line = mean, band = min-max over {road['ms'].size} sampled m_s; "
+                 "dashed vertical: exact delay margin (worst m_s)", fontsize=9)
     return common.save_figure(fig, out_dir / "rms_ratios.png")
 
 
@@ -401,30 +557,34 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     res = common.results_skeleton(NAME, PAPER, quick=cfg.get("quick", False),
                                   seed=cfg.get("seed", 0))
     pl = _plant(cfg)
+    mss = _masses(cfg)
     res["plant"] = {"model": "half_car", "params": cfg["plant"],
                     "output_names": list(pl.output_names),
                     "bounds": np.asarray(pl.bounds).tolist(),
                     "uncertainty": {"kind": "norm-bounded 1/ms", **cfg["uncertainty"],
-                                    "ms_range": [dm.MASSES[0], dm.MASSES[2]]},
-                    "passive_hinf_norm_max_over_ms": dm.robust_passive_norm(cfg["plant"])}
+                                    "ms_range": [mss[0], mss[2]]},
+                    "passive_hinf_norm_max_over_ms": dm.robust_passive_norm(cfg["plant"],
+                                                                            masses=mss)}
+    timing = {}  # [wall, cpu] seconds per stage
+    t0, c0 = time.perf_counter(), time.process_time()
     entries, comparison, tau_info, main = _designs(cfg, progress)
+    timing["designs"] = [time.perf_counter() - t0, time.process_time() - c0]
     res["designs"] = entries
     res["method_comparison"] = comparison
     res["max_tau_bar"] = tau_info
+    t0, c0 = time.perf_counter(), time.process_time()
     scen, traces = _bump(cfg, entries, main)
+    timing["bump"] = [time.perf_counter() - t0, time.process_time() - c0]
     progress(1)
-    road, taus, ms, ratios, div = _road(cfg, main["gain"])
-    road["design"] = main["name"]
-    roads_all = [road]
-    for e in entries:  # the other minimum-gamma designs, for the method comparison
-        if e["name"].startswith("rsfc_min_gamma") and e is not main:
-            r2 = _road(cfg, e["gain"])[0]
-            r2["design"] = e["name"]
-            r2["name"] = f"random_road_tau_sweep_{e['name']}"
-            roads_all.append(r2)
+    # road sweep: every design (the main one first) and, as a reference only, the paper's
+    # printed |K| read as all entries negative (spec §9.3)
+    gains = {main["name"]: main["gain"], **{e["name"]: e["gain"] for e in entries},
+             "printed_K_all_negative": -PAPER_ABS_K}
+    t0, c0 = time.perf_counter(), time.process_time()
+    road_scen, road = _road(cfg, gains)
+    timing["road"] = [time.perf_counter() - t0, time.process_time() - c0]
     progress(1)
-    res["scenarios"] = scen + roads_all
-    # paper's printed |K| read as "all entries negative": the one sign pattern spec §9 tried
+    res["scenarios"] = scen + road_scen
     Kneg = -PAPER_ABS_K
     pp = {}
     for label, params in (("P1", cfg["plant"]), ("P2", {**cfg["plant"], "kr": 16000.0})):
@@ -436,32 +596,53 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     res["reported"] = {
         "rsfc_paper_point": {"hinf_gamma": 28.2843, "gamma2": 26.4537, "tau_bar": 0.02,
                              "abs_gain": PAPER_ABS_K.tolist(),
+                             "gain_note": "printed |K| (signs lost in the scrape), SI",
                              "instability_near_tau": 0.12,
                              "rms_ratios_below_1_for_tau_below": 0.12},
         "printed_gain_all_negative_delay_margin": pp,
     }
-    figs = [_fig_freq(cfg, np.asarray(main["gain"]), main["certified"]["tau_bar"], out_dir),
-            _fig_bump(traces, cfg, out_dir), _fig_road(taus, ratios, div, out_dir)]
+    # the same paper numbers under the names of the designs made at the paper's point
+    for m in ("ccl", "eta"):
+        res["reported"][f"rsfc_paper_point_{m}"] = res["reported"]["rsfc_paper_point"]
+    t0, c0 = time.perf_counter(), time.process_time()
+    figs = [_fig_freq(cfg, main, out_dir), _fig_bump(traces, cfg, out_dir),
+            _fig_road(road, cfg, out_dir)]
+    timing["figures"] = [time.perf_counter() - t0, time.process_time() - c0]
     progress(1)
     res["figures"] = figs
     res["main_design"] = main["name"]
-    res["targets"] = _targets(res, taus, ratios)
+    res["targets"] = _targets(res)
+    res["timing_seconds"] = timing
     res["run_seconds"] = time.perf_counter() - t_all
     progress(1)
     return res
 
 
-def _targets(res, taus, ratios):
+def _targets(res):
     ok_h = all(e["verified"]["delayed_hinf_norm"] < e["certified"]["hinf_gamma"]
                for e in res["designs"])
-    sel = taus <= 0.02 + 1e-12
-    ok_r = all(bool(np.all(r[sel] < 1.0)) for r in ratios.values())
+    roads_ = {s["design"]: s["metrics"][s["design"]] for s in res["scenarios"]
+              if s["name"].startswith("random_road")}
+    # every CCL attempt (the design itself and every step of the gamma / tau_bar searches)
+    its, secs = [], []
+    for e in res["designs"]:
+        if e["solver"]["method"] == "ccl":
+            its.append(e["solver"]["ccl_iterations"])
+            for a in e.get("search") or []:
+                its.append(a["iterations"])
+        secs.append(e["solver"]["max_lmi_solve_seconds"])
+        secs += [a.get("max_lmi_seconds") for a in e.get("search") or []]
+    secs = [s for s in secs if s is not None and np.isfinite(s)]
+    main = res["main_design"]
     return {"verified_hinf_below_certified_all_designs": ok_h,
-            "rms_ratios_below_1_at_tau_le_20ms": ok_r,
-            "max_ccl_iterations": max((e["solver"]["ccl_iterations"] or 0)
-                                      for e in res["designs"]),
-            "max_lmi_solve_seconds": max(e["solver"]["max_lmi_solve_seconds"]
-                                         for e in res["designs"])}
+            "rms_ratios_below_1_at_tau_le_20ms": {k: v["all_six_below_1_at_tau_le_20ms"]
+                                                  for k, v in roads_.items()},
+            "rms_ratios_below_1_at_tau_le_20ms_main": roads_[main][
+                "all_six_below_1_at_tau_le_20ms"],
+            "max_ccl_iterations_per_gamma": max(its) if its else None,
+            "ccl_iterations_le_30": bool(its) and max(its) <= 30,
+            "max_lmi_solve_seconds": max(secs) if secs else None,
+            "lmi_solve_under_5s": bool(secs) and max(secs) < 5.0}
 
 
 def summary_rows(res: dict) -> list[dict]:

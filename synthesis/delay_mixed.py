@@ -64,7 +64,7 @@ from synthesis.lmi import (Design, LMIProblem, Scaling, SynthesisError,
 __all__ = [
     "PAPER", "DelayData", "problem_data", "theorem1_blocks", "analysis_problem", "analyse",
     "synthesize", "minimise_gamma", "max_tau_bar", "verify", "robust_passive_norm",
-    "MASSES",
+    "MASSES", "masses",
 ]
 
 PAPER = {"tau_bar": 0.02, "gamma": 28.2843, "gamma2": 26.4537}
@@ -103,6 +103,12 @@ class DelayData:
     E2: np.ndarray
     scaling: Scaling
     params: dict
+    spread: float = 0.1
+
+    @property
+    def masses(self) -> tuple[float, float, float]:
+        """Edge, nominal and edge sprung mass [kg] the certificate covers."""
+        return masses(self.params["ms"], self.spread)
 
     def gain_to_physical(self, K_scaled) -> np.ndarray:
         """``(2, 8)`` gain [N per state unit] of ``u = K x``."""
@@ -110,6 +116,16 @@ class DelayData:
 
     def gain_to_scaled(self, K) -> np.ndarray:
         return self.scaling.gain_to_scaled(K)
+
+
+def masses(ms: float = 500.0, spread: float = 0.1) -> tuple[float, float, float]:
+    """``(ms / (1 + spread), ms, ms / (1 - spread))`` [kg]: the masses at ``F = +1, 0, -1``
+    of the ``1/ms`` uncertainty (Fig. 2's 454.5 / 500 / 555.6 kg for the defaults)."""
+    if not (0 <= spread < 1):
+        raise ValueError(f"spread must be in [0, 1), got {spread!r}")
+    if not ms > 0:
+        raise ValueError(f"ms must be > 0 kg, got {ms!r}")
+    return (ms / (1 + spread), float(ms), ms / (1 - spread))
 
 
 def _params(params: Mapping | None) -> dict:
@@ -161,7 +177,8 @@ def problem_data(params: Mapping | None = None, *, spread: float = 0.1,
     ne = np.linalg.norm(np.hstack([E1, E2]))
     s = math.sqrt(ne / nh) if nh > 0 and ne > 0 else 1.0
     return DelayData(A=A, B1=B1, B2=B2, C1=C1, D1=D1, C2=C2, D2=D2, H=H * s, Hz=Hz * s,
-                     E1=E1 / s, E2=E2 / s, scaling=sc, params=_params(params))
+                     E1=E1 / s, E2=E2 / s, scaling=sc, params=_params(params),
+                     spread=float(spread))
 
 
 def _check_point(tau_bar, gamma=None, gamma2=None):
@@ -356,7 +373,7 @@ class SynthesisResult:
 def _make_design(d, Ks, cert, bounds, *, tau_bar, gamma, method, iterations, seconds, extra):
     K = d.gain_to_physical(Ks)
     certified = {"hinf_gamma": float(bounds["hinf_gamma"]), "gamma2": float(bounds["gamma2"]),
-                 "tau_bar": float(tau_bar), "ms_range": [MASSES[0], MASSES[2]],
+                 "tau_bar": float(tau_bar), "ms_range": [d.masses[0], d.masses[2]],
                  "uncertain_output": bool(np.any(d.Hz != 0)),
                  "delay_kind": "constant, any tau in [0, tau_bar]"}
     cert.bounds = dict(certified)
@@ -440,7 +457,7 @@ def synthesize(params: Mapping | None = None, *, tau_bar: float = PAPER["tau_bar
         if res is None or not res.converged:
             hist = [] if res is None else [h.to_dict() for h in res.history]
             status = "stalled" if res is None else res.status
-            return SynthesisResult(None, "ccl", len(trace_hist) - 1, hist or
+            return SynthesisResult(None, "ccl", max(len(trace_hist) - 1, 0), hist or
                                    [{"trace_gap": g} for g in trace_hist], secs,
                                    max(res.lmi_seconds) if res else math.nan, status)
         Ks, (b, cert) = res.certificate
@@ -509,7 +526,8 @@ def minimise_gamma(params: Mapping | None = None, *, tau_bar: float = PAPER["tau
     def attempt(g):
         r = synthesize(tau_bar=tau_bar, gamma=g, gamma2=gamma2, method=method, data=d, **kw)
         log.append({"gamma": g, "feasible": r.feasible, "iterations": r.iterations,
-                    "seconds": r.seconds, "status": r.status})
+                    "seconds": r.seconds, "max_lmi_seconds": r.max_lmi_seconds,
+                    "status": r.status})
         return r
 
     best = attempt(gamma_start)
@@ -551,7 +569,8 @@ def max_tau_bar(params: Mapping | None = None, *, gamma: float, gamma2: float = 
     def attempt(t):
         r = synthesize(tau_bar=t, gamma=gamma, gamma2=gamma2, method=method, data=d, **kw)
         log.append({"tau_bar": t, "feasible": r.feasible, "iterations": r.iterations,
-                    "seconds": r.seconds, "status": r.status})
+                    "seconds": r.seconds, "max_lmi_seconds": r.max_lmi_seconds,
+                    "status": r.status})
         return r
 
     best = attempt(tau_lo)

@@ -192,3 +192,22 @@ def test_certificate_implies_lk_dissipation_on_random_trajectories(binding, data
             worst = max(worst, slack / (g**2 * Ew[-1]))
             assert np.max(np.abs(z2[: k + 1])) <= g2 * math.sqrt(Ew[k]) + 1e-9
     assert worst < 1e-3, worst
+
+
+def test_eta_relaxation_design_is_certified_and_verified(data):
+    """The convex alternative to CCL (spec §6): a line search on eta, each point a single
+    SDP; its gain, re-certified by the exact analysis LMI, must pass the same frequency-sweep
+    check at every (ms, tau) of the grid."""
+    r = dm.synthesize(tau_bar=TAU, gamma=12.0, gamma2=dm.PAPER["gamma2"], method="eta",
+                      data=data, n_eta=3, n_refine=1, eta_range=(1e-2, 1.0))
+    assert r.feasible, (r.status, r.history)
+    # grid points + the two golden-section seeds + one refinement step
+    assert r.iterations == len(r.history) <= 3 + 2 + 1 and r.max_lmi_seconds < 5.0
+    c = r.design.certified
+    assert c["hinf_gamma"] == 12.0 and c["gamma2"] <= dm.PAPER["gamma2"]
+    assert r.design.certificate.verify() < 0
+    v = dm.verify(None, r.design.gain, tau_bar=TAU, gamma=12.0, gamma2=c["gamma2"],
+                  n_tau=2, n_omega=1500)
+    assert v["hinf_ok"] and v["gamma2_ok_tau0"]
+    assert all(h < 12.0 for _, _, h in v["hinf_grid"])
+    assert {round(ms, 1) for ms, _, _ in v["hinf_grid"]} == {454.5, 500.0, 555.6}
