@@ -2,12 +2,14 @@
 
     jaxsusp list
     jaxsusp run NAME... [--quick] [--out DIR] [--seed N] [--set key=value ...]
+    jaxsusp run SEED_EXPERIMENT... --tune  (tune_vs_lmi restricted to those seeds)
     jaxsusp run all [--quick] ...          (every experiment, then results/summary.md)
     jaxsusp bench [--quick] [--json FILE]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import importlib
 import importlib.util
 import sys
@@ -63,7 +65,9 @@ def format_table(rows: list[dict]) -> str:
 
 
 def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
-                    sets: dict) -> list[dict]:
+                    sets: dict, collect: dict | None = None) -> list[dict]:
+    """Run ``names`` in order, write each ``results.json``; return the summary rows (and put
+    each results dict into ``collect[name]`` when given)."""
     from tqdm.auto import tqdm
 
     mods = [_module(n) for n in names]
@@ -94,6 +98,8 @@ def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
         res["wall_seconds"] = time.perf_counter() - t0
         timings[name] = res["wall_seconds"]
         common.write_json_atomic(out / name / "results.json", res)
+        if collect is not None:
+            collect[name] = res
         for r in mod.summary_rows(res):
             r["wall_s"] = res["wall_seconds"]
             rows.append(r)
@@ -116,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a setting, e.g. plant.ms=600 or road.speed=20")
+        if cmd == "run":
+            p.add_argument("--tune", action="store_true",
+                           help="refine the named seed experiments' LMI designs by gradient "
+                                "descent instead (runs tune_vs_lmi with seeds=NAMES)")
     b = sub.add_parser("bench", help="simulator throughput benchmark")
     b.add_argument("--quick", action="store_true")
     b.add_argument("--json", default=None, help="write the records to this file")
@@ -129,25 +139,42 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "bench":
         from experiments import bench
 
-        return bench.main(quick=args.quick or common.quick_from_env(), json_path=args.json)
+        return bench.run_with_host_devices(quick=args.quick or common.quick_from_env(),
+                                           json_path=args.json)
 
     names = list(EXPERIMENTS) if args.cmd == "all" or args.names == ["all"] else args.names
     quick = args.quick or common.quick_from_env()
     out = Path(args.out)
     sets = common.parse_sets(args.set)
+    if getattr(args, "tune", False):
+        from experiments import tune_vs_lmi
+
+        bad = [n for n in names if n not in tune_vs_lmi.SEEDS]
+        if bad:
+            raise SystemExit(f"--tune: no LMI design to refine for {bad}; valid: "
+                             f"{', '.join(tune_vs_lmi.SEEDS)}")
+        sets = {**sets, "seeds": list(names)}
+        names = [tune_vs_lmi.NAME]
     t0 = time.perf_counter()
-    rows = run_experiments(names, quick=quick, out=out, seed=args.seed, sets=sets)
-    table = format_table(rows)
-    print(table)
-    if len(names) > 1:
+    results: dict = {}
+    rows = run_experiments(names, quick=quick, out=out, seed=args.seed, sets=sets,
+                           collect=results)
+    if len(names) == 1:
+        print(format_table(rows))
+    else:
+        from experiments import summary
+
+        wall = time.perf_counter() - t0
         common.write_json_atomic(out / "summary.json", {
             "quick": quick, "seed": args.seed, "experiments": names, "rows": rows,
-            "wall_seconds": time.perf_counter() - t0, "versions": common.versions()})
-        md = (f"# jaxsusp results summary\n\nquick = {quick}, seed = {args.seed}, "
-              f"wall time {time.perf_counter() - t0:.1f} s\n\n{table}\n")
+            "wall_seconds": wall, "versions": common.versions()})
+        # read back what was written, so the summary is exactly the files' content
+        back = {n: json.loads((out / n / "results.json").read_text()) for n in results}
+        md = summary.markdown(back, rows, quick=quick, seed=args.seed, wall_s=wall)
         tmp = out / ".summary.md.tmp"
         tmp.write_text(md)
         tmp.replace(out / "summary.md")
+        print(summary.console(back, wall_s=wall))
     print(f"\nwrote {out}/ in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return 0
 

@@ -41,14 +41,31 @@ def _workload(batch: int, steps: int, seed: int = 0):
     return np.asarray(ms), w
 
 
-def _jax_fn(dtype, remat=False):
+BLOCK = 512  # samples per cache block (docs/performance.md)
+
+
+def _jax_fn(dtype, remat=False, block_size=BLOCK):
     def loss(K, ms, w):
         plant = presets.build("halfcar_liu2020", ms=ms)
         res = simulate(plant, controllers.StateFeedback(K), w, dt=DT, input_delay=DELAY,
-                       actuator=controllers.actuator(U_MAX), dtype=dtype, remat=remat)
+                       actuator=controllers.actuator(U_MAX), dtype=dtype, remat=remat,
+                       block_size=block_size)
         return metrics.summary(res)["rms_body_acc"]
 
     return loss
+
+
+def _sharded(fn, n_devices):
+    """``fn(K, ms, w)`` with the sample axis of ``ms`` split over ``n_devices`` devices (one
+    per CPU core when XLA_FLAGS forces several host devices)."""
+    if n_devices == 1:
+        return jax.jit(fn), lambda ms: ms
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:n_devices]), ("batch",))
+    f = jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=(P(), P("batch"), P()),
+                              out_specs=P("batch"), check_vma=False))
+    return f, lambda ms: jax.device_put(ms, NamedSharding(mesh, P("batch")))
 
 
 def _time(f, *args, repeat=3):
@@ -61,10 +78,10 @@ def _time(f, *args, repeat=3):
     return best
 
 
-def bench_jax(batch, steps, dtype):
+def bench_jax(batch, steps, dtype, n_devices=1, block_size=BLOCK):
     ms, w = _workload(batch, steps)
-    f = jax.jit(_jax_fn(dtype))
-    t = _time(f, jnp.asarray(K_BENCH, dtype), jnp.asarray(ms), jnp.asarray(w, dtype))
+    f, put = _sharded(_jax_fn(dtype, block_size=block_size), n_devices)
+    t = _time(f, jnp.asarray(K_BENCH, dtype), put(jnp.asarray(ms)), jnp.asarray(w, dtype))
     return batch * steps / t
 
 
@@ -160,17 +177,25 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
           f"({jax.devices()[0].platform}); {os.cpu_count()} CPU cores")
     print(f"{'impl':8s} {'dtype':8s} {'batch':>6s} {'steps':>6s} {'sample-steps/s':>15s}")
 
-    def rec(impl, dtype, batch, st, rate, **extra):
-        r = dict(impl=impl, dtype=dtype, batch=batch, steps=st, devices=devices,
+    def rec(impl, dtype, batch, st, rate, n_dev=1, **extra):
+        r = dict(impl=impl, dtype=dtype, batch=batch, steps=st, devices=n_dev,
                  sample_steps_per_s=rate, **extra)
         records.append(r)
-        print(f"{impl:8s} {dtype:8s} {batch:6d} {st:6d} {rate:15.3e}")
+        print(f"{impl:8s} {dtype:8s} {batch:6d} {st:6d} {rate:15.3e}  devices={n_dev}"
+              + "".join(f" {k}={v}" for k, v in extra.items()))
         return r
 
     for b in batches:
         for dt_name, dt in (("float32", jnp.float32), ("float64", jnp.float64)):
-            rec("jaxsusp", dt_name, b, steps, bench_jax(b, steps, dt))
+            rec("jaxsusp", dt_name, b, steps, bench_jax(b, steps, dt), block_size=BLOCK)
+        if devices > 1 and b % devices == 0:
+            rec("jaxsusp", "float32", b, steps, bench_jax(b, steps, jnp.float32, devices),
+                n_dev=devices, block_size=BLOCK)
         rec("numpy", "float64", b, base_steps, bench_numpy(b, base_steps)[0])
+    # the cache-blocking effect, side by side
+    bb = batches[-1]
+    rec("jaxsusp", "float32", bb, steps, bench_jax(bb, steps, jnp.float32, block_size=None),
+        block_size=0)
     sb = 4 if quick else 16
     rec("scipy", "float64", sb, steps, bench_scipy(sb, steps)[0])
 
@@ -187,12 +212,16 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
     print("\nratios (jaxsusp / baseline, same batch):")
     for b in batches:
         jr = {r["dtype"]: r["sample_steps_per_s"] for r in records
-              if r["impl"] == "jaxsusp" and r["batch"] == b}
+              if r["impl"] == "jaxsusp" and r["batch"] == b and r["devices"] == 1
+              and r.get("block_size") == BLOCK}
+        multi = [r["sample_steps_per_s"] for r in records
+                 if r["impl"] == "jaxsusp" and r["batch"] == b and r["devices"] > 1]
         nr = next(r["sample_steps_per_s"] for r in records if r["impl"] == "numpy" and r["batch"] == b)
         sr = next(r["sample_steps_per_s"] for r in records if r["impl"] == "scipy")
         print(f"  batch {b:6d}: f32/numpy {jr['float32'] / nr:7.1f}x  f64/numpy "
               f"{jr['float64'] / nr:7.1f}x  f32/scipy {jr['float32'] / sr:8.1f}x  "
-              f"f32/f64 {jr['float32'] / jr['float64']:.2f}")
+              f"f32/f64 {jr['float32'] / jr['float64']:.2f}"
+              + (f"  {devices} devices/1 device {multi[0] / jr['float32']:.2f}" if multi else ""))
 
     gb = 256 if quick else 1024
     print(f"\ngradient (value_and_grad of mean rms_body_acc wrt K, remat), batch {gb}:")
@@ -208,7 +237,8 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
     print(f"  scaling exponents: grad time ~ steps^{_slope(horizons, g_times):.2f}, grad memory ~ "
           f"steps^{_slope(horizons, g_mem):.2f}")
     f32 = [(r["batch"], r["batch"] * r["steps"] / r["sample_steps_per_s"]) for r in records
-           if r["impl"] == "jaxsusp" and r["dtype"] == "float32"]
+           if r["impl"] == "jaxsusp" and r["dtype"] == "float32" and r["devices"] == 1
+           and r.get("block_size") == BLOCK]
     if len(f32) > 1:
         print(f"  forward time ~ batch^{_slope(*zip(*f32)):.2f}")
     records.append(dict(impl="agreement", max_rel_difference=agree))
@@ -220,5 +250,27 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
     return 0
 
 
+def run_with_host_devices(*, quick: bool, json_path: str | None) -> int:
+    """Run the benchmark in a fresh process whose CPU backend has one JAX device per core
+    (the flag must be set before JAX starts), so the sharded records use both cores."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ)
+    flags = env.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    cmd = [sys.executable, "-m", "experiments.bench"] + (["--quick"] if quick else []) + (
+        ["--json", json_path] if json_path else [])
+    return subprocess.call(cmd, env=env)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main(quick=bool(os.environ.get("JAXSUSP_QUICK"))))
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.bench")
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    raise SystemExit(main(quick=a.quick or bool(os.environ.get("JAXSUSP_QUICK")),
+                          json_path=a.json))

@@ -1,7 +1,7 @@
 """Exact discretisation of continuous-time linear systems.
 
 All functions accept leading batch axes (``S``) on the matrices and are ``jit``-, ``vmap``- and
-``grad``-compatible (``jax.scipy.linalg.expm`` is differentiable).
+``grad``-compatible.
 """
 from __future__ import annotations
 
@@ -10,15 +10,36 @@ from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import expm
 
 from jaxsusp.controllers import matvec
 from jaxsusp.plants import LinearPlant
 
 
+_TAYLOR_DEGREE = 16
+_MAX_SQUARINGS = 24  # scaled norm <= 0.5 for ||M||_1 up to 4e6
+
+
 def _batched_expm(M):
-    flat = M.reshape((-1,) + M.shape[-2:])
-    return jax.vmap(expm)(flat).reshape(M.shape)
+    """``expm`` of ``S + (N, N)`` matrices by scaling and squaring of a Taylor polynomial.
+
+    Matrix products only: ``jax.scipy.linalg.expm`` solves a Pade system with a batched LU,
+    and on CPU that LU runs on the same thread pool as the devices, which deadlocked
+    (``lapack_dgetrf`` in ``ParallelBatchMap``) when a sweep was sharded over two host
+    devices on two cores (docs/performance.md). Each sample is scaled by its own ``2^-s``
+    so that ``||M 2^-s||_1 <= 1/2``; the degree-16 truncation error is then below
+    ``0.5^17 / 17! ~ 2e-20`` relative, and the ``s`` squarings are applied by a ``where``
+    gate, so the function stays differentiable and shape-static.
+    """
+    norm = jnp.max(jnp.sum(jnp.abs(M), axis=-2), axis=-1)
+    s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / 0.5)), 0, _MAX_SQUARINGS)
+    X = M * (2.0 ** -s)[..., None, None]
+    eye = jnp.broadcast_to(jnp.eye(M.shape[-1], dtype=M.dtype), M.shape)
+    E = eye
+    for k in range(_TAYLOR_DEGREE, 0, -1):  # Horner: I + X (I + X/2 (I + ...))
+        E = eye + (X @ E) / k
+    for i in range(_MAX_SQUARINGS):
+        E = jnp.where((i < s)[..., None, None], E @ E, E)
+    return E
 
 
 def zoh(A, B, dt):

@@ -99,3 +99,28 @@ def test_passive_half_car_reproduces_spec_bump_numbers():
          m["peak_tyre_load_rear_ratio"]], [4.6, 5.4, 0.091, 0.077, 1.12], rtol=0.02)
     m2 = passive.run_case("halfcar_liu2020_kr16k", cfg)["scenarios"][0]["metrics"]["passive"]
     np.testing.assert_allclose(m2["peak_tyre_load_rear_ratio"], 0.88, rtol=0.02)
+
+
+def test_summary_tables_are_read_back_from_the_results_files(tmp_path):
+    from experiments import passive, summary
+
+    assert main(["run", "passive", "--quick", "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "passive" / "results.json").read_text())
+    rows = {r[0]: r for r in summary.constraint_rows({"passive": res})}
+    n_bounded = 0
+    for case in res["cases"]:
+        m = case["scenarios"][0]["metrics"]["passive"]
+        ratios = {k: v for k, v in m.items() if k.startswith("peak_") and k.endswith("_ratio")}
+        if not ratios:  # the lateral presets have no bounded output
+            assert f"passive/{case['preset']}" not in rows
+            continue
+        n_bounded += 1
+        row = rows[f"passive/{case['preset']}"]
+        assert row[2] == max(ratios.values())
+        assert row[5] == ("1/1" if max(ratios.values()) <= 1 else "0/1")
+    md = summary.markdown({"passive": res}, passive.summary_rows(res), quick=True, seed=0,
+                          wall_s=1.0)
+    for f in res["cases"][0]["figures"]:
+        assert f"(passive/{f})" in md  # figure index links every figure
+    assert len(rows) == n_bounded >= 5
+    assert md.count("| passive/") == len(res["cases"]) + n_bounded  # designs + constraints

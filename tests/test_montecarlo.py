@@ -416,8 +416,12 @@ def test_sharded_simulation_is_bitwise_equal_in_float64():
         os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     """) + _SIM_FN + textwrap.dedent("""
         assert jax.device_count() == 2
-        one = mc.run(fn, params, chunk_size=12, key=1)
-        two = mc.run(fn, params, chunk_size=6, key=1, sharding=mc.batch_sharding())
+        # 1024 samples: a batched LU in the discretisation once deadlocked the two host
+        # devices' shared thread pool at this size (docs/performance.md)
+        params = mc.sample(0, {"ms": mc.Uniform(256.0, 384.0), "mu": mc.Uniform(35.0, 45.0),
+                               "tau": mc.Uniform(0.0, 0.05)}, 1024)
+        one = mc.run(fn, params, chunk_size=1024, key=1)
+        two = mc.run(fn, params, chunk_size=1024, key=1, sharding=mc.batch_sharding())
         assert one["rms_body_acc"].dtype == np.float64
         for k in one:
             np.testing.assert_array_equal(one[k], two[k], err_msg=k)

@@ -1,0 +1,153 @@
+"""``results/summary.md``: one report over every experiment's ``results.json``.
+
+Everything here is read back from the results files (RESULTS.md schema), so the summary can
+never disagree with them. Sections: designs (certified bound, verified bound, the paper's
+number), hard constraints (worst peak ratio over every scenario a design ran), the
+experiments' own key metrics, and a figure index.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+_CERT_KEYS = ("hinf_gamma", "gamma", "gamma2", "cost_bound", "guaranteed_cost", "tau_bar", "rho",
+              "actuator_effectiveness", "vx")
+_VER_KEYS = ("hinf_norm", "delayed_hinf_norm", "hinf_norm_max", "max_hinf_norm",
+             "max_analysed_norm", "delay_margin", "max_lmi_eig", "max_cost_ratio_delayed",
+             "bound_holds", "hinf_below_certified")
+
+
+def _num(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "NO"
+    if isinstance(v, float):
+        return "inf" if math.isinf(v) else f"{v:.4g}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_num(x) for x in v) + "]"
+    return str(v)
+
+
+def _pick(d: dict | None, keys, n: int = 3) -> str:
+    """``k=v`` for the first ``n`` present keys of ``keys`` (then any other scalar keys)."""
+    if not d:
+        return "-"
+    scalar = {k: v for k, v in d.items()
+              if isinstance(v, (int, float, bool, list)) and not isinstance(v, dict)
+              and (not isinstance(v, list) or len(v) <= 2)}
+    order = [k for k in keys if k in scalar] + [k for k in scalar if k not in keys]
+    return "; ".join(f"{k}={_num(scalar[k])}" for k in order[:n]) or "-"
+
+
+def _table(header: list[str], rows: list[list]) -> str:
+    if not rows:
+        return "(none)\n"
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(_num(c) if not isinstance(c, str) else c for c in r) + " |"
+              for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _cases(res: dict) -> list[tuple[str, dict]]:
+    """An experiment's results, or each case of a multi-case one (``cases``)."""
+    if isinstance(res.get("cases"), list) and res["cases"] and "designs" in res["cases"][0]:
+        return [(str(c.get("name") or c.get("preset") or c.get("seed") or c.get("experiment")
+                     or i), c) for i, c in enumerate(res["cases"])]
+    if isinstance(res.get("cases"), dict):
+        return list(res["cases"].items())
+    return [("", res)]
+
+
+def design_rows(results: dict[str, dict]) -> list[list]:
+    rows = []
+    for name, res in results.items():
+        for case, r in _cases(res):
+            reported = r.get("reported") or {}
+            for d in r.get("designs") or []:
+                rows.append([f"{name}{'/' + case if case else ''}", d.get("name", "?"),
+                             d.get("structure", "-"), _pick(d.get("certified"), _CERT_KEYS),
+                             _pick(d.get("verified"), _VER_KEYS),
+                             _pick(reported.get(d.get("name")), _CERT_KEYS)])
+    return rows
+
+
+def constraint_rows(results: dict[str, dict]) -> list[list]:
+    """Per experiment and design: worst ``peak_*_ratio`` over all scenarios, and how many
+    scenarios kept every ratio <= 1 (an unstable run counts as a failure)."""
+    rows = []
+    for name, res in results.items():
+        for case, r in _cases(res):
+            worst: dict[str, tuple[float, str, str]] = {}
+            passed: dict[str, list[int]] = {}
+            for sc in r.get("scenarios") or []:
+                for design, m in (sc.get("metrics") or {}).items():
+                    if not isinstance(m, dict):
+                        continue
+                    ratios = {k: v for k, v in m.items() if k.startswith("peak_")
+                              and k.endswith("_ratio") and (isinstance(v, (int, float))
+                                                            or v is None)}
+                    if not ratios:
+                        continue
+                    vals = {k: (math.inf if v is None else float(v)) for k, v in ratios.items()}
+                    k_w = max(vals, key=vals.get)
+                    if design not in worst or vals[k_w] > worst[design][0]:
+                        worst[design] = (vals[k_w], k_w[5:-6], sc.get("name", "?"))
+                    p = passed.setdefault(design, [0, 0])
+                    p[0] += all(v <= 1.0 for v in vals.values())
+                    p[1] += 1
+            for design, (v, out, scn) in worst.items():
+                rows.append([f"{name}{'/' + case if case else ''}", design, v, out, scn,
+                             f"{passed[design][0]}/{passed[design][1]}"])
+    return rows
+
+
+def markdown(results: dict[str, dict], key_rows: list[dict], *, quick: bool, seed: int,
+             wall_s: float) -> str:
+    """The whole ``summary.md``; ``key_rows`` are the experiments' ``summary_rows``."""
+    walls = {n: r.get("wall_seconds") for n, r in results.items()}
+    parts = [f"# jaxsusp results summary\n\nquick = {quick}, seed = {seed}, total wall time "
+             f"{wall_s:.1f} s. Every number below is read back from "
+             "`<experiment>/results.json`.\n",
+             "## Experiments\n", _table(["experiment", "paper", "wall [s]"],
+                                        [[n, r.get("paper", "-"), walls[n]]
+                                         for n, r in results.items()]),
+             "## Designs: certified vs verified vs paper\n",
+             "`certified`: what the LMI certificate claims; `verified`: an independent "
+             "computation (synthesis.analysis, simulation); `paper`: the paper's number.\n\n",
+             _table(["experiment", "design", "structure", "certified", "verified", "paper"],
+                    design_rows(results)),
+             "## Hard constraints (worst peak ratio over every scenario)\n",
+             "A ratio is the peak of the signal over its bound; pass = every bounded output "
+             "<= 1 in that scenario (`inf`: the run diverged).\n\n",
+             _table(["experiment", "design", "worst peak ratio", "output", "scenario",
+                     "scenarios passed"], constraint_rows(results)),
+             "## Key metrics per experiment\n"]
+    by_exp: dict[str, list[dict]] = {}
+    for r in key_rows:
+        by_exp.setdefault(r.get("experiment", "?"), []).append(r)
+    for exp, rows in by_exp.items():
+        cols = [c for c in dict.fromkeys(k for r in rows for k in r) if c not in
+                ("experiment", "wall_s")]
+        parts.append(f"### {exp}\n\n" + _table(cols, [[r.get(c) for c in cols] for r in rows]))
+        parts.append("\n")
+    parts.append("## Figure index\n")
+    for n, r in results.items():
+        figs = r.get("figures") or []
+        for _, c in _cases(r)[1:] if len(_cases(r)) > 1 else []:
+            figs += [f for f in c.get("figures") or [] if f not in figs]
+        if figs:
+            parts.append(f"- **{n}**: " + ", ".join(f"[{Path(f).name}]({n}/{f})" for f in figs))
+    return "\n".join(parts) + "\n"
+
+
+def console(results: dict[str, dict], *, wall_s: float) -> str:
+    """The short table printed at the end of ``jaxsusp run all``: one line per design."""
+    worst = {(r[0], r[1]): r for r in constraint_rows(results)}
+    rows = []
+    for exp, design, _, cert, ver, paper in design_rows(results):
+        w = worst.get((exp, design))
+        rows.append([exp, design, cert, ver, paper, w[2] if w else None, w[5] if w else "-"])
+    return ("\n" + _table(["experiment", "design", "certified", "verified", "paper",
+                            "worst peak ratio", "scenarios passed"], rows)
+            + f"\ntotal {wall_s:.1f} s; details in summary.md\n")
