@@ -41,12 +41,14 @@ def static(default=dataclasses.MISSING, **kw):
 def matvec(M, x):
     """``M x`` over a batch: ``M`` ``(r, c)`` (shared) or ``(r, c, B)``; ``x`` ``(c, B)`` -> ``(r, B)``.
 
-    The per-sample product is written out entry by entry on ``(B,)`` vectors: XLA on CPU fuses
-    the ``r c`` multiply-adds into vector loops over the batch, whereas a ``sum`` over a middle
-    axis or a batched ``dot`` of tiny matrices ran 5-40 times slower (docs/performance.md).
+    The product is written out entry by entry on ``(B,)`` vectors, for a shared ``M`` too: XLA
+    on CPU fuses the ``r c`` multiply-adds into vector loops over the batch (and into the
+    neighbouring element-wise work), whereas a ``sum`` over a middle axis or a batched ``dot``
+    of tiny matrices ran 5-40 times slower, and a shared ``dot`` is a separate library call
+    per step (docs/performance.md).
     """
-    if M.ndim == 2:
-        return M @ x
+    if M.ndim == 2 and (x.shape[-1] == 1 or M.shape[0] * M.shape[1] > 256):
+        return M @ x  # one sample, or too large to write out
     r, c = M.shape[0], M.shape[1]
     return jnp.stack([sum(M[i, j] * x[j] for j in range(1, c)) + M[i, 0] * x[0]
                       if c > 1 else M[i, 0] * x[0] for i in range(r)])

@@ -179,7 +179,10 @@ def _run(ops, cfg):
             x_delayed=x_del)
         alive = ~acc["diverged"]
         # one reduction catches both: NaN fails every comparison, inf exceeds the bound
-        bad = ~(jnp.max(jnp.abs(x_next), axis=0) <= divergence_bound)
+        ok = jnp.abs(x_next[0]) <= divergence_bound
+        for i in range(1, x_next.shape[0]):  # row-wise: fuses with the update (no reduce)
+            ok = ok & (jnp.abs(x_next[i]) <= divergence_bound)
+        bad = ~ok
         # a non-finite z can only come with a non-finite x_next: that sample is flagged now
         # and summary() reports it as unstable, whatever its sums hold
         zc = jnp.where(alive, z, 0.0)
