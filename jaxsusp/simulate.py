@@ -243,7 +243,9 @@ def _run_blocked(ops, cfg, B, bs):
         return _run(jax.tree_util.tree_unflatten(
             treedef, [next(it) if f else a for a, f in zip(leaves, per)]), cfg)
 
-    out = jax.lax.map(one, mapped)
+    # without the outer checkpoint, reverse mode through lax.map kept every step's
+    # residuals of every block (memory linear in the horizon, remat or not)
+    out = jax.lax.map(jax.checkpoint(one) if cfg["remat"] else one, mapped)
     merge = lambda a: jnp.moveaxis(a, 0, -2).reshape(a.shape[1:-1] + (nb * bs,))[..., :B]  # noqa: E731
     return jax.tree_util.tree_map(merge, out)
 

@@ -259,3 +259,25 @@ def test_blocked_run_equals_single_pass():
     b = simulate(pb, C.StateFeedback(Kb), w, block_size=8, **kw)
     for f in ("sum_sq", "peak", "n_violations", "diverged", "z", "u"):
         np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
+
+
+@pytest.mark.parametrize("block_size", [None, 16])
+def test_remat_gradient_memory_grows_sublinearly_with_horizon(block_size):
+    """Reverse mode with ``remat`` stores one carry per chunk of about sqrt(T) steps: 16 times
+    the horizon must cost about 4 times the memory, never 16 (also through cache blocks,
+    where reverse mode once kept every step of every block)."""
+    ms = jnp.linspace(256.0, 384.0, 64)
+
+    def temp_bytes(n):
+        w = bump_w(n)[:, None]
+
+        def loss(K):
+            res = simulate(presets.build("quarter_it2_nonfragile", ms=ms), C.StateFeedback(K),
+                           w, dt=DT, input_delay=0.01, remat=True, block_size=block_size)
+            return jnp.mean(metrics.summary(res)["rms_body_acc"])
+
+        f = jax.jit(jax.grad(loss))
+        return f.lower(jnp.asarray(K_QC)).compile().memory_analysis().temp_size_in_bytes
+
+    ratio = temp_bytes(6400) / temp_bytes(400)
+    assert ratio < 6.0, ratio
