@@ -1,0 +1,647 @@
+"""Gradient refinement of the LMI designs (issue 9) and a held-out comparison.
+
+For each seed with an LMI state-feedback design (``cfg["seeds"]``, experiment ids):
+
+1. the LMI design, straight from the synthesis module (cached within the run):
+   seed 002 ``synthesis.hinf.hinf_state_feedback`` on ``iwm_shao2016`` (Corollary 3, all four
+   peak constraints, ``rho = 0.9435``); seed 000 ``synthesis.delay_mixed.synthesize``
+   (Theorem 1 by CCL, ``tau_bar = 20 ms``, ``gamma = 12`` below the passive norm 14.5, so
+   the control acts, ``gamma2`` the paper's);
+2. :func:`jaxsusp.tune.refine` from that gain on a training batch of sampled plants, input
+   delays and roads (bumps + ISO 8608 roads, :mod:`jaxsusp.tune` scenario mix): minimise the
+   mean RMS body acceleration (normalised by the LMI's) subject to every hard peak ratio
+   ``<= 1 - margin`` on every training sample (augmented Lagrangian, feasible iterates only,
+   spectral-radius guard, early stopping on a validation batch);
+3. evaluation of passive, ``lmi_<name>`` and ``refined_<name>`` on a held-out test batch
+   (own seed, never used in training): mean / p95 / worst RMS, worst peak ratios, fraction
+   violating any hard constraint, divergences; delay margin and closed-loop H-inf norm at the
+   nominal plant, and whether the LMI's certified bound still holds for the refined gain;
+4. sensitivities ``d rms / d tau`` and ``d rms / d ms`` from ``jax.grad`` on the paper's
+   bump, checked against central differences.
+
+``results.json``: ``cases`` holds one entry per seed shaped like a single experiment's
+results (RESULTS.md).
+"""
+from __future__ import annotations
+
+import functools
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import common
+from jaxsusp import controllers as ctl
+from jaxsusp import metrics, presets, roads, tune
+from jaxsusp import montecarlo as mc
+from jaxsusp.simulate import simulate
+
+NAME = "tune_vs_lmi"
+PAPER = ("gradient refinement (optax, augmented Lagrangian) of the LMI designs of seeds 000 "
+         "and 002, compared on held-out sampled plants/delays/roads")
+
+# per seed: the preset, the LMI design's name, sampled distributions, scenario mix,
+# objective and hard constraints (output names of the preset's plant)
+SEEDS = {
+    "iwm_reliable_fuzzy": {
+        "seed_id": "002", "preset": "iwm_shao2016", "lmi": "conventional_hinf",
+        "paper": "Shao, Naghdy, Du (MSSP 2016), seeds/002",
+        "ms": [238.0, 442.0], "delay": [0.0, 0.005],
+        "bump": {"height": [0.03, 0.06], "length": 2.0, "speed": [5.0, 8.0]},
+        "roads": [["B", [10.0, 25.0]], ["C", [5.0, 10.0]]],
+        "weights": {"body_acc": 1.0},
+        "constraints": ["defl", "motor_force", "tyre_load", "force"],
+        "paper_bump": "iwm_reliable_fuzzy",
+    },
+    "halfcar_mixed_delay": {
+        "seed_id": "000", "preset": "halfcar_liu2020", "lmi": "rsfc_ccl",
+        "paper": "Liu, Pang, Yao (Processes 2020), seeds/000",
+        "ms": [500 / 1.1, 500 / 0.9], "delay": [0.0, 0.02],
+        "bump": {"height": [0.03, 0.06], "length": 5.0, "speed": [8.0, 12.0]},
+        "roads": [["B", [10.0, 20.0]], ["C", [5.0, 10.0]]],
+        # pitch enters too: body acceleration alone traded +40 % RMS pitch acceleration
+        "weights": {"body_acc": 1.0, "pitch_acc": 0.5},
+        "constraints": ["defl_front", "defl_rear", "tyre_load_front", "tyre_load_rear",
+                        "force_front", "force_rear"],
+        "paper_bump": "halfcar_mixed_delay",
+    },
+}
+
+
+def default_config(quick: bool) -> dict:
+    return {
+        "seeds": list(SEEDS),
+        "sim": {"dt": 1e-3, "block_size": 256},
+        "design": {"iwm_rho": 0.9435, "halfcar_gamma": 12.0, "halfcar_tau_bar": 0.02,
+                   "halfcar_max_iter": 30},
+        # training bumps at the largest height of the range: the loop is linear, so a bump's
+        # peaks scale with its height and the highest one bounds them all (the test batch
+        # samples heights uniformly)
+        "train": {"n": 16 if quick else 192, "horizon": 1.0 if quick else 3.0,
+                  "bump_share": 0.25, "bump_at_max_height": True},
+        "val": {"n": 16 if quick else 128},
+        "test": {"n": 64 if quick else 2000, "horizon": 1.0 if quick else 3.0},
+        "opt": {"steps": 20 if quick else 300, "lr": 0.02, "margin": 0.1, "inner_steps": 10,
+                "val_every": 3 if quick else 5, "patience": 6 if quick else 10,
+                "rel_floor": 0.05, "remat": False},
+        "verify": {"n_tau": 2 if quick else 5, "n_omega": 800 if quick else 3000},
+        # extra refinements at other training margins (Pareto curve of RMS vs violations)
+        "pareto": {"margins": [] if quick else [0.0, 0.05, 0.2], "steps": 200},
+        "sensitivity": {"seed": "iwm_reliable_fuzzy", "n_points": 3 if quick else 9,
+                        "horizon": 1.0 if quick else 3.0, "fd_h_tau": 1e-4, "fd_h_ms": 0.5},
+    }
+
+
+def n_units(cfg) -> int:
+    return 3 * len(cfg["seeds"]) + 1
+
+
+# --------------------------------------------------------------------------------------
+# LMI designs (cached within one run: the key is the design settings)
+
+
+@functools.lru_cache(maxsize=8)
+def _lmi_design(seed: str, settings: tuple):
+    s = dict(settings)
+    t0 = time.perf_counter()
+    if seed == "iwm_reliable_fuzzy":
+        from synthesis import hinf
+
+        d = hinf.hinf_state_feedback(presets.build("iwm_shao2016"), rho=s["iwm_rho"],
+                                     name="conventional_hinf")
+    elif seed == "halfcar_mixed_delay":
+        from synthesis import delay_mixed as dm
+
+        r = dm.synthesize(tau_bar=s["halfcar_tau_bar"], gamma=s["halfcar_gamma"],
+                          gamma2=dm.PAPER["gamma2"], method="ccl",
+                          max_iter=int(s["halfcar_max_iter"]))
+        if not r.feasible:
+            raise RuntimeError(f"seed 000 LMI design failed at gamma = {s['halfcar_gamma']}: "
+                               f"{r.status}")
+        d = r.design
+    else:
+        raise KeyError(f"no LMI design wired for seed {seed!r}; valid: {sorted(SEEDS)}")
+    return d, time.perf_counter() - t0
+
+
+def _verify(seed, cfg, K, design) -> dict:
+    """Delay margin and closed-loop H-inf norm at the nominal plant (synthesis.analysis),
+    and whether the LMI's certified bound holds for gain ``K``."""
+    from synthesis import analysis as an
+
+    K = np.asarray(K, float)
+    if seed == "iwm_reliable_fuzzy":
+        from synthesis import hinf
+
+        p = hinf.plant_arrays(presets.build("iwm_shao2016"))
+        A, C = p["A"] + p["B_u"] @ K, p["C_z"] + p["D_zu"] @ K
+        i = list(presets.build("iwm_shao2016").output_names).index("body_acc")
+        out = {"hinf_norm": math.inf, "delay_margin": 0.0}
+        if an.is_hurwitz(A):
+            out["hinf_norm"] = float(an.hinf_norm(A, p["B_w"], C[[i]]))
+            out["delay_margin"] = float(an.delay_margin(p["A"], p["B_u"], K))
+            # the peak LMIs bound the energy-to-peak gain of each constrained output
+            rows = [list(presets.build("iwm_shao2016").output_names).index(o)
+                    for o in SEEDS[seed]["constraints"]]
+            e2p = an.energy_to_peak(A, p["B_w"], C[rows])
+            bound = [design.certified["energy_to_peak_bound"][o]
+                     for o in SEEDS[seed]["constraints"]]
+            out["energy_to_peak"] = dict(zip(SEEDS[seed]["constraints"], e2p.tolist()))
+            out["energy_to_peak_within_certified"] = bool(np.all(e2p <= np.asarray(bound)))
+        gamma = design.certified["hinf_gamma"]
+        out["certified_gamma"] = gamma
+        out["certified_gamma_holds"] = bool(out["hinf_norm"] < gamma and
+                                            out.get("energy_to_peak_within_certified", False))
+        out["note"] = ("nominal ms = 340 kg, no delay; hinf_norm of body_acc <- road velocity "
+                       "(Hamiltonian bisection); certificate = H-inf gamma and the "
+                       "energy-to-peak bounds of the peak LMIs")
+        return out
+    from synthesis import delay_mixed as dm
+
+    c = design.certified
+    v = dm.verify(None, K, tau_bar=c["tau_bar"], gamma=c["hinf_gamma"], gamma2=c["gamma2"],
+                  n_tau=int(cfg["verify"]["n_tau"]), n_omega=int(cfg["verify"]["n_omega"]))
+    return {"hinf_norm": v["delayed_hinf_norm"], "delay_margin": v["delay_margin"],
+            "energy_to_peak_tau0": v["energy_to_peak_tau0"],
+            "certified_gamma": c["hinf_gamma"], "certified_gamma2": c["gamma2"],
+            "certified_gamma_holds": bool(v["hinf_ok"] and v["gamma2_ok_tau0"]),
+            "note": "max over ms in {454.5, 500, 555.6} kg and tau in [0, tau_bar] of the "
+                    "delayed-loop H-inf norm [z_c'', phi''] <- road velocities (frequency "
+                    "sweep); gamma2 checked at tau = 0 (energy-to-peak gramian); delay "
+                    "margin: min over the three masses"}
+
+
+# --------------------------------------------------------------------------------------
+# batches
+
+
+def _scenarios(sd, cfg, which="test"):
+    b = sd["bump"]
+    h = (b["height"][1] if which != "test" and cfg["train"]["bump_at_max_height"]
+         else tuple(b["height"]))
+    sc = [tune.Bump(height=h, length=b["length"], speed=tuple(b["speed"]), start=0.2)]
+    sc += [tune.RandomRoad(c, tuple(v)) for c, v in sd["roads"]]
+    share = float(cfg["train"]["bump_share"])
+    wts = [share] + [(1 - share) / len(sd["roads"])] * len(sd["roads"])
+    return sc, wts
+
+
+def _spec(sd):
+    return {"ms": mc.Uniform(*sd["ms"]), "input_delay": mc.Uniform(*sd["delay"])}
+
+
+def _batch(seed, cfg, which):
+    sd = SEEDS[seed]
+    sc, wts = _scenarios(sd, cfg, which)
+    n = int(cfg[which]["n"])
+    horizon = float(cfg["test" if which == "test" else "train"]["horizon"])
+    # separate streams: train 0, val 1, test 2 (never shared), per seed id
+    k = jax.random.fold_in(jax.random.fold_in(jax.random.key(int(cfg.get("seed", 0))),
+                                              int(sd["seed_id"])),
+                           {"train": 0, "val": 1, "test": 2}[which])
+    return tune.make_batch(k, sd["preset"], _spec(sd), n, dt=float(cfg["sim"]["dt"]),
+                           horizon=horizon, scenarios=sc, weights=wts)
+
+
+def _batch_description(seed, cfg, which):
+    sd = SEEDS[seed]
+    sc, wts = _scenarios(sd, cfg, which)
+    return {"n": int(cfg[which]["n"]),
+            "horizon": float(cfg["test" if which == "test" else "train"]["horizon"]),
+            "dt": float(cfg["sim"]["dt"]),
+            "sampling": {"ms": {"dist": "uniform", "range": list(sd["ms"])},
+                         "input_delay": {"dist": "uniform", "range": list(sd["delay"]),
+                                         "unit": "s", "rounding": "whole steps"}},
+            "scenario_mix": [dict(s.describe(), share=w) for s, w in zip(sc, wts)],
+            "rng": f"jax.random.fold_in(fold_in(key(seed), {int(sd['seed_id'])}), "
+                   f"{ {'train': 0, 'val': 1, 'test': 2}[which]}); tune.make_batch"}
+
+
+# --------------------------------------------------------------------------------------
+# evaluation on a batch
+
+
+@functools.partial(jax.jit, static_argnames=("block_size",))
+def _sim_batch(controller, batch, block_size):
+    return tune.simulate_batch(controller, batch, block_size=block_size)
+
+
+def _test_metrics(controller, batch, names, constraints, cfg):
+    res = _sim_batch(controller, batch, int(cfg["sim"]["block_size"]))
+    m = {k: np.asarray(v) for k, v in metrics.summary(res).items()}
+    div = m["diverged"]
+    ok = ~div
+    out = {"n": int(len(div)), "n_diverged": int(div.sum())}
+    for o in ("body_acc", "pitch_acc"):
+        if f"rms_{o}" in m:
+            x = m[f"rms_{o}"][ok]
+            out[f"rms_{o}_mean"] = float(x.mean()) if x.size else math.nan
+            out[f"rms_{o}_p95"] = float(np.percentile(x, 95)) if x.size else math.nan
+            out[f"rms_{o}_max"] = float(x.max()) if x.size else math.nan
+    rat = {o: m[f"peak_{o}_ratio"] for o in constraints}
+    cs = mc.constraint_stats(rat, div)
+    out["worst_peak_ratio"] = {o: v["worst_ratio"] for o, v in cs["per_constraint"].items()}
+    out["fraction_violating_any"] = 1.0 - cs["fraction_satisfied"]
+    out["worst_ratio"] = cs["worst_ratio"]
+    return out, m
+
+
+@functools.partial(jax.jit, static_argnames=("dt",))
+def _bump_sim(plant, controller, w, dt):
+    return simulate(plant, controller, w, dt=dt, save_every=10)
+
+
+def _nominal_bump(seed, controller, cfg):
+    """The paper's bump on the nominal plant, no delay (re-simulable scenario entry)."""
+    sd = SEEDS[seed]
+    pre = presets.PRESETS[sd["preset"]]
+    bp = roads.PAPER_BUMPS[sd["paper_bump"]]
+    dt = float(cfg["sim"]["dt"])
+    t = roads.time_grid(dt, 3.0)
+    start = 0.5
+    if pre.model == "half_car":
+        _, w = roads.half_car_bump(t, bp.height, bp.length, bp.speed, pre.params["a"],
+                                   pre.params["b"], start=start)
+    else:
+        _, w = roads.bump(t, bp.height, bp.length, bp.speed, start=start)
+        w = w[:, None]
+    res = _bump_sim(presets.build(sd["preset"]), controller, jnp.asarray(w), dt=dt)
+    desc = {"kind": "bump", **bp._asdict(), "start": start,
+            "profile": "(h/2)(1-cos(2 pi v (t-start)/l))"}
+    if pre.model == "half_car":
+        desc["rear_lag_s"] = (pre.params["a"] + pre.params["b"]) / bp.speed
+    return common.metrics_to_floats(metrics.summary(res)), desc, res
+
+
+# --------------------------------------------------------------------------------------
+# one seed
+
+
+def _lmi_settings(cfg):
+    return tuple(sorted(cfg["design"].items()))
+
+
+def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
+    sd = SEEDS[seed]
+    plant0 = presets.build(sd["preset"])
+    names = plant0.output_names
+    tm, tic = {}, time.perf_counter()
+
+    def lap(name):
+        nonlocal tic
+        tm[name] = time.perf_counter() - tic
+        tic = time.perf_counter()
+
+    design, lmi_secs = _lmi_design(seed, _lmi_settings(cfg))
+    K0 = np.asarray(design.gain, float)
+    lap("lmi_design")
+    train, val, test = (_batch(seed, cfg, w) for w in ("train", "val", "test"))
+    lap("batches")
+    progress(1)
+
+    # normalise the objective by the LMI design's training RMS (J = 1 at the warm start)
+    base = tune.Objective(sd["weights"], sd["constraints"])
+    ev0 = jax.jit(lambda K: tune.evaluate(ctl.StateFeedback(K), train, base, names))(
+        jnp.asarray(K0))
+    scales = {o: float(jnp.mean(ev0.rms[:, list(names).index(o)])) for o in sd["weights"]}
+    oc = cfg["opt"]
+    obj = tune.Objective(sd["weights"], sd["constraints"], scales=scales,
+                         margin=float(oc["margin"]))
+    policy = tune.state_feedback_policy(K0)
+    r = tune.refine(policy, train, obj, names, val=val, remat=bool(oc["remat"]),
+                    steps=int(oc["steps"]), lr=float(oc["lr"]),
+                    inner_steps=int(oc["inner_steps"]), val_every=int(oc["val_every"]),
+                    patience=int(oc["patience"]), rel_floor=float(oc["rel_floor"]),
+                    progress=True, desc=f"refine {sd['seed_id']}")
+    K1 = np.asarray(r.params, float)
+    lap("refine")
+    progress(1)
+
+    lmi_name, ref_name = f"lmi_{sd['lmi']}", f"refined_{sd['lmi']}"
+    # passive as a zero gain: the same controller structure, one compilation for all three
+    ctrls = {"passive": ctl.StateFeedback(jnp.zeros_like(jnp.asarray(K0))),
+             lmi_name: ctl.StateFeedback(jnp.asarray(K0)),
+             ref_name: ctl.StateFeedback(jnp.asarray(K1))}
+    held, per_sample = {}, {}
+    for nm, c in ctrls.items():
+        held[nm], per_sample[nm] = _test_metrics(c, test, names, sd["constraints"], cfg)
+    lap("test_batch")
+    bump = {}
+    traces = {}
+    for nm, c in ctrls.items():
+        bump[nm], bdesc, traces[nm] = _nominal_bump(seed, c, cfg)
+    ver = {lmi_name: _verify(seed, cfg, K0, design), ref_name: _verify(seed, cfg, K1, design)}
+    lap("bump_and_verify")
+    progress(1)
+
+    # violations the refinement introduced: samples on which the LMI gain meets every bound
+    viol = {nm: np.any(np.stack([per_sample[nm][f"peak_{o}_ratio"] > 1.0
+                                 for o in sd["constraints"]]), axis=0) | per_sample[nm]["diverged"]
+            for nm in ctrls}
+    lmi_ok = ~viol[lmi_name]
+    for nm in ctrls:
+        held[nm]["fraction_violating_where_lmi_feasible"] = float(np.mean(viol[nm][lmi_ok]))
+        held[nm]["n_violating"] = int(viol[nm].sum())
+    pareto = _pareto(seed, cfg, policy_K0=K0, train=train, val=val, test=test, names=names,
+                     scales=scales, main=(float(oc["margin"]), held[ref_name]), sd=sd)
+    lm, rm = held[lmi_name]["rms_body_acc_mean"], held[ref_name]["rms_body_acc_mean"]
+    improvement = 1.0 - rm / lm
+    figs = _figures(seed, out_dir, r, per_sample, traces, names, sd, ctrls, test)
+
+    pre = presets.PRESETS[sd["preset"]]
+    out = common.results_skeleton(seed, sd["paper"], quick=cfg.get("quick", False),
+                                  seed=cfg.get("seed", 0))
+    out["seed_id"] = sd["seed_id"]
+    out["plant"] = {"model": pre.model, "preset": sd["preset"],
+                    "params": {k: float(v) for k, v in pre.params.items()},
+                    "output_names": list(names), "bounds": np.asarray(plant0.bounds).tolist()}
+    lmi_entry = design.to_dict()
+    lmi_entry["name"] = lmi_name
+    lmi_entry["verified"] = ver[lmi_name]
+    lmi_entry["design_seconds"] = lmi_secs
+    ref_entry = {"name": ref_name, "structure": "state_feedback", "gain": K1.tolist(),
+                 "rule_gains": None, "certified": {},
+                 "verified": ver[ref_name],
+                 "lmi_certificate_holds": ver[ref_name]["certified_gamma_holds"],
+                 "warm_start": lmi_name,
+                 "solver": {"name": "optax adam + augmented Lagrangian (jaxsusp.tune)",
+                            "status": r.opt.status, "seconds": r.opt.seconds,
+                            "iterations": r.opt.iterations},
+                 "design_seconds": lmi_secs + r.opt.seconds,
+                 "refinement": {**r.summary, "objective": {"weights": sd["weights"],
+                                                           "scales": scales},
+                                "constraints": sd["constraints"], "margin": obj.margin,
+                                "settings": dict(oc)}}
+    out["designs"] = [{"name": "passive", "structure": "passive", "gain": None,
+                       "rule_gains": None, "certified": {}, "verified": {}, "solver": None},
+                      lmi_entry, ref_entry]
+    tb = _batch_description(seed, cfg, "test")
+    out["scenarios"] = [
+        {"name": "bump", "disturbance": bdesc, "dt": float(cfg["sim"]["dt"]), "horizon": 3.0,
+         "plant_params": out["plant"]["params"], "delay": {"kind": "fixed", "seconds": 0.0},
+         "u_max": None, "actuator_effectiveness": 1.0, "metrics": bump},
+        {"name": "heldout_test_batch",
+         "disturbance": {"kind": "mix", "mix": tb["scenario_mix"]},
+         "dt": tb["dt"], "horizon": tb["horizon"],
+         "plant_params": {**out["plant"]["params"], "ms": tb["sampling"]["ms"]},
+         "delay": {"kind": "per_sample", **tb["sampling"]["input_delay"]},
+         "u_max": None, "actuator_effectiveness": 1.0, "sampling": tb,
+         "metrics": held},
+    ]
+    out["training"] = {"train": _batch_description(seed, cfg, "train"),
+                       "val": _batch_description(seed, cfg, "val"),
+                       "history": [{k: v for k, v in h.items()} for h in r.opt.history]}
+    out["comparison"] = {
+        "heldout_rms_body_acc_reduction_vs_lmi": improvement,
+        "target_reduction": 0.15,
+        "target_met": bool(improvement >= 0.15
+                           and held[ref_name]["fraction_violating_any"] == 0.0),
+        "refined_violations_heldout": held[ref_name]["fraction_violating_any"],
+        "refined_new_violations_where_lmi_feasible":
+            held[ref_name]["fraction_violating_where_lmi_feasible"],
+        "lmi_violations_heldout": held[lmi_name]["fraction_violating_any"],
+        "refined_keeps_lmi_certificate": ver[ref_name]["certified_gamma_holds"],
+        "refinement_seconds": r.opt.seconds,
+    }
+    if pareto:
+        out["pareto"] = pareto
+        figs.append(_pareto_figure(sd, pareto, held, lmi_name, out_dir))
+    out["figures"] = figs
+    lap("figures")
+    out["timings"] = tm
+    return out
+
+
+def _pareto(seed, cfg, *, policy_K0, train, val, test, names, scales, main, sd):
+    """Refinements at other training margins, evaluated on the test batch."""
+    pc, oc = cfg["pareto"], cfg["opt"]
+    rows = [{"margin": main[0], "rms_body_acc_mean": main[1]["rms_body_acc_mean"],
+             "fraction_violating_any": main[1]["fraction_violating_any"],
+             "worst_ratio": main[1]["worst_ratio"], "main": True}]
+    for mg in np.atleast_1d(pc["margins"]).tolist():
+        obj = tune.Objective(sd["weights"], sd["constraints"], scales=scales, margin=float(mg))
+        r = tune.refine(tune.state_feedback_policy(policy_K0), train, obj, names, val=val,
+                        steps=int(pc["steps"]), lr=float(oc["lr"]),
+                        inner_steps=int(oc["inner_steps"]), val_every=int(oc["val_every"]),
+                        patience=int(oc["patience"]), rel_floor=float(oc["rel_floor"]))
+        h, _ = _test_metrics(ctl.StateFeedback(jnp.asarray(r.params)), test, names,
+                             sd["constraints"], cfg)
+        rows.append({"margin": float(mg), "rms_body_acc_mean": h["rms_body_acc_mean"],
+                     "fraction_violating_any": h["fraction_violating_any"],
+                     "worst_ratio": h["worst_ratio"], "feasible_on_training": r.feasible,
+                     "seconds": r.opt.seconds, "gain": np.asarray(r.params).tolist()})
+    return sorted(rows, key=lambda x: x["margin"]) if len(rows) > 1 else []
+
+
+def _pareto_figure(sd, pareto, held, lmi_name, out_dir):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    x = [p["fraction_violating_any"] * 100 for p in pareto]
+    y = [p["rms_body_acc_mean"] for p in pareto]
+    ax.plot(x, y, "o-", label="refined (training margin)")
+    for p, xi, yi in zip(pareto, x, y):
+        ax.annotate(f"{p['margin']:g}", (xi, yi), fontsize=7)
+    ax.plot([held[lmi_name]["fraction_violating_any"] * 100], [held[lmi_name]["rms_body_acc_mean"]],
+            "s", label=lmi_name)
+    ax.plot([held["passive"]["fraction_violating_any"] * 100],
+            [held["passive"]["rms_body_acc_mean"]], "^", label="passive")
+    ax.set_xlabel("held-out samples violating a hard constraint [%]")
+    ax.set_ylabel("held-out mean RMS body acc. [m/s$^2$]")
+    ax.set_title(f"seed {sd['seed_id']}: trade-off over the training margin")
+    ax.legend(fontsize=7)
+    return common.save_figure(fig, out_dir / f"tune_{sd['seed_id']}_pareto.png")
+
+
+# --------------------------------------------------------------------------------------
+# sensitivities
+
+
+def sensitivities(cfg, cases) -> dict:
+    sc = cfg["sensitivity"]
+    seed = sc["seed"]
+    sd = SEEDS[seed]
+    case = next((c for c in cases if c["experiment"] == seed), None)
+    if case is None:
+        return {"skipped": f"seed {seed} not run"}
+    pre = presets.PRESETS[sd["preset"]]
+    dt = float(cfg["sim"]["dt"])
+    bp = roads.PAPER_BUMPS[sd["paper_bump"]]
+    t = roads.time_grid(dt, float(sc["horizon"]))
+    if pre.model == "half_car":
+        _, w = roads.half_car_bump(t, bp.height, bp.length, bp.speed, pre.params["a"],
+                                   pre.params["b"], start=0.2)
+    else:
+        _, w = roads.bump(t, bp.height, bp.length, bp.speed, start=0.2)
+        w = w[:, None]
+    i = list(presets.build(sd["preset"]).output_names).index("body_acc")
+    metric = lambda res: jnp.sqrt(res.sum_sq[i] / res.n_steps)  # noqa: E731
+    tau_max = float(sd["delay"][1]) * 2 + 5 * dt
+    n = int(sc["n_points"])
+    # half-step delays: the interpolated delay read is piecewise linear between whole steps,
+    # so the derivative is defined (and FD-checkable) away from the kinks
+    taus = (np.round(np.linspace(0.0, sd["delay"][1] * 2, n) / dt) + 0.5) * dt
+    mss = np.linspace(*sd["ms"], n)
+    out = {"seed": seed, "metric": "rms_body_acc", "scenario": {**bp._asdict(), "start": 0.2},
+           "horizon": float(sc["horizon"]), "designs": {}}
+    f0 = tune.make_sensitivity(sd["preset"], dict(pre.params),
+                               ctl.StateFeedback(jnp.asarray(case["designs"][1]["gain"])),
+                               jnp.asarray(w), dt=dt, metric=metric, wrt=("tau", "ms"),
+                               max_tau=tau_max)
+    for d in case["designs"][1:]:
+        c = ctl.StateFeedback(jnp.asarray(d["gain"]))
+        f = functools.partial(lambda x, c: f0(x, c), c=c)
+        rows_tau, rows_ms = [], []
+        for tau in taus:
+            v, g = f({"tau": tau, "ms": pre.params["ms"]})
+            rows_tau.append([float(tau), v, g["tau"]])
+        for ms in mss:
+            v, g = f({"tau": taus[1], "ms": ms})
+            rows_ms.append([float(ms), v, g["ms"]])
+        # finite-difference checks at the middle points
+        tm, mm = taus[n // 2], mss[n // 2]
+        h_t, h_m = float(sc["fd_h_tau"]), float(sc["fd_h_ms"])
+        fd_tau = tune.central_difference(lambda x: f({"tau": x, "ms": pre.params["ms"]})[0],
+                                         tm, h_t)
+        fd_ms = tune.central_difference(lambda x: f({"tau": taus[1], "ms": x})[0], mm, h_m)
+        g_tau = f({"tau": tm, "ms": pre.params["ms"]})[1]["tau"]
+        g_ms = f({"tau": taus[1], "ms": mm})[1]["ms"]
+        out["designs"][d["name"]] = {
+            "d_dtau": rows_tau, "d_dms": rows_ms,
+            "fd_check": {"tau": {"at": float(tm), "grad": g_tau, "fd": fd_tau, "h": h_t,
+                                 "rel_err": abs(g_tau - fd_tau) / max(abs(fd_tau), 1e-12)},
+                         "ms": {"at": float(mm), "grad": g_ms, "fd": fd_ms, "h": h_m,
+                                "rel_err": abs(g_ms - fd_ms) / max(abs(fd_ms), 1e-12)}},
+            "columns": ["x", "rms_body_acc", "d rms_body_acc / dx"]}
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# figures
+
+
+def _figures(seed, out_dir, r, per_sample, traces, names, sd, ctrls, test):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figs = []
+    tag = sd["seed_id"]
+    fig, axs = plt.subplots(1, 3, figsize=(13, 3.6))
+    labels = list(per_sample)
+    data = [per_sample[k]["rms_body_acc"][~per_sample[k]["diverged"]] for k in labels]
+    axs[0].boxplot(data, showfliers=False)
+    axs[0].set_xticks(range(1, len(labels) + 1), labels, rotation=15, fontsize=7)
+    axs[0].set_ylabel("RMS body acc. [m/s$^2$]")
+    axs[0].set_title(f"seed {tag}: held-out test batch (n = {test.n})")
+    worst = np.stack([np.max(np.stack([per_sample[k][f"peak_{o}_ratio"]
+                                       for o in sd["constraints"]]), axis=0) for k in labels])
+    for j, k in enumerate(labels):
+        axs[1].hist(worst[j], bins=30, histtype="step", label=k)
+    axs[1].axvline(1.0, color="k", lw=0.8)
+    axs[1].set_xlabel("worst hard-constraint ratio per sample [-]")
+    axs[1].legend(fontsize=7)
+    h = r.opt.history
+    it = [x["it"] for x in h if "step" in x]
+    axs[2].plot(it, [x["objective"] for x in h if "step" in x], label="training objective")
+    axs[2].plot(it, [x["worst_g"] + 1 for x in h if "step" in x],
+                label="worst g + 1 (ratio + margin)")
+    vs = [(x["it"], x["val"]) for x in h if "val" in x]
+    if vs:
+        axs[2].plot(*zip(*vs), "o", ms=3, label="validation objective")
+    axs[2].axhline(1.0, color="k", lw=0.5)
+    axs[2].set_xlabel("iteration")
+    axs[2].legend(fontsize=7)
+    figs.append(common.save_figure(fig, out_dir / f"tune_{tag}_heldout.png"))
+
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    i = list(names).index("body_acc")
+    for k, res in traces.items():
+        ax.plot(np.asarray(res.t), np.asarray(res.z)[:, i], label=k, lw=1)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("body acc. [m/s$^2$]")
+    ax.set_title(f"seed {tag}: paper bump, nominal plant")
+    ax.legend(fontsize=7)
+    figs.append(common.save_figure(fig, out_dir / f"tune_{tag}_bump.png"))
+    return figs
+
+
+def _sens_figure(sens, out_dir):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 2, figsize=(11, 3.6))
+    for nm, d in sens["designs"].items():
+        for ax, key, scale, xl in ((axs[0], "d_dtau", 1e3, "input delay tau [ms]"),
+                                   (axs[1], "d_dms", 1.0, "sprung mass ms [kg]")):
+            a = np.asarray(d[key])
+            line, = ax.plot(a[:, 0] * scale, a[:, 1], "o-", ms=3, label=nm)
+            # tangent segments from the gradients
+            span = (a[-1, 0] - a[0, 0]) / (len(a) * 3)
+            for x, v, g in a:
+                ax.plot([(x - span) * scale, (x + span) * scale], [v - g * span, v + g * span],
+                        color=line.get_color(), lw=2, alpha=0.6)
+            ax.set_xlabel(xl)
+    axs[0].set_ylabel("RMS body acc. [m/s$^2$] (tangents: jax.grad)")
+    axs[0].legend(fontsize=7)
+    axs[0].set_title(f"d rms / d tau, seed {sens['seed']}")
+    axs[1].set_title("d rms / d ms")
+    return common.save_figure(fig, out_dir / "tune_sensitivity.png")
+
+
+# --------------------------------------------------------------------------------------
+
+
+def run(cfg: dict, out_dir, *, progress=None) -> dict:
+    from pathlib import Path
+
+    jax.config.update("jax_enable_x64", True)
+    out_dir = Path(out_dir)
+    progress = progress or (lambda k=1: None)
+    seeds = cfg["seeds"] if isinstance(cfg["seeds"], list) else [cfg["seeds"]]
+    unknown = [s for s in seeds if s not in SEEDS]
+    if unknown:
+        raise KeyError(f"seeds {unknown} have no LMI design wired here; valid: {sorted(SEEDS)}")
+    t0 = time.perf_counter()
+    cases = []
+    for s in seeds:
+        cases.append(run_case(s, cfg, out_dir, progress))
+    res = common.results_skeleton(NAME, PAPER, quick=cfg.get("quick", False),
+                                  seed=cfg.get("seed", 0))
+    res["cases"] = cases
+    if cfg["sensitivity"]["seed"] in seeds:
+        sens = sensitivities(cfg, cases)
+        sens["figure"] = _sens_figure(sens, out_dir)
+        res["sensitivity"] = sens
+        res["figures"].append(sens["figure"])
+    progress(1)
+    res["figures"] += [f for c in cases for f in c["figures"]]
+    res["run_seconds"] = time.perf_counter() - t0
+    return res
+
+
+def summary_rows(res: dict) -> list[dict]:
+    rows = []
+    for c in res["cases"]:
+        held = next(s for s in c["scenarios"] if s["name"] == "heldout_test_batch")["metrics"]
+        for d in c["designs"]:
+            m = held[d["name"]]
+            v = d.get("verified") or {}
+            rows.append({"experiment": NAME, "case": c["experiment"], "design": d["name"],
+                         "rms_body_acc_mean": m.get("rms_body_acc_mean"),
+                         "rms_body_acc_p95": m.get("rms_body_acc_p95"),
+                         "worst_ratio": m.get("worst_ratio"),
+                         "frac_violating": m.get("fraction_violating_any"),
+                         "n_diverged": m.get("n_diverged"),
+                         "delay_margin": v.get("delay_margin"),
+                         "hinf_norm": v.get("hinf_norm"),
+                         "lmi_cert_holds": v.get("certified_gamma_holds")})
+    return rows

@@ -1,0 +1,786 @@
+"""Gradient refinement of controller parameters through the batched simulator.
+
+Small pieces that compose (each usable alone):
+
+1. **Training data** — :func:`scenario_mix` draws road velocities for a mix of scenarios
+   (:class:`Bump`, :class:`RandomRoad`) and :func:`make_batch` pairs them with sampled plants,
+   input delays and actuator effectiveness (:mod:`jaxsusp.montecarlo` distributions) into a
+   :class:`Batch` pytree (the plant already discretised: it does not depend on the gain).
+2. **Policies** — :class:`Policy` = trainable parameter pytree + ``make(params, batch) ->
+   controller`` (+ optional ``gains(params, batch) -> (N, m, n)`` effective state-feedback
+   gains for the stability guard): :func:`state_feedback_policy`,
+   :func:`output_feedback_policy`, :func:`fuzzy_policy`.
+3. **Objective and constraints** — :func:`evaluate` simulates a batch and returns the
+   weighted, normalised RMS objective (mean over samples), the hard-constraint margins
+   ``g = peak/bound - (1 - margin) <= 0`` per sample and constraint, and the divergence flags.
+   :func:`smooth_max` (log-sum-exp) aggregates over the batch when wanted.
+4. **Constrained optimisation** — :func:`minimize` is a generic augmented-Lagrangian loop
+   (Powell-Hestenes-Rockafellar for inequalities) with optax, step backtracking on
+   divergence / non-finite values, *acceptance only of feasible iterates* and early stopping
+   on a validation function; :func:`refine` wires 1-3 into it for a controller, with the
+   stability guard (divergence flag on every training sample and, for linear policies,
+   :func:`spectral_radius` of the sampled delayed loop < 1 on every training plant).
+5. **Sensitivities** — :func:`sensitivity` gives ``d metric / d tau`` (fractional delay read)
+   and ``d metric / d theta`` for plant parameters (preset rebuilt inside ``grad``) and
+   :func:`central_difference` the finite-difference check.
+
+Units: SI everywhere (s, m, m/s, N, kg); ratios are signal over bound. Arrays: ``N``
+samples, ``T`` steps, ``q`` disturbance channels, ``p`` outputs, ``m`` inputs, ``n`` states.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxsusp import controllers as ctl
+from jaxsusp import delays as _delays
+from jaxsusp import montecarlo as mc
+from jaxsusp import presets, roads
+from jaxsusp.discretize import DiscretePlant, discretize
+from jaxsusp.simulate import simulate
+
+__all__ = [
+    "Bump", "RandomRoad", "scenario_mix", "Batch", "make_batch", "Policy",
+    "state_feedback_policy", "output_feedback_policy", "fuzzy_policy", "Objective",
+    "simulate_batch", "evaluate", "smooth_max", "spectral_radius", "MinimizeResult",
+    "minimize", "RefineResult", "refine", "make_sensitivity", "sensitivity", "central_difference",
+    "InfeasibleStartError",
+]
+
+
+# --------------------------------------------------------------------------------------
+# scenarios
+
+
+def _range(name, v):
+    lo, hi = (float(v), float(v)) if np.ndim(v) == 0 else (float(v[0]), float(v[1]))
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo <= 0 or hi < lo:
+        raise ValueError(f"{name} must be a positive value or a range (lo, hi) with "
+                         f"0 < lo <= hi, got {v!r}")
+    return lo, hi
+
+
+@dataclasses.dataclass(frozen=True)
+class Bump:
+    """(1 - cos) bump (:func:`jaxsusp.roads.bump`): ``height`` [m], ``length`` [m], ``speed``
+    [m/s] each a value or a uniform range ``(lo, hi)``; reached at ``start`` [s]."""
+
+    height: Any = 0.1
+    length: Any = 2.0
+    speed: Any = 8.33
+    start: float = 0.2
+
+    def describe(self):
+        return {"kind": "bump", "height": self.height, "length": self.length,
+                "speed": self.speed, "start": self.start,
+                "profile": "(h/2)(1-cos(2 pi v (t-start)/l)), ranges sampled uniformly"}
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomRoad:
+    """ISO 8608 road (:func:`jaxsusp.roads.iso_road`, stationary start, one-sided unit-PSD
+    white noise ``omega_k ~ N(0, 1/(2 dt))``) of class ``road_class`` at ``speed`` [m/s]
+    (value or uniform range)."""
+
+    road_class: str = "C"
+    speed: Any = 15.0
+
+    def describe(self):
+        return {"kind": "iso8608", "road_class": self.road_class, "speed": self.speed,
+                "G_q_n0": float(roads.iso_gq(self.road_class)), "n0": roads.N0,
+                "n00": roads.N00, "init": "stationary", "method": "euler",
+                "noise": "omega_k ~ N(0, 1/(2 dt))"}
+
+
+_CHUNK = 32
+
+
+def _chunked(fn, args, *, chunk, axis_out=-1):
+    """``fn(*args)`` over the leading axis of ``args`` in fixed-size chunks (the last one
+    padded by repeating its last entry), concatenated along ``axis_out``. Slicing and
+    concatenation happen in numpy: eager jax ops would compile a kernel for every new batch
+    size, which cost more than the roads themselves."""
+    args = [np.asarray(x) for x in args]
+    n = int(args[0].shape[0])
+    outs = []
+    for a in range(0, n, chunk):
+        b = min(a + chunk, n)
+        pad = chunk - (b - a)
+        part = [x[a:b] if not pad else np.concatenate([x[a:b], np.repeat(x[b - 1:b], pad,
+                                                                            axis=0)])
+                for x in args]
+        o = jax.tree_util.tree_map(np.asarray, fn(*part))
+        outs.append(jax.tree_util.tree_map(
+            lambda y: np.take(y, np.arange(b - a), axis=axis_out), o))
+    return jax.tree_util.tree_map(lambda *ys: jnp.asarray(np.concatenate(ys, axis=axis_out)),
+                                  *outs)
+
+
+def _rng(key) -> np.random.Generator:
+    """A numpy generator seeded from a jax key (host-side draws of a few numbers per sample
+    do not compile anything)."""
+    return np.random.default_rng(np.asarray(jax.random.key_data(key)).astype(np.uint64))
+
+
+def scenario_mix(key, n: int, *, dt: float, horizon: float, scenarios: Sequence,
+                 weights: Sequence[float] | None = None, wheelbase: tuple | None = None):
+    """Road velocities of ``n`` samples from a mix of scenarios.
+
+    Args:
+        key: ``jax.random`` key (or int seed).
+        n: samples; scenario ``i`` gets ``round(n w_i / sum w)`` consecutive samples (the last
+            one the rest), so small batches keep the stated proportions.
+        dt, horizon: step and duration [s].
+        scenarios: :class:`Bump` / :class:`RandomRoad` instances.
+        weights: relative shares (default equal).
+        wheelbase: ``(a, b)`` [m] for a half car: the rear wheel sees the front profile
+            ``(a + b)/v`` later (``q = 2``); ``None``: one wheel (``q = 1``).
+
+    Returns:
+        ``(w, info)``: ``w`` ``(n, T, q)`` [m/s]; ``info`` with ``scenario`` ``(n,)`` int index,
+        ``speed`` ``(n,)`` [m/s], ``height`` ``(n,)`` [m] (NaN for random roads).
+    """
+    if not scenarios:
+        raise ValueError("scenarios must name at least one Bump or RandomRoad")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive int, got {n!r}")
+    wts = np.ones(len(scenarios)) if weights is None else np.asarray(weights, float)
+    if wts.shape != (len(scenarios),) or np.any(wts < 0) or wts.sum() <= 0:
+        raise ValueError(f"weights must be {len(scenarios)} non-negative numbers, got {weights!r}")
+    counts = np.floor(n * wts / wts.sum() + 0.5).astype(int)
+    counts[-1] = n - counts[:-1].sum()
+    if counts[-1] < 0:
+        raise ValueError(f"n={n} too small for the weights {weights!r}")
+    key = mc.as_key(key)
+    T = int(np.floor(float(horizon) / float(dt) + 0.5))
+    roads.time_grid(dt, horizon)  # validates dt and horizon
+    # per-sample settings, drawn with each scenario's own key (fold_in(key, i))
+    kind, h, ln, v, gq, keys = [], [], [], [], [], []
+    for i, (sc, c) in enumerate(zip(scenarios, counts)):
+        if not isinstance(sc, (Bump, RandomRoad)):
+            raise TypeError(f"scenario {i}: expected Bump or RandomRoad, got {sc!r}")
+        if c == 0:
+            continue
+        g = _rng(jax.random.fold_in(key, i))
+
+        def uni(rng, g=g, c=c):
+            return g.uniform(rng[0], rng[1], c) if rng[1] > rng[0] else np.full(c, rng[0])
+
+        keys.append(g.integers(0, 2**32, size=(c, 2), dtype=np.uint32))
+        if isinstance(sc, Bump):
+            kind.append(np.zeros(c, int))
+            h.append(uni(_range("Bump.height", sc.height)))
+            ln.append(uni(_range("Bump.length", sc.length)))
+            v.append(uni(_range("Bump.speed", sc.speed)))
+            gq.append(np.full(c, roads.iso_gq("A")))
+        else:
+            kind.append(np.ones(c, int))
+            h.append(np.full(c, np.nan))
+            ln.append(np.ones(c))
+            v.append(uni(_range("RandomRoad.speed", sc.speed)))
+            gq.append(np.full(c, float(roads.iso_gq(sc.road_class))))
+    kind = np.concatenate(kind)
+    args = (np.concatenate(keys), kind, np.concatenate(h), np.concatenate(ln),
+            np.concatenate(v), np.concatenate(gq))
+    starts = tuple(float(sc.start) if isinstance(sc, Bump) else 0.0 for sc in scenarios)
+    idx = np.concatenate([np.full(c, i) for i, c in enumerate(counts) if c])
+    st = np.asarray(starts)[idx]
+    w = _chunked(lambda *a: _road_chunk(*a, dt=float(dt), n_steps=T, wheelbase=wheelbase),
+                 args + (st,), chunk=_CHUNK, axis_out=0)
+    return w, {"scenario": idx, "speed": args[4], "height": args[2]}
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "wheelbase"))
+def _road_chunk(keys, kind, h, ln, v, gq, start, *, dt, n_steps, wheelbase):
+    """Road velocities ``(c, T, q)`` of one chunk: bump where ``kind == 0``, ISO road where
+    ``kind == 1`` (both computed, one selected: a single compilation for any mix)."""
+    keys = jax.random.wrap_key_data(keys)
+    t = jnp.arange(n_steps) * dt
+    hb = jnp.where(kind == 0, h, 0.01)
+    if wheelbase is None:
+        _, wb = roads.bump(t[:, None], hb, ln, v, start=start)                # (T, c)
+        wb = wb[:, None, :]
+        wr, _ = roads.iso_road(keys, dt, n_steps, v, None, gq=gq, init="stationary")
+    else:
+        _, wb = roads.half_car_bump(t[:, None], hb, ln, v, *wheelbase, start=start)
+        wr, _ = roads.half_car_iso_road(keys, dt, n_steps, v, None, *wheelbase, gq=gq,
+                                        init="stationary")
+    w = jnp.where((kind == 0)[None, None, :], wb, wr)                      # (T, q, c)
+    return jnp.moveaxis(w, -1, 0)
+
+
+# --------------------------------------------------------------------------------------
+# batches
+
+
+@dataclasses.dataclass(frozen=True)
+class Batch:
+    """One set of sampled closed-loop experiments (a pytree; ``N`` samples).
+
+    Fields: ``plant`` :class:`~jaxsusp.discretize.DiscretePlant` with batch ``(N,)``; ``w``
+    ``(N, T, q)`` [m/s]; ``delay`` ``(N,)`` input delay [s] (``None``: none);
+    ``effectiveness`` ``(N,)`` actuator effectiveness (``None``: 1); ``params`` dict of
+    ``(N,)`` sampled parameters (SI). Static: ``max_delay`` [s] (sizes the delay buffer),
+    ``dt`` [s].
+    """
+
+    plant: DiscretePlant
+    w: jax.Array
+    delay: jax.Array | None
+    effectiveness: jax.Array | None
+    params: dict
+    max_delay: float = 0.0
+    dt: float = 1e-3
+
+    @property
+    def n(self) -> int:
+        return int(self.w.shape[0])
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.w.shape[1])
+
+
+jax.tree_util.register_dataclass(
+    Batch, data_fields=["plant", "w", "delay", "effectiveness", "params"],
+    meta_fields=["max_delay", "dt"])
+
+@functools.partial(jax.jit, static_argnames=("preset", "names", "fixed", "dt"))
+def _plant_chunk(*vals, preset, names, fixed, dt):
+    return discretize(presets.build(preset, **dict(fixed), **dict(zip(names, vals))), dt)
+
+
+DELAY_KEY = "input_delay"
+EFFECT_KEY = "effectiveness"
+
+
+def make_batch(key, preset: str, spec: Mapping[str, Any], n: int, *, dt: float,
+               horizon: float, scenarios: Sequence, weights=None,
+               fixed: Mapping[str, float] | None = None) -> Batch:
+    """Sampled plants, delays and roads as a :class:`Batch`.
+
+    Args:
+        key: seed or key; plants use ``fold_in(key, 0)``, roads ``fold_in(key, 1)``.
+        preset: :mod:`jaxsusp.presets` name.
+        spec: ``name -> distribution`` (:mod:`jaxsusp.montecarlo`) over the preset's
+            parameters (SI), plus ``"input_delay"`` [s] and ``"effectiveness"`` [-].
+        n, dt, horizon, scenarios, weights: as :func:`scenario_mix`.
+        fixed: preset parameters replaced for every sample.
+    """
+    key = mc.as_key(key)
+    p = mc.sample(jax.random.fold_in(key, 0), spec, n)
+    pre = presets.PRESETS[preset]
+    unknown = set(p) - set(pre.params) - {DELAY_KEY, EFFECT_KEY}
+    if unknown:
+        raise KeyError(f"spec names {sorted(unknown)} are not parameters of preset {preset!r} "
+                       f"(valid: {sorted(pre.params)} and {DELAY_KEY!r}, {EFFECT_KEY!r})")
+    allp = {**pre.params, **(fixed or {})}
+    sampled = {k: jnp.asarray(v, float) for k, v in p.items() if k in pre.params}
+    if not sampled:  # one plant for all: still give the batch a sample axis
+        sampled = {"ms": jnp.full((n,), float(allp["ms"]))}
+    # validate the concrete samples once (ValueError naming the parameter), then build and
+    # discretise in fixed-size jitted chunks
+    # (the constructors' checks are range checks: the extremes of each sample suffice, and a
+    # fixed shape (2,) avoids recompiling the eager constructor for every batch size)
+    presets.build(preset, **{**(fixed or {}), **{
+        k: np.array([np.min(np.asarray(x)), np.max(np.asarray(x))]) for k, x in sampled.items()}})
+    names_s = tuple(sampled)
+    fixed_t = tuple(sorted((k, float(x)) for k, x in (fixed or {}).items()))
+    dplant = _chunked(lambda *a: _plant_chunk(*a, preset=preset, names=names_s,
+                                              fixed=fixed_t, dt=float(dt)),
+                      tuple(sampled[k] for k in names_s), chunk=_CHUNK, axis_out=0)
+    wb = (float(allp["a"]), float(allp["b"])) if pre.model == "half_car" else None
+    w, info = scenario_mix(jax.random.fold_in(key, 1), n, dt=dt, horizon=horizon,
+                           scenarios=scenarios, weights=weights, wheelbase=wb)
+    delay = p.get(DELAY_KEY)
+    md = float(np.max(np.asarray(delay))) if delay is not None else 0.0
+    if delay is not None and (np.any(np.asarray(delay) < 0) or not math.isfinite(md)):
+        raise ValueError(f"{DELAY_KEY} samples must be finite and >= 0 s")
+    eff = p.get(EFFECT_KEY)
+    params = {k: jnp.asarray(v) for k, v in p.items()}
+    params["scenario"] = jnp.asarray(info["scenario"])
+    params["speed"] = jnp.asarray(info["speed"])
+    return Batch(dplant, w, None if md == 0.0 else jnp.asarray(delay), eff, params, md,
+                 float(dt))
+
+
+# --------------------------------------------------------------------------------------
+# policies
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """Trainable ``params`` (any pytree of float arrays), ``make(params, batch) ->
+    controller`` and optionally ``gains(params, batch) -> (N, m, n)``, the effective
+    state-feedback gain on each sample (for the spectral-radius guard), ``structure`` (the
+    RESULTS.md word) and ``frozen``: leaves the optimiser must not move (same tree of bools)."""
+
+    params: Any
+    make: Callable
+    gains: Callable | None = None
+    structure: str = "state_feedback"
+
+
+def state_feedback_policy(K0) -> Policy:
+    """``u = K x``; ``K0`` ``(m, n)`` [SI]."""
+    K0 = jnp.asarray(K0, dtype=float)
+    return Policy(K0, lambda K, b: ctl.StateFeedback(K),
+                  lambda K, b: jnp.broadcast_to(K, (b.n,) + K.shape), "state_feedback")
+
+
+def output_feedback_policy(K0, rows: Sequence[int], n_states: int) -> Policy:
+    """``u = K x[rows]``; ``K0`` ``(m, len(rows))``."""
+    K0 = jnp.asarray(K0, dtype=float)
+    rows = tuple(int(r) for r in rows)
+
+    def full(K, b):
+        Kf = jnp.zeros((K.shape[0], n_states), K.dtype).at[:, jnp.asarray(rows)].set(K)
+        return jnp.broadcast_to(Kf, (b.n,) + Kf.shape)
+
+    return Policy(K0, lambda K, b: ctl.OutputFeedback(K, rows), full, "output_feedback")
+
+
+def fuzzy_policy(rule_gains0, grades: Callable, premise: Callable) -> Policy:
+    """PDC ``u = sum_j g_j(xi) K_j x`` with a premise taken from the sampled plant
+    parameters: ``premise(batch.params) -> (N,)`` (e.g. ``lambda p: 1 / p["ms"]``),
+    ``grades`` as :class:`~jaxsusp.controllers.FuzzyStateFeedback`."""
+    rg = jnp.asarray(rule_gains0, dtype=float)
+
+    def make(R, b):
+        return ctl.FuzzyStateFeedback(R, premise=premise(b.params), grades=grades)
+
+    def gains(R, b):
+        g = grades(premise(b.params))  # (r, N)
+        return jnp.einsum("rN,rmn->Nmn", g, R)
+
+    return Policy(rg, make, gains, "fuzzy_state_feedback")
+
+
+# --------------------------------------------------------------------------------------
+# objective and constraints
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """Weighted RMS objective and hard constraints.
+
+    ``weights``: output name -> weight of its RMS; ``scales``: output name -> normaliser
+    (same units as the output; e.g. the passive or LMI mean RMS on the training batch) so
+    the objective is dimensionless; ``constraints``: output names whose peak ratio must stay
+    ``<= 1 - margin`` on every training sample; ``margin`` [-].
+    """
+
+    weights: Mapping[str, float]
+    constraints: Sequence[str]
+    scales: Mapping[str, float] | None = None
+    margin: float = 0.0
+
+
+def simulate_batch(controller, batch: Batch, *, remat=False, block_size=None,
+                   fractional_delay=False, save_every=0):
+    """:func:`jaxsusp.simulate.simulate` of one controller on every sample of ``batch``."""
+    act = None
+    if batch.effectiveness is not None:
+        act = ctl.Actuator(jnp.inf, jnp.asarray(batch.effectiveness)[:, None])
+    delay = None
+    if batch.delay is not None:
+        delay = _delays.PerSample(batch.delay, max_seconds=batch.max_delay)
+    return simulate(batch.plant, controller, batch.w, dt=batch.dt, input_delay=delay,
+                    actuator=act, remat=remat, block_size=block_size,
+                    fractional_delay=fractional_delay, save_every=save_every)
+
+
+class Evaluation(NamedTuple):
+    """``objective`` scalar; ``g`` ``(N, c)`` constraint margins (``<= 0`` feasible);
+    ``ratios`` ``(N, c)`` peak ratios; ``rms`` ``(N, p)``; ``diverged`` ``(N,)``."""
+
+    objective: jax.Array
+    g: jax.Array
+    ratios: jax.Array
+    rms: jax.Array
+    diverged: jax.Array
+
+
+def evaluate(controller, batch: Batch, objective: Objective, output_names: Sequence[str], *,
+             remat=False, block_size=None) -> Evaluation:
+    """Objective ``mean_s sum_o w_o rms_o(s) / scale_o`` and constraint margins.
+
+    A diverged sample contributes a constant 10 (no gradient) to the objective and a margin
+    of +1 to every constraint, so it can never look feasible.
+    """
+    res = simulate_batch(controller, batch, remat=remat, block_size=block_size)
+    names = list(output_names)
+    rms = jnp.sqrt(res.sum_sq / res.n_steps)  # (N, p)
+    div = res.diverged
+    J = 0.0
+    for o, wt in objective.weights.items():
+        s = 1.0 if not objective.scales else float(objective.scales[o])
+        J = J + float(wt) * rms[:, names.index(o)] / s
+    J = jnp.where(div, 10.0, J)
+    ci = jnp.asarray([names.index(o) for o in objective.constraints])
+    ratios = res.peak[:, ci] / res.bounds[:, ci]
+    g = ratios - (1.0 - float(objective.margin))
+    g = jnp.where(div[:, None], 1.0, g)
+    return Evaluation(jnp.mean(J), g, ratios, rms, div)
+
+
+def smooth_max(x, temperature: float, axis=None):
+    """``t log sum exp(x / t)``: a smooth upper bound of ``max(x)`` (exceeds it by at most
+    ``t log(count)``), so a constraint on it is conservative."""
+    return temperature * jax.scipy.special.logsumexp(jnp.asarray(x) / temperature, axis=axis)
+
+
+def spectral_radius(plant: DiscretePlant, K, delay_steps) -> np.ndarray:
+    """Spectral radius of each sampled delayed loop ``x+ = Phi x + Gamma u_{k-d}``,
+    ``u_k = K x_k`` (the convention of :func:`synthesis.analysis.sampled_delay_spectral_radius`
+    and of the simulator). Host-side numpy (``eig`` is not differentiable and not available
+    on every accelerator).
+
+    ``plant`` batch ``(N,)``, ``K`` ``(N, m, n)``, ``delay_steps`` ``(N,)`` ints (or scalar).
+    Returns ``(N,)``. The augmented state ``[x_k, u_{k-1}, ..., u_{k-D}]`` uses the largest
+    delay ``D`` for all samples; a sample with ``d < D`` reads ``u_{k-d}`` and its unused
+    buffer slots only add zero eigenvalues.
+    """
+    Phi, Gam = np.asarray(plant.Phi, float), np.asarray(plant.Gamma_u, float)
+    K = np.asarray(K, float)
+    N, n, m = Gam.shape
+    d = np.broadcast_to(np.asarray(delay_steps, int), (N,))
+    D = int(d.max()) if d.size else 0
+    F = np.zeros((N, n + m * D, n + m * D))
+    F[:, :n, :n] = Phi
+    now = d == 0
+    F[now, :n, :n] += Gam[now] @ K[now]
+    for j in range(1, D + 1):
+        sel = d == j
+        F[sel, :n, n + m * (j - 1):n + m * j] = Gam[sel]
+    if D:
+        F[:, n:n + m, :n] = K
+        for j in range(1, D):
+            F[:, n + m * j:n + m * (j + 1), n + m * (j - 1):n + m * j] = np.eye(m)
+    return np.max(np.abs(np.linalg.eigvals(F)), axis=-1)
+
+
+# --------------------------------------------------------------------------------------
+# generic augmented-Lagrangian loop
+
+
+class InfeasibleStartError(RuntimeError):
+    """Raised by :func:`minimize` with ``require_feasible=True`` when no feasible iterate
+    was found."""
+
+
+@dataclasses.dataclass
+class MinimizeResult:
+    """``params``: best accepted (feasible) iterate, or the start if none was feasible;
+    ``feasible``: whether it is; ``objective``: its training objective; ``val``: its
+    validation objective (NaN without one); ``iterations``; ``accepted``: number of
+    feasible iterates seen; ``history``: per-iteration records; ``status``; ``seconds``."""
+
+    params: Any
+    feasible: bool
+    objective: float
+    val: float
+    iterations: int
+    accepted: int
+    history: list
+    status: str
+    seconds: float
+    best_iteration: int = -1
+
+
+def _tree_scale(p0, rel_floor):
+    """Per-leaf step scale ``|p0| + rel_floor max|p0|``: Adam moves each coordinate by about
+    ``lr`` in these units, i.e. relative to its own size, with a floor for zero entries."""
+    def one(a):
+        a = jnp.asarray(a, float)
+        mx = jnp.max(jnp.abs(a)) if a.size else 1.0
+        return jnp.abs(a) + rel_floor * jnp.where(mx > 0, mx, 1.0)
+    return jax.tree_util.tree_map(one, p0)
+
+
+def _phr(g, lam, mu):
+    """Powell-Hestenes-Rockafellar term of ``g <= 0``: ``(max(0, lam + mu g)^2 - lam^2) /
+    (2 mu)``, summed."""
+    return jnp.sum(jnp.maximum(0.0, lam + mu * g) ** 2 - lam ** 2) / (2.0 * mu)
+
+
+def minimize(fn: Callable, params0, *, lr: float | Callable = 0.02, steps: int = 300,
+             inner_steps: int = 10, mu0: float = 10.0, mu_growth: float = 2.0,
+             mu_max: float = 1e4, rel_floor: float = 0.05, accept: Callable | None = None,
+             val_fn: Callable | None = None, val_every: int = 5, patience: int = 8,
+             min_delta: float = 1e-4, require_feasible: bool = False,
+             progress: bool | Callable = False, desc: str = "refine",
+             clip: float | None = 1.0) -> MinimizeResult:
+    """Minimise ``f(p)`` subject to ``g(p) <= 0`` (every entry) by an augmented Lagrangian.
+
+    Args:
+        fn: ``p -> (f, g, aux)``, jit-compatible and differentiable in ``p``: ``f`` scalar,
+            ``g`` any-shape array of constraint values (feasible where ``<= 0``), ``aux`` a
+            dict of arrays (``aux["bad"]`` True marks an iterate to reject and step back from,
+            e.g. a diverged simulation).
+        params0: starting pytree (the warm start).
+        lr: Adam learning rate in units of the per-leaf scale ``|p0| + rel_floor max|p0|``
+            (a float, or a schedule ``iteration -> rate``).
+        steps: iteration budget; ``inner_steps``: multiplier update period.
+        mu0, mu_growth, mu_max: penalty parameter schedule (grows while the worst violation
+            does not halve between multiplier updates).
+        accept: host-side extra feasibility test ``p -> bool`` (e.g. a spectral-radius guard),
+            called only on iterates with ``g <= 0``.
+        val_fn: ``p -> (val_objective, val_ok)`` for early stopping (``val_ok`` False: the
+            iterate is not eligible); without it the training objective selects.
+        val_every: validation period (iterations); ``patience``: validation checks without an
+            improvement of ``min_delta`` (relative) before stopping.
+        require_feasible: raise :class:`InfeasibleStartError` if no iterate was feasible.
+        progress: True for a tqdm bar (objective, worst constraint, step size), or a callable
+            receiving each history record.
+        clip: global-norm clip of the scaled gradient (``None``: off).
+
+    Returns a :class:`MinimizeResult`; its ``params`` is always an accepted (feasible)
+    iterate when ``feasible`` is True, never a merely penalised one.
+    """
+    t0 = time.perf_counter()
+    scale = _tree_scale(params0, rel_floor)
+
+    def unflat(th):
+        return jax.tree_util.tree_map(lambda p, s, t: p + s * t, params0, scale, th)
+
+    theta = jax.tree_util.tree_map(jnp.zeros_like, scale)
+
+    def lag(th, lam, mu):
+        f, g, aux = fn(unflat(th))
+        return f + _phr(g, lam, mu), (f, g, aux)
+
+    def _vg(th, lam, mu):
+        out, grad = jax.value_and_grad(lag, has_aux=True)(th, lam, mu)
+        fin = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x))
+                                 for x in jax.tree_util.tree_leaves(grad)]))
+        return out, grad, fin
+
+    vg = jax.jit(_vg)
+    chain = [optax.clip_by_global_norm(clip)] if clip else []
+    opt = optax.chain(*chain, optax.scale_by_adam(), optax.scale(-1.0))
+    opt_state = opt.init(theta)
+    _, (f0, g0, _) = jax.eval_shape(lambda th: lag(th, 0.0, 1.0), theta)
+    lam = jnp.zeros(g0.shape, float)
+    mu = float(mu0)
+    step_scale = 1.0
+    best = dict(params=params0, f=math.nan, val=math.inf, it=-1)
+    feasible_found, accepted, hist = False, 0, []
+    last_viol, bad_val, status = math.inf, 0, "budget"
+    prev = None  # (theta, opt_state) of the last good iterate
+    bar = None
+    if progress is True:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=steps, desc=desc, leave=False, disable=None)
+    it = 0
+    for it in range(steps):
+        (L, (f, g, aux)), grad, gfin = vg(theta, lam, mu)
+        f, gmax, gfin = float(f), float(jnp.max(g)), bool(gfin)
+        bad = bool(aux.get("bad", False)) or not (math.isfinite(float(L)) and math.isfinite(gmax))
+        rec = {"it": it, "objective": f, "worst_g": gmax, "mu": mu, "step_scale": step_scale,
+               "bad": bad, "feasible": False}
+        if bad or not gfin:
+            # step back to the last good iterate with a smaller step: the guard that keeps the
+            # iterates inside the region where the simulation is stable
+            if prev is None:
+                raise ValueError("the starting point is not usable: its simulation diverged or "
+                                 "gave non-finite values")
+            theta, opt_state = prev
+            step_scale *= 0.5
+            rec["action"] = "backtrack"
+            hist.append(rec)
+            if step_scale < 1e-4:
+                status = "step_too_small"
+                break
+            continue
+        prev = (theta, opt_state)
+        p_now = unflat(theta)
+        ok = gmax <= 0.0 and (accept is None or bool(accept(p_now)))
+        rec["feasible"] = ok
+        if ok:
+            accepted += 1
+            feasible_found = True
+            if val_fn is None:
+                if f < best["val"]:
+                    best = dict(params=p_now, f=f, val=f, it=it)
+            elif it % val_every == 0 or best["it"] < 0:
+                v, v_ok = val_fn(p_now)
+                v = float(v)
+                rec["val"] = v
+                if bool(v_ok) and v < best["val"] * (1 - min_delta):
+                    best, bad_val = dict(params=p_now, f=f, val=v, it=it), 0
+                else:
+                    bad_val += 1
+                if bad_val >= patience:
+                    status = "early_stop"
+                    hist.append(rec)
+                    break
+        # Adam step in scaled coordinates
+        updates, opt_state = opt.update(grad, opt_state, theta)
+        lr_t = float(lr(it)) if callable(lr) else float(lr)
+        updates = jax.tree_util.tree_map(lambda u: lr_t * step_scale * u, updates)
+        theta = optax.apply_updates(theta, updates)
+        rec["step"] = float(optax.tree.norm(updates))
+        # slowly restore the step after successful iterations
+        step_scale = min(1.0, step_scale * 1.1)
+        if (it + 1) % inner_steps == 0:
+            lam = jnp.maximum(0.0, lam + mu * g)
+            viol = max(gmax, 0.0)
+            if viol > 0.5 * last_viol:
+                mu = min(mu * mu_growth, mu_max)
+            last_viol = viol
+        hist.append(rec)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(obj=f"{f:.4g}", worst_g=f"{gmax:+.3g}", step=f"{rec['step']:.2g}",
+                            feas=accepted)
+        elif callable(progress):
+            progress(rec)
+    if bar is not None:
+        bar.close()
+    if not feasible_found or best["it"] < 0:
+        if require_feasible:
+            raise InfeasibleStartError("no feasible iterate found in "
+                                       f"{it + 1} iterations")
+        return MinimizeResult(params0, False, math.nan, math.nan, it + 1, accepted, hist,
+                              "no_feasible_iterate", time.perf_counter() - t0)
+    return MinimizeResult(best["params"], True, best["f"],
+                          best["val"] if val_fn is not None else math.nan, it + 1, accepted,
+                          hist, status, time.perf_counter() - t0, best["it"])
+
+
+# --------------------------------------------------------------------------------------
+# refinement of a controller
+
+
+@dataclasses.dataclass
+class RefineResult:
+    """Refined ``params`` (feasible on the training batch when ``feasible``), the final
+    controller on ``train``, the optimiser's :class:`MinimizeResult` and a summary."""
+
+    params: Any
+    feasible: bool
+    opt: MinimizeResult
+    summary: dict
+
+
+def refine(policy: Policy, train: Batch, objective: Objective, output_names: Sequence[str], *,
+           val: Batch | None = None, spectral_guard: bool = True, remat: bool = False,
+           block_size: int | None = None, val_margin: float | None = 0.0,
+           **kw) -> RefineResult:
+    """Refine ``policy.params`` on ``train`` (see :func:`minimize` for ``kw``).
+
+    Feasible means, on **every** training sample: every constrained peak ratio ``<= 1 -
+    objective.margin``, no divergence, and (``spectral_guard`` and a policy with ``gains``)
+    the sampled delayed loop's spectral radius ``< 1``. With ``val``, early stopping picks the
+    iterate with the best validation objective among those whose validation peak ratios stay
+    ``<= 1 - val_margin`` (``None``: no validation constraint).
+    """
+    names = tuple(output_names)
+
+    def fn(p):
+        ev = evaluate(policy.make(p, train), train, objective, names, remat=remat,
+                      block_size=block_size)
+        return ev.objective, ev.g, {"bad": jnp.any(ev.diverged)}
+
+    accept = None
+    if spectral_guard and policy.gains is not None:
+        dsteps = (np.zeros(train.n, int) if train.delay is None
+                  else np.round(np.asarray(train.delay) / train.dt).astype(int))
+        gains_j = jax.jit(policy.gains)
+
+        def accept(p):
+            return bool(np.all(spectral_radius(train.plant, gains_j(p, train), dsteps) < 1.0))
+
+    val_fn = None
+    if val is not None:
+        @jax.jit
+        def _v(p):
+            ev = evaluate(policy.make(p, val), val, objective, names, block_size=block_size)
+            return ev.objective, jnp.max(ev.ratios), jnp.any(ev.diverged)
+
+        # an iterate is eligible when its validation peak ratios stay within 1 - val_margin,
+        # or at least within the warm start's own worst validation ratio (an LMI gain that
+        # already violates on some validation road must not make every iterate ineligible)
+        _, worst0, _ = _v(policy.params)
+        limit = None if val_margin is None else max(1.0 - val_margin, float(worst0))
+
+        def val_fn(p):
+            J, worst, div = _v(p)
+            ok = (not bool(div)) and (limit is None or float(worst) <= limit)
+            return float(J), ok
+
+    res = minimize(fn, policy.params, accept=accept, val_fn=val_fn, **kw)
+    summary = {"feasible_on_training": res.feasible, "iterations": res.iterations,
+               "accepted_iterates": res.accepted, "best_iteration": res.best_iteration,
+               "status": res.status, "seconds": res.seconds,
+               "train_objective": res.objective, "val_objective": res.val}
+    return RefineResult(res.params, res.feasible, res, summary)
+
+
+# --------------------------------------------------------------------------------------
+# sensitivities
+
+
+def make_sensitivity(preset: str, params: Mapping[str, float], controller, w, *, dt: float,
+                     metric: Callable, wrt: Sequence[str] = ("tau", "ms"),
+                     max_tau: float = 0.05):
+    """Jitted ``(x, controller=None) -> (value, {name: d metric / d name})`` for ``x`` a dict
+    of floats (a controller of the same structure as ``controller`` may be passed per call:
+    one compilation serves every gain).
+
+    ``x["tau"]`` is the input delay [s] (``<= max_tau``, which sizes the buffer); it enters
+    through a fractional (linearly interpolated) delay-buffer read, so the loop is
+    differentiable in it *between* whole steps (a kink at every multiple of ``dt``). Other
+    names are preset parameters (SI units, e.g. ``"ms"`` [kg]), entering through the
+    preset's constructor and the exact ZOH (``expm``) inside ``grad``. ``w`` ``(T, q)``
+    [m/s]; ``metric(SimResult) -> scalar``. Gradients are per SI unit of the parameter.
+    """
+    names = list(wrt)
+    unknown = [k for k in names if k != "tau" and k not in presets.PRESETS[preset].params]
+    if unknown:
+        raise KeyError(f"wrt names {unknown} are not parameters of preset {preset!r}")
+
+    def f(x, c):
+        p = {**params, **{k: v for k, v in x.items() if k != "tau"}}
+        plant = presets.build(preset, **p)
+        tau = x.get("tau", jnp.asarray(0.0))
+        res = simulate(plant, c, w, dt=dt,
+                       input_delay=_delays.Fixed(tau, max_seconds=float(max_tau)),
+                       fractional_delay=True)
+        return metric(res)
+
+    vg = jax.jit(jax.value_and_grad(f))
+
+    def call(x, c=None):
+        xx = {k: jnp.asarray(float(x.get(k, params.get(k, 0.0)))) for k in names}
+        if "tau" in xx and not 0.0 <= float(xx["tau"]) <= max_tau:
+            raise ValueError(f"tau must be in [0, max_tau = {max_tau}] s, got {float(xx['tau'])}")
+        v, g = vg(xx, controller if c is None else c)
+        return float(v), {k: float(g[k]) for k in names}
+
+    return call
+
+
+def sensitivity(preset: str, params: Mapping[str, float], controller, w, *, dt: float,
+                tau: float, metric: Callable, wrt: Sequence[str] = ("tau", "ms"),
+                max_tau: float | None = None):
+    """One-off :func:`make_sensitivity` at delay ``tau`` [s] and the given ``params``:
+    returns ``(value, {name: d metric / d name})``."""
+    cap = float(max_tau if max_tau is not None else max(2 * tau, tau + 5 * dt))
+    f = make_sensitivity(preset, params, controller, w, dt=dt, metric=metric, wrt=wrt,
+                         max_tau=cap)
+    return f({"tau": tau, **{k: params[k] for k in wrt if k != "tau"}})
+
+
+def central_difference(f: Callable[[float], float], x: float, h: float) -> float:
+    """``(f(x + h) - f(x - h)) / (2 h)``."""
+    return (float(f(x + h)) - float(f(x - h))) / (2.0 * h)

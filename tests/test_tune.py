@@ -1,0 +1,228 @@
+"""jaxsusp.tune: constraint handling, stability guard, gradients, sensitivities.
+
+Oracles: a toy problem with a closed-form constrained optimum; synthesis.analysis
+(scipy expm, numpy eig) for the sampled delayed loop's spectral radius; central finite
+differences for every gradient; the closed-form bump for the scenario generator.
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsusp import controllers as ctl
+from jaxsusp import metrics, presets, roads, tune
+from jaxsusp import montecarlo as mc
+from jaxsusp.simulate import simulate
+from synthesis import analysis as an
+
+jax.config.update("jax_enable_x64", True)
+
+DT = 1e-3
+NAMES = presets.build("iwm_shao2016").output_names
+HARD = ["defl", "motor_force", "tyre_load", "force"]
+# a stabilising seed-002 gain (u = K x, SI): the paper's conventional Kc
+K_PAPER = 1e4 * np.array([[-1.649, 0.092, -2.448, -0.052, 0.329, 0.113]])
+
+
+@pytest.fixture(scope="module")
+def batch():
+    scen = [tune.Bump(height=0.05, length=2.0, speed=(5.0, 8.0), start=0.05),
+            tune.RandomRoad("B", (10.0, 20.0))]
+    spec = {"ms": mc.Uniform(238.0, 442.0), "input_delay": mc.Uniform(0.0, 0.004)}
+    return tune.make_batch(0, "iwm_shao2016", spec, 4, dt=DT, horizon=0.4, scenarios=scen,
+                           weights=[0.5, 0.5])
+
+
+# --------------------------------------------------------------------------------------
+# constraint handling on a toy problem
+
+
+def test_augmented_lagrangian_finds_the_known_constrained_optimum():
+    # min (x-2)^2 + (y-1)^2  s.t.  x + y <= 1,  y >= -5 (inactive): optimum (1, 0), f = 2
+    def fn(p):
+        f = (p[0] - 2.0) ** 2 + (p[1] - 1.0) ** 2
+        g = jnp.stack([p[0] + p[1] - 1.0, -5.0 - p[1]])
+        return f, g, {}
+
+    res = tune.minimize(fn, jnp.array([0.5, 0.5]), lr=lambda it: 0.05 * 0.99 ** it,
+                        steps=200, inner_steps=10, mu0=10.0)
+    x = np.asarray(res.params)
+    assert res.feasible
+    assert x[0] + x[1] <= 1.0  # an accepted iterate, not a penalised one
+    np.testing.assert_allclose(x, [1.0, 0.0], atol=1e-2)
+    assert res.objective == pytest.approx(2.0, abs=2e-2)
+    # the unconstrained minimum (2, 1) violates the constraint: iterates were rejected
+    assert any(not h["feasible"] for h in res.history)
+
+
+def test_minimize_reports_no_feasible_iterate_instead_of_a_penalised_point():
+    def fn(p):  # x <= -1 and x >= 1: empty feasible set
+        return p[0] ** 2, jnp.stack([p[0] + 1.0, 1.0 - p[0]]), {}
+
+    res = tune.minimize(fn, jnp.array([0.3]), steps=30)
+    assert not res.feasible and res.status == "no_feasible_iterate"
+    np.testing.assert_array_equal(np.asarray(res.params), [0.3])
+    with pytest.raises(tune.InfeasibleStartError):
+        tune.minimize(fn, jnp.array([0.3]), steps=5, require_feasible=True)
+
+
+def test_smooth_max_brackets_the_max():
+    x = jnp.array([[0.2, 0.9, -0.4], [0.95, 0.1, 0.3]])
+    t = 0.05
+    s = tune.smooth_max(x, t)
+    assert float(jnp.max(x)) <= float(s) <= float(jnp.max(x)) + t * np.log(x.size)
+
+
+# --------------------------------------------------------------------------------------
+# stability guard
+
+
+def test_spectral_radius_matches_synthesis_analysis(batch):
+    K = np.broadcast_to(K_PAPER, (batch.n, 1, 6))
+    d = np.array([0, 1, 3, 7])
+    rho = tune.spectral_radius(batch.plant, K, d)
+    plants = presets.build("iwm_shao2016", ms=np.asarray(batch.params["ms"]))
+    for i in range(batch.n):
+        ref = an.sampled_delay_spectral_radius(np.asarray(plants.A[i]), np.asarray(plants.B_u[i]),
+                                               K_PAPER, DT, int(d[i]))
+        assert rho[i] == pytest.approx(ref, rel=1e-9)
+    # a destabilising gain is seen as such by both
+    bad = -30 * K_PAPER
+    assert an.sampled_delay_spectral_radius(np.asarray(plants.A[0]), np.asarray(plants.B_u[0]),
+                                            bad, DT, 3) > 1
+    assert tune.spectral_radius(batch.plant, np.broadcast_to(bad, (batch.n, 1, 6)), 3)[0] > 1
+
+
+def test_refinement_never_returns_a_gain_that_diverges_or_violates_on_training(batch):
+    # an objective that *rewards* large deflection pushes the gain towards instability;
+    # with a huge step many iterates diverge or break the constraints
+    obj = tune.Objective({"defl": -1.0, "body_acc": 0.1}, HARD,
+                         scales={"defl": 0.01, "body_acc": 1.0}, margin=0.05)
+    pol = tune.state_feedback_policy(K_PAPER)
+    r = tune.refine(pol, batch, obj, NAMES, steps=25, lr=0.6, inner_steps=5, clip=None)
+    assert r.feasible
+    assert any(h.get("action") == "backtrack" or not h["feasible"] for h in r.opt.history)
+    K = np.asarray(r.params)
+    # independent re-simulation with the simulator itself (whole-step delays)
+    plant = presets.build("iwm_shao2016", ms=np.asarray(batch.params["ms"]))
+    res = simulate(plant, ctl.StateFeedback(jnp.asarray(K)), batch.w, dt=DT,
+                   input_delay=np.asarray(batch.delay))
+    m = metrics.summary(res)
+    assert not np.any(np.asarray(m["diverged"]))
+    for o in HARD:
+        assert np.all(np.asarray(m[f"peak_{o}_ratio"]) <= 1 - obj.margin + 1e-12), o
+    d = np.round(np.asarray(batch.delay) / DT).astype(int)
+    for i in range(batch.n):
+        assert an.sampled_delay_spectral_radius(np.asarray(plant.A[i]), np.asarray(plant.B_u[i]),
+                                                K, DT, int(d[i])) < 1
+
+
+# --------------------------------------------------------------------------------------
+# gradients
+
+
+def test_objective_gradient_matches_central_differences(batch):
+    obj = tune.Objective({"body_acc": 1.0, "defl": 2.0}, HARD,
+                         scales={"body_acc": 1.0, "defl": 0.01})
+
+    def J(K):
+        return tune.evaluate(ctl.StateFeedback(K), batch, obj, NAMES).objective
+
+    K0 = jnp.asarray(K_PAPER)
+    g = np.asarray(jax.jit(jax.grad(J))(K0))
+    Jj = jax.jit(J)
+    for j in (0, 1, 4, 5):
+        h = 1e-5 * abs(K_PAPER[0, j])
+        e = np.zeros_like(K_PAPER)
+        e[0, j] = h
+        fd = (float(Jj(K0 + e)) - float(Jj(K0 - e))) / (2 * h)
+        assert g[0, j] == pytest.approx(fd, rel=2e-5, abs=1e-12 * abs(fd) + 1e-14), j
+    # long horizons through remat give the same gradient as the plain scan
+    gr = np.asarray(jax.grad(lambda K: tune.evaluate(ctl.StateFeedback(K), batch, obj, NAMES,
+                                                     remat=True).objective)(K0))
+    np.testing.assert_allclose(gr, g, rtol=1e-9)
+
+
+def test_delay_and_mass_sensitivities_match_finite_differences():
+    t = roads.time_grid(DT, 1.0)
+    _, w = roads.bump(t, 0.1, 2.0, 30 / 3.6, start=0.1)
+    i = NAMES.index("body_acc")
+    f = tune.make_sensitivity("iwm_shao2016", dict(presets.PRESETS["iwm_shao2016"].params),
+                              ctl.StateFeedback(jnp.asarray(K_PAPER)), jnp.asarray(w[:, None]),
+                              dt=DT, metric=lambda r: jnp.sqrt(r.sum_sq[i] / r.n_steps),
+                              max_tau=0.01)
+    x = {"tau": 0.0045, "ms": 300.0}  # half a step: the interpolated read is linear here
+    v, g = f(x)
+    fd_tau = tune.central_difference(lambda s: f({**x, "tau": s})[0], x["tau"], 1e-4)
+    fd_ms = tune.central_difference(lambda s: f({**x, "ms": s})[0], x["ms"], 0.5)
+    assert g["tau"] == pytest.approx(fd_tau, rel=1e-4)
+    assert g["ms"] == pytest.approx(fd_ms, rel=1e-4)
+    assert g["tau"] != 0.0 and g["ms"] != 0.0
+    # the same delay rounded to whole steps: the value agrees at a whole-step delay
+    v5, _ = f({**x, "tau": 0.005})
+    res = simulate(presets.build("iwm_shao2016", ms=300.0), ctl.StateFeedback(jnp.asarray(K_PAPER)),
+                   jnp.asarray(w[:, None]), dt=DT, input_delay=0.005)
+    assert v5 == pytest.approx(float(jnp.sqrt(res.sum_sq[i] / res.n_steps)), rel=1e-9)
+
+
+# --------------------------------------------------------------------------------------
+# data and policies
+
+
+def test_scenario_mix_proportions_and_bump_shape():
+    sc = [tune.Bump(height=(0.04, 0.08), length=2.0, speed=(5.0, 10.0), start=0.1),
+          tune.RandomRoad("C", 12.0)]
+    w, info = tune.scenario_mix(3, 8, dt=DT, horizon=1.5, scenarios=sc, weights=[3, 1])
+    assert w.shape == (8, 1500, 1)
+    assert list(info["scenario"]) == [0] * 6 + [1] * 2
+    z = np.cumsum(np.asarray(w[:, :, 0]), axis=1) * DT  # displacement [m]
+    for s in range(6):  # (1 - cos) bump: peak = height, back to zero after it
+        assert z[s].max() == pytest.approx(info["height"][s], rel=1e-3)
+        assert abs(z[s, -1]) < 1e-3 * info["height"][s]  # sampled-velocity quadrature
+    assert np.all(np.std(np.asarray(w[6:, :, 0]), axis=1) > 0)
+    # half car: the rear wheel meets the bump (a + b) / v later
+    wh, ih = tune.scenario_mix(3, 2, dt=DT, horizon=1.5, scenarios=[sc[0]], wheelbase=(1.5, 2.5))
+    zf, zr = (np.cumsum(np.asarray(wh[0, :, j])) * DT for j in (0, 1))
+    lag = (np.argmax(zr) - np.argmax(zf)) * DT
+    assert lag == pytest.approx(4.0 / ih["speed"][0], abs=1.5 * DT)
+    with pytest.raises(ValueError, match="weights"):
+        tune.scenario_mix(0, 4, dt=DT, horizon=1.0, scenarios=sc, weights=[1, -1])
+    with pytest.raises(KeyError, match="not parameters"):
+        tune.make_batch(0, "iwm_shao2016", {"mass": 300.0}, 2, dt=DT, horizon=0.1,
+                        scenarios=sc)
+
+
+def test_policies_effective_gains_reproduce_the_controllers(batch):
+    x = jnp.asarray(np.random.default_rng(0).standard_normal((6, batch.n)))
+    lo, hi = 1 / 442.0, 1 / 238.0
+    R = jnp.asarray(np.stack([K_PAPER, 0.5 * K_PAPER]))
+    pols = [tune.state_feedback_policy(K_PAPER),
+            tune.output_feedback_policy(K_PAPER[:, [0, 1, 5]], (0, 1, 5), 6),
+            tune.fuzzy_policy(R, ctl.linear_grades(lo, hi), lambda p: 1 / p["ms"])]
+    for pol in pols:
+        c = ctl.batch_last(pol.make(pol.params, batch), (batch.n,))
+        _, u = c.step(c.init(batch.n), x, 0.0)  # (1, N)
+        Ks = np.asarray(pol.gains(pol.params, batch))  # (N, 1, 6)
+        np.testing.assert_allclose(np.asarray(u), np.einsum("Nmn,nN->mN", Ks, np.asarray(x)),
+                                   rtol=1e-12)
+
+
+def test_tune_flag_runs_tune_vs_lmi_restricted_to_the_seed(monkeypatch, tmp_path):
+    import experiments.__main__ as cli
+    from experiments import common, tune_vs_lmi
+
+    seen = {}
+
+    def fake(names, *, quick, out, seed, sets, **kw):
+        seen.update(names=names, sets=sets)
+        cfg, used = common.apply_overrides(tune_vs_lmi.default_config(True), sets)
+        seen["cfg_seeds"] = cfg["seeds"]
+        return []
+
+    monkeypatch.setattr(cli, "run_experiments", fake)
+    assert cli.main(["run", "iwm_reliable_fuzzy", "--tune", "--quick", "--out",
+                     str(tmp_path)]) == 0
+    assert seen["names"] == ["tune_vs_lmi"]
+    assert seen["cfg_seeds"] == ["iwm_reliable_fuzzy"]
+    with pytest.raises(SystemExit, match="no LMI design"):
+        cli.main(["run", "passive", "--tune", "--out", str(tmp_path)])
