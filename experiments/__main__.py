@@ -96,6 +96,7 @@ def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
         res = mod.run(cfg, out / name, progress=progress)
         bar.close()
         res["wall_seconds"] = time.perf_counter() - t0
+        res.setdefault("config", cfg)  # the effective settings, overrides applied
         timings[name] = res["wall_seconds"]
         common.write_json_atomic(out / name / "results.json", res)
         if collect is not None:

@@ -547,6 +547,8 @@ def _random_road(cfg, ctrls):
             s = _scenario_base(cfg, f"random_road_{variant}_loss{loss}", desc, rr["horizon"],
                                ms, e, None if not np.isfinite(umax) else umax, n)
             s["metrics"]["passive"] = mp
+            if variant == "unit_psd":  # a normalised input: its peaks say nothing about bounds
+                s["hard_constraints"] = False
             ratio = {"passive": {k: 1.0 for k in TABLE2_KEYS if k != "rms_force_ratio"}}
             expected = {}
             for i, (nm, e_i) in enumerate(rows):

@@ -8,6 +8,7 @@ experiments' own key metrics, and a figure index.
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 _CERT_KEYS = ("hinf_gamma", "gamma", "gamma2", "cost_bound", "guaranteed_cost", "tau_bar", "rho",
@@ -74,13 +75,17 @@ def design_rows(results: dict[str, dict]) -> list[list]:
 
 def constraint_rows(results: dict[str, dict]) -> list[list]:
     """Per experiment and design: worst ``peak_*_ratio`` over all scenarios, and how many
-    scenarios kept every ratio <= 1 (an unstable run counts as a failure)."""
+    scenarios kept every ratio <= 1 (an unstable run counts as a failure). A scenario with
+    ``"hard_constraints": false`` (a normalised input whose amplitude is arbitrary) is left
+    out."""
     rows = []
     for name, res in results.items():
         for case, r in _cases(res):
             worst: dict[str, tuple[float, str, str]] = {}
             passed: dict[str, list[int]] = {}
             for sc in r.get("scenarios") or []:
+                if sc.get("hard_constraints") is False:  # e.g. a unit-PSD, normalised input
+                    continue
                 for design, m in (sc.get("metrics") or {}).items():
                     if not isinstance(m, dict):
                         continue
@@ -102,6 +107,24 @@ def constraint_rows(results: dict[str, dict]) -> list[list]:
     return rows
 
 
+def _sizes(cfg) -> str:
+    """The batch, sample and horizon settings of a config, flattened (``mc.n_samples=2000``)."""
+    out = []
+
+    def walk(d, pre):
+        for k, v in d.items():
+            key = f"{pre}{k}"
+            if isinstance(v, dict):
+                walk(v, key + ".")
+            elif isinstance(v, (int, float)) and not isinstance(v, bool) and re.search(
+                    r"(sample|batch|^n_|\.n_|horizon|n_steps|chunk)", key):
+                out.append(f"{key}={_num(v)}")
+
+    if isinstance(cfg, dict):
+        walk(cfg, "")
+    return ", ".join(out[:8]) or "-"
+
+
 def markdown(results: dict[str, dict], key_rows: list[dict], *, quick: bool, seed: int,
              wall_s: float) -> str:
     """The whole ``summary.md``; ``key_rows`` are the experiments' ``summary_rows``."""
@@ -109,8 +132,9 @@ def markdown(results: dict[str, dict], key_rows: list[dict], *, quick: bool, see
     parts = [f"# jaxsusp results summary\n\nquick = {quick}, seed = {seed}, total wall time "
              f"{wall_s:.1f} s. Every number below is read back from "
              "`<experiment>/results.json`.\n",
-             "## Experiments\n", _table(["experiment", "paper", "wall [s]"],
-                                        [[n, r.get("paper", "-"), walls[n]]
+             "## Experiments\n", _table(["experiment", "paper", "wall [s]", "sizes"],
+                                        [[n, r.get("paper", "-"), walls[n],
+                                          _sizes(r.get("config"))]
                                          for n, r in results.items()]),
              "## Designs: certified vs verified vs paper\n",
              "`certified`: what the LMI certificate claims; `verified`: an independent "
