@@ -13,7 +13,6 @@ grad_over_forward, plus memory figures).
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 

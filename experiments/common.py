@@ -5,11 +5,12 @@ import copy
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from jaxsusp.atomic import write_atomic
 
 QUICK_ENV = "JAXSUSP_QUICK"
 
@@ -128,21 +129,8 @@ def to_jsonable(obj):
 
 def write_json_atomic(path: str | Path, obj) -> Path:
     """Write ``obj`` as strict JSON to ``path`` through a temp file and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     data = json.dumps(to_jsonable(obj), indent=1, allow_nan=False)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_atomic(path, lambda f: f.write(data))
 
 
 def save_figure(fig, path: str | Path) -> str:
@@ -150,10 +138,8 @@ def save_figure(fig, path: str | Path) -> str:
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
+    write_atomic(path, lambda f: fig.savefig(f, format=path.suffix.lstrip(".") or "png", dpi=110,
+                                             bbox_inches="tight"), binary=True)
     plt.close(fig)
     return path.name
 

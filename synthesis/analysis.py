@@ -131,7 +131,6 @@ def hinf_norm(A, B, C, D=None, *, rtol: float = 1e-9, return_frequency: bool = F
     """
     A, B, C, D = _abcd(A, B, C, D)
     _require_hurwitz(A)
-    n = A.shape[0]
     ev = np.linalg.eigvals(A)
     cand = np.unique(np.concatenate([[0.0], np.abs(ev.imag), np.abs(ev)]))
     sig = _sigma_max(frequency_response(A, B, C, D, cand))
