@@ -56,6 +56,7 @@ def default_config(quick: bool) -> dict:
         "mc": {"n_delay": 16 if quick else 1000, "n_plants": 8 if quick else 500},
         "design": {"he": 0.4, "rho": 1.0, "du_max": 50.0},
         "synthesize": not quick,
+        "ms_iters": 300 if quick else 3000,
     }
 
 
@@ -74,6 +75,21 @@ def _controller(structure, K):
         controllers.OutputFeedback(K, rows=tuple(ROWS))
 
 
+def _fixed_delay_radius(A, B, K, dt, D):
+    """Spectral radius of x_{k+1} = Phi x_k + Gam K x_{k-D} (lifted, exact eigenvalues)."""
+    from synthesis import analysis
+    Phi, Gam = analysis.zoh(A, B, dt)
+    n = A.shape[0]
+    if D == 0:
+        return float(np.max(np.abs(np.linalg.eigvals(Phi + Gam @ K))))
+    N = n * (D + 1)
+    G = np.zeros((N, N))
+    G[:n, :n] = Phi
+    G[:n, -n:] = Gam @ K
+    G[n:, :-n] = np.eye(n * D)
+    return float(np.max(np.abs(np.linalg.eigvals(G))))
+
+
 def _stability(A, B, Kf, cfg) -> dict:
     """Eigen/spectral-radius stability numbers of u = K x(t - phi) (nominal plant)."""
     dt = cfg["sim"]["dt"]
@@ -81,13 +97,11 @@ def _stability(A, B, Kf, cfg) -> dict:
     out = {"max_re_eig_no_delay": float(np.max(np.linalg.eigvals(A + B @ Kf).real))}
     D = int(round(d["phi_u"] / dt))
     for lab, sec in (("phi_l", d["phi_l"]), ("phi_u", d["phi_u"])):
-        pmf = np.zeros(D + 1)
-        pmf[int(round(sec / dt))] = 1.0
-        out[f"spectral_radius_fixed_{lab}"] = float(
-            np.sqrt(nf.ms_spectral_radius(A, B, Kf, dt, pmf)))
+        out[f"spectral_radius_fixed_{lab}"] = _fixed_delay_radius(A, B, Kf, dt, int(round(sec / dt)))
     for beta in d["betas"]:
         spec = nf.DelaySpec(beta, d["phi_l"], d["phi_u"])
-        out[f"ms_radius_beta_{beta}"] = nf.ms_spectral_radius(A, B, Kf, dt, nf.delay_pmf(spec, dt))
+        out[f"ms_radius_beta_{beta}"] = nf.ms_spectral_radius(
+            A, B, Kf, dt, nf.delay_pmf(spec, dt), iters=int(cfg["ms_iters"]), tol=1e-7)
     return out
 
 
@@ -223,7 +237,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     proc = delays.BernoulliTwoInterval(d["beta"], d["phi_l"], d["phi_u"])
     show = {"passive": ("state_feedback", np.zeros((1, 4)))}
-    show.update({k: v for k, v in designs.items() if k in ("paper_K2", "ours_of", "ours_sf")})
+    show.update({k: v for k, v in designs.items() if k in ("paper_K1", "ours_of", "ours_sf")})  # stable ones; K, K2 diverge
     for i, (name, (structure, K)) in enumerate(show.items()):
         r = simulate(plant0, _controller(structure, K), jnp.asarray(w), dt=cfg["sim"]["dt"],
                      input_delay=proc, key=jax.random.PRNGKey(7), save_every=1)

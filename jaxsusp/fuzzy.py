@@ -35,6 +35,7 @@ kg) and returns arrays ``(4,) + S`` (grades) or ``S + (m, k)`` (blended gains).
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -63,10 +64,21 @@ def rule_vertices(ms_range=MS_RANGE, mu_range=MU_RANGE) -> list[tuple[float, flo
     return [(s0, u0), (s0, u1), (s1, u0), (s1, u1)]
 
 
+def _check_mass(name, mass):
+    """Concrete masses must be finite and > 0 (traced values pass: jit/vmap callers)."""
+    if isinstance(mass, jax.core.Tracer):
+        return mass
+    a = np.asarray(mass, dtype=float)
+    if not np.all(np.isfinite(a) & (a > 0)):
+        raise ValueError(f"{name} must be finite masses > 0 kg, got {mass!r}")
+    return mass
+
+
 def normalised_premise(mass, rng):
     """``s = (1/m - 1/m_max) / (1/m_min - 1/m_max)``: 1 at ``m_min``, 0 at ``m_max``; shape of
     ``mass`` [kg]. Not clipped (callers clip; values outside [0, 1] mean out of range)."""
     lo, hi = _check_range("range", rng)
+    mass = _check_mass("mass", mass)
     return (1.0 / jnp.asarray(mass, dtype=float) - 1.0 / hi) / (1.0 / lo - 1.0 / hi)
 
 

@@ -112,6 +112,15 @@ __all__ = [
 
 Y_ROWS = (0, 1, 3)  # y = [x1, x2, x4] = [zs - zu, zs', zu'] (seed 001 eq. 29)
 
+# Clarabel's chordal decomposition split the 64-128 dense 47x47 blocks into ~500 cliques with
+# ~17 000 extra variables and no iteration finished in 90 s; without it a solve is seconds.
+# The optimum of gamma sits on a face where Clarabel stops at AlmostSolved
+# (optimal_inaccurate); the backed-off re-solve (objective <= 1.01 optimum) has an interior.
+# Accepting "optimal_inaccurate" is safe because solve() re-verifies every block strictly in
+# float64 at the returned point: an inaccurate point that is not certified still raises.
+SOLVER_OPTIONS = {"chordal_decomposition_enable": False,
+                  "accept": ("optimal", "optimal_inaccurate"), "backoff": 1e-2}
+
 
 # --------------------------------------------------------------------------------------
 # inputs
@@ -244,12 +253,14 @@ def _build_blocks(v, S, delay, factors, rho, u_lim, f_max, structure, C, Sn, R,
     q = S[0]["Bw"].shape[1]
     m = S[0]["B"].shape[1]
     r = len(S)
+    key = "V" if structure == "state" else "VR"
+    rc = sum(1 for k in v if k.startswith(key) and k[len(key):].isdigit())  # controller rules
     if structure == "state":
         P = v["P"]
-        Vs = [v[f"V{j}"] for j in range(r)]
+        Vs = [v[f"V{j}"] for j in range(rc)]
     else:
         P = Sn @ v["PN"] @ Sn.T + R @ v["PR"] @ R.T
-        Vs = [v[f"VR{j}"] @ R.T for j in range(r)]
+        Vs = [v[f"VR{j}"] @ R.T for j in range(rc)]
     Pb1, Pb2, Zc1, Zc2, g = v["Pb1"], v["Pb2"], v["Zc1"], v["Zc2"], v["g"]
     M = [v[f"M{k}"] for k in range(1, 5)]
     beta, pl, pm, dl = float(delay.beta), float(delay.phi_l), delay.phi_m, delay.delta
@@ -263,7 +274,7 @@ def _build_blocks(v, S, delay, factors, rho, u_lim, f_max, structure, C, Sn, R,
 
     def diagP():
         rows = [[None] * 6 for _ in range(6)]
-        blocks = [Pb1 + Pb2, Zn, -Pb1, Zn, -Pb2, -g * np.eye(q)]
+        blocks = [Pb1 + Pb2, Zn, -Pb1, Zn, -Pb2, -g * np.eye(q)]  # g = gamma (gamma form)
         for k in range(6):
             rows[k][k] = blocks[k]
         return sym_bmat(rows)
@@ -271,7 +282,8 @@ def _build_blocks(v, S, delay, factors, rho, u_lim, f_max, structure, C, Sn, R,
     dP = diagP()
     MN = sum(M[k] @ Ns[k] for k in range(4))
     out = {}
-    for i, j in itertools.product(range(r), range(r)):
+    # every (plant rule, controller rule) pair: the plant's and the controller's grades differ
+    for i, j in itertools.product(range(r), range(rc)):
         Ai, Bi, Bwi, C1i, D1i = (S[i][k] for k in ("A", "B", "Bw", "C1", "D1"))
         for f in (factors if nonfragile == "vertex" else (1.0,)):
             BV = f * (Bi @ Vs[j])
@@ -291,10 +303,10 @@ def _build_blocks(v, S, delay, factors, rho, u_lim, f_max, structure, C, Sn, R,
                     cols += [dl * np.sqrt(pl) * Yg.T, dl * np.sqrt(pm) * Yg.T]
                     diag += [-Zc1, -Zc2]
                 cols.append(Zf.T)
-                diag.append(-np.eye(1))
+                diag.append(-g * np.eye(1))
                 if dl > 0:
                     cols.append(dl * Zg.T)
-                    diag.append(-np.eye(1))
+                    diag.append(-g * np.eye(1))
                 k = len(cols)
                 up = [[None] * (k + 1) for _ in range(k + 1)]
                 up[0][0] = Phi
@@ -315,7 +327,7 @@ def _build_blocks(v, S, delay, factors, rho, u_lim, f_max, structure, C, Sn, R,
             c = S[i]["C2"][[qrow]]
             out[f"peak_{i}_{qrow}"] = sym_bmat([[-np.eye(1), np.sqrt(rho) * (c @ P)],
                                                 [None, -P]])
-    for j in range(r):
+    for j in range(rc):
         out[f"force_{j}"] = sym_bmat([[-np.eye(m), np.sqrt(rho) * f_max * Vs[j] / u_lim],
                                       [None, -P]])
     if structure == "state":
@@ -377,22 +389,25 @@ class _Solved:
 
 
 def _solve(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y_ROWS,
-           scaling=None, fuzzy=True, nonfragile="vertex", rel_margin=1e-7):
+           scaling=None, fuzzy=True, nonfragile="vertex", rel_margin=1e-7, solver_options=None,
+           tau=None):
     if nonfragile not in ("vertex", "lemma"):
         raise ValueError(f"nonfragile must be 'vertex' or 'lemma', got {nonfragile!r}")
     u_max = float(rules[0]["u_max"])
     _check_design_args(float(rho), float(he), u_max, float(du_max))
     Tx, Tu = scaling if scaling is not None else default_scaling(rules)
     Tx = np.asarray(Tx, float)
-    S = _scaled(rules, Tx, Tu)
+    tau = 1.0 if tau is None else float(tau)
+    S = _scaled(rules, Tx, Tu, tau)
+    sdelay = _scaled_delay(delay, tau)
     n, q, m = S[0]["A"].shape[0], S[0]["Bw"].shape[1], S[0]["B"].shape[1]
     r = len(S) if fuzzy else 1
     factors = (1.0,) if he == 0 else (1.0 - he, 1.0 + he)
     f_max = 1.0 + he
     u_lim = (u_max - du_max) / Tu
-    C = measurement_matrix(n, rows)
+    C = measurement_matrix(n, rows) if structure == "output" else None
     Sn = R = None
-    p = C.shape[0]
+    p = C.shape[0] if C is not None else None
     if structure == "output":
         if L is None:
             L = np.zeros((n - p, p))
@@ -412,13 +427,13 @@ def _solve(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y_ROW
         return vv
 
     def build(vv):
-        return _build_blocks(expand(vv), S, delay, factors, rho, u_lim, f_max, structure, C,
+        return _build_blocks(vv, S, sdelay, factors, rho, u_lim, f_max, structure, C,
                              Sn, R, nonfragile, he)
 
     prob = LMIProblem(variables=v, build=build, objective=lambda vv: vv["g"],
-                      bounds=lambda pt: {"hinf_gamma": float(np.sqrt(pt["g"]))},
+                      bounds=lambda pt: {"hinf_gamma": float(pt["g"])},
                       rel_margin=rel_margin)
-    point, cert = solve(prob)
+    point, cert = solve(prob, **{**SOLVER_OPTIONS, **(solver_options or {})})
     pt = expand(point)
     if structure == "state":
         P = pt["P"]
@@ -431,8 +446,8 @@ def _solve(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y_ROW
         Ty = Tx[list(rows)]
         Kphys = [Tu * K / Ty for K in Ks]
         Psc = Sn @ pt["PN"] @ Sn.T + R @ PR @ R.T
-    gamma = float(np.sqrt(point["g"]))
-    certified = {"hinf_gamma": gamma, "rho": float(rho), "road_energy": float(rho) / gamma ** 2,
+    gamma = float(point["g"])
+    certified = {"hinf_gamma": gamma, "rho": float(rho), "road_energy": tau * float(rho) / gamma,
                  "beta": float(delay.beta), "phi_l": float(delay.phi_l),
                  "phi_u": float(delay.phi_u), "tau_bar": float(delay.phi_u),
                  "gain_factor": [factors[0], factors[-1]], "u_max": u_max,
@@ -440,7 +455,8 @@ def _solve(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y_ROW
     struct = "state_feedback" if structure == "state" else "output_feedback"
     design = Design(name=name, structure=struct, gain=np.mean(Kphys, axis=0), certified=certified,
                     certificate=cert, rule_gains=Kphys if fuzzy else None,
-                    info={"scaling_x": Tx.tolist(), "scaling_u": Tu, "n_blocks": len(cert.blocks),
+                    info={"scaling_x": Tx.tolist(), "scaling_u": Tu, "tau": tau,
+                          "n_blocks": len(cert.blocks),
                           "measured": [int(k) for k in rows] if structure == "output" else None,
                           "L": None if L is None else np.asarray(L).tolist(), "fuzzy": fuzzy})
     return _Solved(design, point, Psc)
@@ -475,7 +491,8 @@ def output_feedback(rules, *, L, delay: DelaySpec = DelaySpec(), he: float = 0.0
 
 
 def algorithm1(rules, *, delay: DelaySpec = DelaySpec(), he: float = 0.0, rho: float = 1.0,
-               du_max: float = 50.0, fuzzy=True, rows=Y_ROWS, scaling=None, name="it2_nonfragile"):
+               du_max: float = 50.0, fuzzy=True, rows=Y_ROWS, scaling=None, name="it2_nonfragile",
+               tau=None, solver_options=None):
     """Algorithm 1: Theorem 2, then ``L = S^+ P C^T (C P C^T)^-1``, then Theorem 3.
 
     Returns ``(state_design, output_design)``; both carry verified certificates. The
@@ -483,7 +500,8 @@ def algorithm1(rules, *, delay: DelaySpec = DelaySpec(), he: float = 0.0, rho: f
     """
     scaling = scaling if scaling is not None else default_scaling(rules)
     sf = _solve(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure="state",
-                name=f"{name}_sf", fuzzy=fuzzy, scaling=scaling)
+                name=f"{name}_sf", fuzzy=fuzzy, scaling=scaling, rows=rows, tau=tau,
+                solver_options=solver_options)
     n = rules[0]["A"].shape[0]
     C = measurement_matrix(n, rows)
     import scipy.linalg as sl
@@ -492,7 +510,8 @@ def algorithm1(rules, *, delay: DelaySpec = DelaySpec(), he: float = 0.0, rho: f
     P = sf.P_scaled
     L = np.linalg.pinv(Sn) @ P @ C.T @ np.linalg.inv(C @ P @ C.T)
     of = _solve(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure="output",
-                name=f"{name}_of", L=L, fuzzy=fuzzy, scaling=scaling, rows=rows)
+                name=f"{name}_of", L=L, fuzzy=fuzzy, scaling=scaling, rows=rows, tau=tau,
+                solver_options=solver_options)
     sf.design.info["P_scaled"] = P.tolist()
     return sf.design, of.design
 
@@ -502,18 +521,31 @@ def algorithm1(rules, *, delay: DelaySpec = DelaySpec(), he: float = 0.0, rho: f
 
 
 def lkf_matrices(design: Design) -> dict:
-    """The functional's matrices in SI state units from a state-feedback design's point.
+    """The functional's matrices in SI units (states, seconds) from a design's point.
 
-    ``Q = P^-1``, ``P_k = Q Pb_k Q``, ``Z_k = Zc_k^-1``, ``M_k = T^-T Mb_k Q`` with
-    ``T = diag(P, P, P, P, P, I)``; mapped from scaled to SI states by ``x = Tx x~``
-    (``Q_SI = Tx^-1 Q Tx^-1``, the same for ``P_k``, ``Z_k``). Returns ``Q, P1, P2, Z1, Z2``
-    ``(n, n)``, ``M1..M4`` ``(5n + q, n)`` (SI), ``gamma``.
+    Solver variables (scaled states ``x = Tx x~``, time ``t = tau t~``, gamma form): ``Q~ =
+    P^-1``, ``P~_k = Q~ Pb_k Q~``, ``Z~_k = Zc_k^-1``, ``M~_k = T^-T Mb_k Q~`` with
+    ``T = diag(P, P, P, P, P, I)``. The gamma form certifies ``V~' + z1^2 / gamma - gamma w^2
+    <= 0`` in ``t~``, so the SI functional of Theorem 1 (``V' + z1^2 - gamma^2 w^2 <= 0`` in
+    ``t``) is ``V = tau gamma V~``: ``Q = tau gamma Q~``, ``P_k = gamma P~_k``,
+    ``Z_k = tau gamma Z~_k``, ``M_k = tau gamma M~_k``, each then mapped to SI states
+    (``Q_SI = Tx^-1 Q Tx^-1``; ``M`` rows by the ``xi`` scaling). For an output-feedback
+    design ``P = S PN S^T + R PR R^T`` (Theorem 3). Returns ``Q, P1, P2, Z1, Z2`` ``(n, n)``,
+    ``M1..M4`` ``(5n + q, n)``, ``gamma``.
     """
     pt = design.certificate.point
-    if "P" not in pt:
-        raise ValueError("lkf_matrices needs a state-feedback design (Theorem 2 point)")
+    if "P" in pt:
+        P = pt["P"]
+    elif "PN" in pt:
+        n_ = pt["PN"].shape[0] + pt["PR"].shape[0]
+        C = measurement_matrix(n_, design.info["measured"])
+        Sn, R = _null_and_R(C, np.asarray(design.info["L"], float))
+        P = Sn @ pt["PN"] @ Sn.T + R @ pt["PR"] @ R.T
+    else:
+        raise ValueError("lkf_matrices needs a Theorem 2 or Theorem 3 design point")
     Tx = np.asarray(design.info["scaling_x"], float)
-    P = pt["P"]
+    tau = float(design.info.get("tau", 1.0))
+    gam = float(pt["g"])
     Q = np.linalg.inv(P)
     n = P.shape[0]
     q = pt["M1"].shape[0] - 5 * n
@@ -525,11 +557,13 @@ def lkf_matrices(design: Design) -> dict:
     ix = 1.0 / Tx
     Dx = np.diag(ix)
     DX = np.diag(np.concatenate([np.tile(ix, 5), np.ones(q)]))
-    out = {"Q": Dx @ Q @ Dx, "P1": Dx @ Q @ pt["Pb1"] @ Q @ Dx, "P2": Dx @ Q @ pt["Pb2"] @ Q @ Dx,
-           "Z1": Dx @ np.linalg.inv(pt["Zc1"]) @ Dx, "Z2": Dx @ np.linalg.inv(pt["Zc2"]) @ Dx,
-           "gamma": float(np.sqrt(pt["g"]))}
+    tg = tau * gam
+    out = {"Q": tg * Dx @ Q @ Dx, "P1": gam * Dx @ Q @ pt["Pb1"] @ Q @ Dx,
+           "P2": gam * Dx @ Q @ pt["Pb2"] @ Q @ Dx,
+           "Z1": tg * Dx @ np.linalg.inv(pt["Zc1"]) @ Dx,
+           "Z2": tg * Dx @ np.linalg.inv(pt["Zc2"]) @ Dx, "gamma": gam}
     for k in range(1, 5):
-        out[f"M{k}"] = DX @ Ti.T @ pt[f"M{k}"] @ Q @ Dx
+        out[f"M{k}"] = tg * DX @ Ti.T @ pt[f"M{k}"] @ Q @ Dx
     return out
 
 
