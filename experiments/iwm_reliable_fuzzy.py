@@ -122,7 +122,7 @@ def default_config(quick: bool) -> dict:
         "design": {"rho": 0.9435, "effectiveness": [0.1, 1.0], "relaxation": "all_pairs",
                    "fault_model": "lemma1",
                    # the paper's apparent set: no tyre-load row; rho solved so that
-                   # Corollary 3 gives 8.875 with it (docs/reproduction_002.md)
+                   # Corollary 3 gives 8.875 with it (docs/reproduction.md, seed 002)
                    "no_tyre": {"rho": 2.584, "peak_outputs": ["defl", "motor_force", "force"]}},
         "faults": [1.0, 0.7, 0.4, 0.1],
         "sim": {"dt": 1e-3, "u_max": 3000.0, "save_every": 5, "chunk": 32 if quick else 256},

@@ -11,7 +11,7 @@ What runs (quick mode: small batches; full: >= 1000 delay realisations):
 - bump (eq. 35) RMS body acceleration, Table 5/6 side by side, Monte Carlo over delay draws
   and over sampled (ms, mu) with peaks of |z2| and |u| (no saturation, so a violation shows).
 
-Not done here (see docs/reproduction_001.md): frequency responses (Figs 4-6), fuzzy (rule-wise)
+Not done here (see docs/reproduction.md, seed 001): frequency responses (Figs 4-6), fuzzy (rule-wise)
 designs of the quarter car (128 blocks of 47x47: beyond the CI budget), the test-rig preset.
 """
 from __future__ import annotations
