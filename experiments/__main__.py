@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import common
+from experiments import common, schema
 
 # experiment id -> module under experiments/, in the order `run all` runs them. Each module
 # provides NAME, PAPER, default_config(quick) -> dict, n_units(cfg) -> int (progress steps),
@@ -98,6 +98,11 @@ def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
         res["wall_seconds"] = time.perf_counter() - t0
         res.setdefault("config", cfg)  # the effective settings, overrides applied
         timings[name] = res["wall_seconds"]
+        problems = schema.validate(res, out / name)
+        if problems:  # warn, never abort a finished run: the file records what is wrong
+            print(f"WARNING: {name} results.json breaks RESULTS.md:\n  "
+                  + "\n  ".join(problems), file=sys.stderr)
+            res["schema_problems"] = problems
         common.write_json_atomic(out / name / "results.json", res)
         if collect is not None:
             collect[name] = res

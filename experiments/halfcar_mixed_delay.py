@@ -402,13 +402,16 @@ def _road(cfg, gains):
                                                              float(_masses(cfg)[2])],
                                "n": int(n_mass), "rng": "numpy default_rng(seed).uniform",
                                "values": ms.tolist()}},
-            "delay": {"kind": "fixed per sample (simulate input_delay array)",
-                      "grid_seconds": taus.tolist(), "rounding": "whole steps of dt"},
+            "delay": {"kind": "per_sample", "seconds": taus.tolist(),
+                      "grid_seconds": taus.tolist(), "rounding": "whole steps of dt",
+                      "note": "fixed within each run (simulate input_delay array)"},
             "u_max": sc["u_max"], "n_samples": int(2 * half), "sim_seconds": secs,
             "batch": "[u_max saturated | linear] x tau grid x sampled ms, one simulate call; "
                      "ratios J_i(tau)/J_i^o against the passive car on the same road and mass",
+            # RESULTS.md metrics are scalars; the per-output / per-tau curves go to "sweep"
             "metrics": {"passive": {f"rms_{o}": float(np.mean(J0[o])) for o in OUTPUTS},
-                        name: summ}})
+                        name: {k: v for k, v in summ.items() if not isinstance(v, (dict, list))}},
+            "sweep": {name: {k: v for k, v in summ.items() if isinstance(v, (dict, list))}}})
     return scen, out
 
 

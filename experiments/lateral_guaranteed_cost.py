@@ -304,6 +304,11 @@ def _window_metrics(t, z, names, window, tail=(8.0, 10.0)):
         "tail_rms_yaw_rate_error_deg_s": np.sqrt(np.mean(e[..., tl] ** 2, -1)) * DEG,
         "peak_side_slip_deg": np.max(np.abs(z[..., i["side_slip"]]), -1) * DEG,
         "peak_steer_afs_deg": np.max(np.abs(z[..., i["steer_afs"]]), -1) * DEG,
+        # the same in SI under RESULTS.md's names (rad/s, rad), for outside tools
+        "rms_yaw_rate_error": np.sqrt(np.mean(e**2, -1)),
+        "peak_yaw_rate_error": np.max(np.abs(e), -1),
+        "peak_side_slip": np.max(np.abs(z[..., i["side_slip"]]), -1),
+        "peak_steer_afs": np.max(np.abs(z[..., i["steer_afs"]]), -1),
     }
     return out
 
@@ -460,13 +465,16 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
               "delay": {"kind": "state", "seconds": cfg["design"]["tau"],
                         "placement": "A_d x(t - tau) (the paper's model)"},
               "tyre": "linear", "mu": None, "u_max": None, "actuator_effectiveness": 1.0,
-              "metrics": {}}
+              "metrics": {}, "metrics_by_corner": {}}
         for j, (mk2, dname, ne) in enumerate(rows1):
             if mk2 != mk:
                 continue
             met = {k: float(val[j]) for k, val in m1.items()}
             met["diverged"] = bool(div1[j])
-            sc["metrics"].setdefault(dname, {})[f"Ne{ne:+.0f}"] = met
+            # metrics: the nominal plant (Ne = 0); every corner in metrics_by_corner
+            sc["metrics_by_corner"].setdefault(dname, {})[f"Ne{ne:+.0f}"] = met
+            if ne == 0:
+                sc["metrics"][dname] = met
         res["scenarios"].append(sc)
     timings["tier1"] = time.perf_counter() - t0
     tick(1)
@@ -632,7 +640,11 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
         "unstable_if": {"tail_rms_yaw_rate_error_deg_s_above": mcfg["tail_rms_deg_s"],
                         "window_s": tailw, "peak_side_slip_deg_above": mcfg["beta_max_deg"],
                         "or": "simulator divergence / non-finite"},
-        "metrics": mc_summary,
+        # scalar summaries in metrics; the binned failure rates beside them
+        "metrics": {dn: {k: v for k, v in m_.items() if not isinstance(v, dict)}
+                    for dn, m_ in mc_summary.items()},
+        "failure_rate_bins": {dn: {k: v for k, v in m_.items() if isinstance(v, dict)}
+                              for dn, m_ in mc_summary.items()},
     })
     fig, axs = plt.subplots(1, len(mc_designs), figsize=(4.2 * len(mc_designs), 4), sharey=True,
                             squeeze=False)

@@ -242,7 +242,8 @@ def _test_metrics(controller, batch, names, constraints, cfg):
             out[f"rms_{o}_max"] = float(x.max()) if x.size else math.nan
     rat = {o: m[f"peak_{o}_ratio"] for o in constraints}
     cs = mc.constraint_stats(rat, div)
-    out["worst_peak_ratio"] = {o: v["worst_ratio"] for o, v in cs["per_constraint"].items()}
+    for o, v in cs["per_constraint"].items():  # worst over the batch, flat (RESULTS.md)
+        out[f"peak_{o}_ratio_max"] = v["worst_ratio"]
     out["fraction_violating_any"] = 1.0 - cs["fraction_satisfied"]
     out["worst_ratio"] = cs["worst_ratio"]
     return out, m
@@ -361,6 +362,8 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
     lmi_entry["name"] = lmi_name
     lmi_entry["verified"] = ver[lmi_name]
     lmi_entry["design_seconds"] = lmi_secs
+    # a delay-free LMI (seed 002) is certified for tau = 0 only; say so, it runs with delay
+    lmi_entry["certified"].setdefault("tau_bar", 0.0)
     ref_entry = {"name": ref_name, "structure": "state_feedback", "gain": K1.tolist(),
                  "rule_gains": None, "certified": {},
                  "verified": ver[ref_name],
@@ -386,7 +389,8 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
          "disturbance": {"kind": "mix", "mix": tb["scenario_mix"]},
          "dt": tb["dt"], "horizon": tb["horizon"],
          "plant_params": {**out["plant"]["params"], "ms": tb["sampling"]["ms"]},
-         "delay": {"kind": "per_sample", **tb["sampling"]["input_delay"]},
+         "delay": {"kind": "per_sample", "seconds": list(tb["sampling"]["input_delay"]["range"]),
+                   **tb["sampling"]["input_delay"]},
          "u_max": None, "actuator_effectiveness": 1.0, "sampling": tb,
          "metrics": held},
     ]

@@ -68,7 +68,8 @@ def test_divergence_beyond_the_exact_delay_margin(sweep):
     lin = div[1]
     assert not lin[taus < margin].any()   # below the margin: bounded
     assert lin[taus > 1.5 * margin].all()  # at 2x the margin: every sample diverges
-    m = next(s for s in scen if s["design"] == "skyhook")["metrics"]["skyhook"]
+    sk = next(s for s in scen if s["design"] == "skyhook")
+    m = {**sk["metrics"]["skyhook"], **sk["sweep"]["skyhook"]}
     assert m["first_divergence_tau_linear"] == pytest.approx(taus[-1])
     # a diverged delay is reported unstable, not averaged: inf in memory, null in JSON
     assert all(np.isinf(m["rms_ratio_mean_linear"][o][-1]) for o in ex.OUTPUTS)

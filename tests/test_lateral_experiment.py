@@ -254,7 +254,8 @@ def test_tier1_lane_change_reintegrated(res):
 
     sol = _dde(A, Ad, extra, np.zeros(3), 0.08, 10.0, n_extra=1)
     rms = math.sqrt(sol(10.0)[2] / 10.0) * DEG
-    met = scenario(res, "tier1_slc")["metrics"][name]["Ne+0"]
+    met = scenario(res, "tier1_slc")["metrics_by_corner"][name]["Ne+0"]
+    assert scenario(res, "tier1_slc")["metrics"][name] == met  # metrics: the nominal corner
     assert met["rms_yaw_rate_error_deg_s"] == pytest.approx(rms, rel=0.03)
     ts = np.linspace(0, 10, 2001)
     peak = max(abs(sol(t)[1] - rref(t)) for t in ts) * DEG
