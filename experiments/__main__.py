@@ -14,6 +14,7 @@ import importlib
 import importlib.util
 import sys
 import time
+import traceback
 from pathlib import Path
 
 from experiments import common, schema
@@ -80,7 +81,7 @@ def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
     unused = set(sets) - used
     if unused:
         raise SystemExit(f"--set key(s) {sorted(unused)} match no setting of {names}")
-    rows, timings = [], {}
+    rows, timings, failed = [], {}, []
     total = sum(mod.n_units(cfg) for mod, cfg in zip(mods, cfgs))
     overall = tqdm(total=total, desc="all" if len(mods) > 1 else names[0], unit="step",
                    position=0, disable=None)
@@ -93,7 +94,17 @@ def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
             bar.update(k)
             overall.update(k)
 
-        res = mod.run(cfg, out / name, progress=progress)
+        try:
+            res = mod.run(cfg, out / name, progress=progress)
+        except Exception:  # one broken experiment must not hide the others' results
+            if len(mods) == 1:
+                raise
+            bar.close()
+            traceback.print_exc()
+            failed.append(name)
+            rows.append({"experiment": name, "error": traceback.format_exc(limit=1)
+                         .strip().splitlines()[-1]})
+            continue
         bar.close()
         res["wall_seconds"] = time.perf_counter() - t0
         res.setdefault("config", cfg)  # the effective settings, overrides applied
@@ -110,6 +121,8 @@ def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
             r["wall_s"] = res["wall_seconds"]
             rows.append(r)
     overall.close()
+    if failed:
+        print(f"FAILED: {', '.join(failed)}", file=sys.stderr)
     return rows
 
 
@@ -182,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         tmp.replace(out / "summary.md")
         print(summary.console(back, wall_s=wall))
     print(f"\nwrote {out}/ in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-    return 0
+    return 1 if any("error" in r for r in rows) else 0
 
 
 if __name__ == "__main__":

@@ -136,6 +136,9 @@ def markdown(results: dict[str, dict], key_rows: list[dict], *, quick: bool, see
                                         [[n, r.get("paper", "-"), walls[n],
                                           _sizes(r.get("config"))]
                                          for n, r in results.items()]),
+             *([f"## FAILED experiments\n\n" + "".join(
+                 f"- **{r['experiment']}**: {r['error']}\n" for r in key_rows if "error" in r)]
+               if any("error" in r for r in key_rows) else []),
              "## Designs: certified vs verified vs paper\n",
              "`certified`: what the LMI certificate claims; `verified`: an independent "
              "computation (synthesis.analysis, simulation); `paper`: the paper's number.\n\n",
@@ -148,7 +151,7 @@ def markdown(results: dict[str, dict], key_rows: list[dict], *, quick: bool, see
                      "scenarios passed"], constraint_rows(results)),
              "## Key metrics per experiment\n"]
     by_exp: dict[str, list[dict]] = {}
-    for r in key_rows:
+    for r in (r for r in key_rows if "error" not in r):
         by_exp.setdefault(r.get("experiment", "?"), []).append(r)
     for exp, rows in by_exp.items():
         cols = [c for c in dict.fromkeys(k for r in rows for k in r) if c not in

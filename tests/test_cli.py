@@ -124,3 +124,23 @@ def test_summary_tables_are_read_back_from_the_results_files(tmp_path):
         assert f"(passive/{f})" in md  # figure index links every figure
     assert len(rows) == n_bounded >= 5
     assert md.count("| passive/") == len(res["cases"]) + n_bounded  # designs + constraints
+
+
+def test_run_all_reports_a_failing_experiment_and_keeps_the_others(tmp_path, monkeypatch):
+    import experiments.__main__ as cli
+    from experiments import passive
+
+    def broken_run(cfg, out_dir, progress=None):
+        raise RuntimeError("synthetic failure")
+
+    broken = type(passive)("broken")
+    broken.__dict__.update({k: getattr(passive, k) for k in ("NAME", "PAPER", "default_config",
+                                                             "n_units", "summary_rows")})
+    broken.run = broken_run
+    monkeypatch.setitem(cli.EXPERIMENTS, "broken", "broken")
+    real = cli._module
+    monkeypatch.setattr(cli, "_module", lambda n: broken if n == "broken" else real(n))
+    assert main(["run", "passive", "broken", "--quick", "--out", str(tmp_path)]) == 1
+    assert (tmp_path / "passive" / "results.json").exists()
+    md = (tmp_path / "summary.md").read_text()
+    assert "FAILED experiments" in md and "synthetic failure" in md
