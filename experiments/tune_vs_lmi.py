@@ -550,6 +550,7 @@ def _figures(seed, out_dir, r, per_sample, traces, names, sd, ctrls, test):
         axs[1].hist(worst[j], bins=30, histtype="step", label=k)
     axs[1].axvline(1.0, color="k", lw=0.8)
     axs[1].set_xlabel("worst hard-constraint ratio per sample [-]")
+    axs[1].set_ylabel("held-out samples [count]")
     axs[1].legend(fontsize=7)
     h = r.opt.history
     it = [x["it"] for x in h if "step" in x]
@@ -561,6 +562,7 @@ def _figures(seed, out_dir, r, per_sample, traces, names, sd, ctrls, test):
         axs[2].plot(*zip(*vs), "o", ms=3, label="validation objective")
     axs[2].axhline(1.0, color="k", lw=0.5)
     axs[2].set_xlabel("iteration")
+    axs[2].set_ylabel("objective, constraint [-]")
     axs[2].legend(fontsize=7)
     figs.append(common.save_figure(fig, out_dir / f"tune_{tag}_heldout.png"))
 
