@@ -17,7 +17,7 @@ import time
 import traceback
 from pathlib import Path
 
-from experiments import common, schema
+from experiments import common, schema, summary
 
 # experiment id -> module under experiments/, in the order `run all` runs them. Each module
 # provides NAME, PAPER, default_config(quick) -> dict, n_units(cfg) -> int (progress steps),
@@ -44,16 +44,6 @@ def _module(name: str):
         raise SystemExit(f"unknown experiment {name!r}; valid: {', '.join(EXPERIMENTS)}") from None
 
 
-def _fmt(v) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, bool):
-        return "yes" if v else "NO"
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
-
-
 def format_table(rows: list[dict]) -> str:
     """Markdown table of summary rows (one per experiment x case x design)."""
     if not rows:
@@ -61,7 +51,7 @@ def format_table(rows: list[dict]) -> str:
     cols = list(dict.fromkeys(k for r in rows for k in r))
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
-        lines.append("| " + " | ".join(_fmt(r.get(c)) for c in cols) + " |")
+        lines.append("| " + " | ".join(summary.fmt(r.get(c)) for c in cols) + " |")
     return "\n".join(lines)
 
 
@@ -181,8 +171,6 @@ def main(argv: list[str] | None = None) -> int:
     if len(names) == 1:
         print(format_table(rows))
     else:
-        from experiments import summary
-
         wall = time.perf_counter() - t0
         common.write_json_atomic(out / "summary.json", {
             "quick": quick, "seed": args.seed, "experiments": names, "rows": rows,

@@ -18,7 +18,8 @@ _VER_KEYS = ("hinf_norm", "delayed_hinf_norm", "hinf_norm_max", "max_hinf_norm",
              "bound_holds", "hinf_below_certified")
 
 
-def _num(v) -> str:
+def fmt(v) -> str:
+    """A cell of a markdown table: 4 significant digits, yes/NO, - for missing."""
     if v is None:
         return "-"
     if isinstance(v, bool):
@@ -26,7 +27,7 @@ def _num(v) -> str:
     if isinstance(v, float):
         return "inf" if math.isinf(v) else f"{v:.4g}"
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_num(x) for x in v) + "]"
+        return "[" + ", ".join(fmt(x) for x in v) + "]"
     return str(v)
 
 
@@ -38,14 +39,14 @@ def _pick(d: dict | None, keys, n: int = 3) -> str:
               if isinstance(v, (int, float, bool, list)) and not isinstance(v, dict)
               and (not isinstance(v, list) or len(v) <= 2)}
     order = [k for k in keys if k in scalar] + [k for k in scalar if k not in keys]
-    return "; ".join(f"{k}={_num(scalar[k])}" for k in order[:n]) or "-"
+    return "; ".join(f"{k}={fmt(scalar[k])}" for k in order[:n]) or "-"
 
 
 def _table(header: list[str], rows: list[list]) -> str:
     if not rows:
         return "(none)\n"
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(_num(c) if not isinstance(c, str) else c for c in r) + " |"
+    lines += ["| " + " | ".join(fmt(c) if not isinstance(c, str) else c for c in r) + " |"
               for r in rows]
     return "\n".join(lines) + "\n"
 
@@ -118,7 +119,7 @@ def _sizes(cfg) -> str:
                 walk(v, key + ".")
             elif isinstance(v, (int, float)) and not isinstance(v, bool) and re.search(
                     r"(sample|batch|^n_|\.n_|horizon|n_steps|chunk)", key):
-                out.append(f"{key}={_num(v)}")
+                out.append(f"{key}={fmt(v)}")
 
     if isinstance(cfg, dict):
         walk(cfg, "")
@@ -136,7 +137,7 @@ def markdown(results: dict[str, dict], key_rows: list[dict], *, quick: bool, see
                                         [[n, r.get("paper", "-"), walls[n],
                                           _sizes(r.get("config"))]
                                          for n, r in results.items()]),
-             *([f"## FAILED experiments\n\n" + "".join(
+             *(["## FAILED experiments\n\n" + "".join(
                  f"- **{r['experiment']}**: {r['error']}\n" for r in key_rows if "error" in r)]
                if any("error" in r for r in key_rows) else []),
              "## Designs: certified vs verified vs paper\n",
