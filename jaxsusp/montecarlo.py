@@ -449,6 +449,31 @@ def batch_sharding(devices=None) -> jax.sharding.NamedSharding:
     return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
 
 
+def _put(tree, sharding):
+    """Place host arrays (every process holds the same ones) on ``sharding``; across several
+    processes (``jax.distributed``) each builds only its own devices' shards."""
+    if sharding.is_fully_addressable:
+        return jax.device_put(tree, sharding)
+
+    def one(a):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(one(np.asarray(jax.random.key_data(a))),
+                                            impl=jax.random.key_impl(a))
+        a = np.asarray(a)
+        return jax.make_array_from_callback(a.shape, sharding, lambda idx: a[idx])
+
+    return jax.tree_util.tree_map(one, tree)
+
+
+def _fetch(v) -> np.ndarray:
+    """A result on the host of every process (gathered when it spans several processes)."""
+    if getattr(v, "is_fully_addressable", True):
+        return np.asarray(jax.device_get(v))
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(v, tiled=True))
+
+
 def _chunk_path(d: Path, i: int) -> Path:
     return d / f"chunk_{i:06d}.npz"
 
@@ -555,7 +580,11 @@ def run(
             or instrumented).
         sharding: optional :class:`jax.sharding.Sharding` of the sample axis (e.g.
             :func:`batch_sharding`) applied to each chunk's parameters and keys before the
-            call; ``chunk_size`` must then be a multiple of the number of devices.
+            call; ``chunk_size`` must then be a multiple of the number of devices. With
+            several processes (``jax.distributed.initialize`` in each, then the same call in
+            each) the mesh spans every process's devices, each process computes its shards
+            and every process gets the whole result; a ``checkpoint_dir`` must then be on a
+            filesystem all processes share (each writes the same bytes atomically).
 
     Returns:
         dict ``name -> (N, ...)`` NumPy arrays, samples in the order of ``params``.
@@ -610,16 +639,16 @@ def run(
                 else:
                     k_arg = jax.random.fold_in(rkey, i)
                 if sharding is not None:
-                    chunk = jax.device_put(chunk, sharding)
+                    chunk = _put(chunk, sharding)
                     if keys == "sample" and k_arg is not None:
-                        k_arg = jax.device_put(k_arg, sharding)
+                        k_arg = _put(k_arg, sharding)
                 res = call(chunk, k_arg)
                 if not isinstance(res, Mapping):
                     raise TypeError(f"fn must return a dict of (c, ...) arrays, got "
                                     f"{type(res).__name__}")
                 out = {}
                 for name, v in res.items():
-                    a = np.asarray(jax.device_get(v))
+                    a = _fetch(v)
                     if a.ndim == 0 or a.shape[0] != c:
                         raise ValueError(f"fn output {name!r} has shape {a.shape}; expected a "
                                          f"leading sample axis of length {c}")

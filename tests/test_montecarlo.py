@@ -457,3 +457,41 @@ def test_resume_after_sigkill(tmp_path):
     fresh = mc_.run(fn, params, chunk_size=2, key=1)
     for k in fresh:
         np.testing.assert_array_equal(resumed[k], fresh[k], err_msg=k)
+
+
+def test_two_processes_with_jax_distributed_equal_one_process():
+    """``jax.distributed`` on one host: two processes of one CPU device each split every
+    chunk between them and both return the single-process numbers, bit for bit (f64)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    worker = textwrap.dedent(f"""
+        import sys
+        import jax
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize("localhost:{port}", num_processes=2,
+                                   process_id=int(sys.argv[1]))
+    """) + _SIM_FN + textwrap.dedent("""
+        assert jax.process_count() == 2 and jax.device_count() == 2
+        out = mc.run(fn, params, chunk_size=4, key=1, sharding=mc.batch_sharding())
+        np.save(sys.argv[2], np.stack([out["rms_body_acc"], out["peak_defl_ratio"]]))
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        files = [os.path.join(d, f"p{i}.npy") for i in range(2)]
+        procs = [subprocess.Popen([sys.executable, "-c", worker, str(i), files[i]], env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for i in range(2)]
+        errs = [p.communicate(timeout=300)[1] for p in procs]
+        assert all(p.returncode == 0 for p in procs), errs[0][-2000:] + errs[1][-2000:]
+        got = [np.load(f) for f in files]
+    ns: dict = {}
+    exec(_SIM_FN, ns)
+    ref = ns["mc"].run(ns["fn"], ns["params"], chunk_size=4, key=1)
+    want = np.stack([ref["rms_body_acc"], ref["peak_defl_ratio"]])
+    for g in got:
+        np.testing.assert_array_equal(g, want)
