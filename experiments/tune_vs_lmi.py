@@ -6,7 +6,11 @@ For each seed with an LMI state-feedback design (``cfg["seeds"]``, experiment id
    seed 002 ``synthesis.hinf.hinf_state_feedback`` on ``iwm_shao2016`` (Corollary 3, all four
    peak constraints, ``rho = 0.9435``); seed 000 ``synthesis.delay_mixed.synthesize``
    (Theorem 1 by CCL, ``tau_bar = 20 ms``, ``gamma = 12`` below the passive norm 14.5, so
-   the control acts, ``gamma2`` the paper's);
+   the control acts, ``gamma2`` the paper's); seed 003 (full mode by default, or
+   ``--set seeds=003``) the robust H-inf gain over the Burkan 2017 box
+   (``fuzzy_hinf_state_feedback`` on its 8 corners, as quarter_adaptive_robust), trained on
+   box plants and the paper's sine road with hard deflection and ``u_max = 2000 N`` force
+   bounds;
 2. :func:`jaxsusp.tune.refine` from that gain on a training batch of sampled plants, input
    delays and roads (bumps + ISO 8608 roads, :mod:`jaxsusp.tune` scenario mix): minimise the
    mean RMS body acceleration (normalised by the LMI's) subject to every hard peak ratio
@@ -39,8 +43,8 @@ from jaxsusp import montecarlo as mc
 from jaxsusp.simulate import simulate
 
 NAME = "tune_vs_lmi"
-PAPER = ("gradient refinement (optax, augmented Lagrangian) of the LMI designs of seeds 000 "
-         "and 002, compared on held-out sampled plants/delays/roads")
+PAPER = ("gradient refinement (optax, augmented Lagrangian) of the LMI designs of seeds 000, "
+         "002 and 003, compared on held-out sampled plants/delays/roads")
 
 # per seed: the preset, the LMI design's name, sampled distributions, scenario mix,
 # objective and hard constraints (output names of the preset's plant)
@@ -67,15 +71,53 @@ SEEDS = {
                         "force_front", "force_rear"],
         "paper_bump": "halfcar_mixed_delay",
     },
+    # seed 003: no delay, the paper's box and sine road; the preset has no force bound, so
+    # the force constraint uses u_max = 2000 N (the +-2000 N axis of the adaptive laws'
+    # Fig. 8, also the u_max of quarter_adaptive_robust's H-inf design)
+    "quarter_adaptive_robust": {
+        "seed_id": "003", "preset": "quarter_burkan2017", "lmi": "hinf",
+        "paper": "Burkan, Ozguney, Ozbek (JVE 2017), seeds/003",
+        "box": {k: list(v) for k, v in presets.RANGES["quarter_burkan2017"].items()},
+        "delay": None, "u_max": 2000.0,
+        # the paper's road 0.05 sin(2 pi 1.4 t) (roads.PAPER_SINES); held-out samples draw
+        # amplitude and frequency from these ranges, training uses the largest amplitude
+        # (linear loop: peaks scale with it)
+        "sine": {"amplitude": [0.03, 0.05], "frequency": [1.0, 2.0]},
+        "weights": {"body_acc": 1.0},
+        "constraints": ["defl", "force"],
+        "paper_sine": "quarter_adaptive_robust",
+    },
 }
+
+QUICK_SEEDS = ["iwm_reliable_fuzzy", "halfcar_mixed_delay"]
+"""Seeds run by default in quick mode (``run all --quick`` stays short); full mode runs all."""
+
+
+def resolve_seeds(seeds) -> list[str]:
+    """Seed experiment names from names, ids (``"003"``, ``3``) or a comma list of them."""
+    if isinstance(seeds, (str, int)) and not isinstance(seeds, bool):
+        seeds = [x.strip() for x in str(seeds).split(",")] if isinstance(seeds, str) else [seeds]
+    by_id = {int(sd["seed_id"]): k for k, sd in SEEDS.items()}
+    out = []
+    for s in seeds:
+        if s in SEEDS:
+            out.append(s)
+            continue
+        try:
+            out.append(by_id[int(s)])
+        except (KeyError, ValueError, TypeError):
+            raise KeyError(f"seeds: {s!r} has no LMI design wired here; valid: "
+                           f"{sorted(SEEDS)} or ids {sorted(sd['seed_id'] for sd in SEEDS.values())}"
+                           ) from None
+    return out
 
 
 def default_config(quick: bool) -> dict:
     return {
-        "seeds": list(SEEDS),
+        "seeds": list(QUICK_SEEDS) if quick else list(SEEDS),
         "sim": {"dt": 1e-3, "block_size": 256},
         "design": {"iwm_rho": 0.9435, "halfcar_gamma": 12.0, "halfcar_tau_bar": 0.02,
-                   "halfcar_max_iter": 30},
+                   "halfcar_max_iter": 30, "burkan_rho": 1.0},
         # training bumps at the largest height of the range: the loop is linear, so a bump's
         # peaks scale with its height and the highest one bounds them all (the test batch
         # samples heights uniformly)
@@ -95,7 +137,7 @@ def default_config(quick: bool) -> dict:
 
 
 def n_units(cfg) -> int:
-    return 3 * len(cfg["seeds"]) + 1
+    return 3 * len(resolve_seeds(cfg["seeds"])) + 1
 
 
 # --------------------------------------------------------------------------------------
@@ -121,9 +163,72 @@ def _lmi_design(seed: str, settings: tuple):
             raise RuntimeError(f"seed 000 LMI design failed at gamma = {s['halfcar_gamma']}: "
                                f"{r.status}")
         d = r.design
+    elif seed == "quarter_adaptive_robust":
+        d = _burkan_box_design(s["burkan_rho"])
     else:
         raise KeyError(f"no LMI design wired for seed {seed!r}; valid: {sorted(SEEDS)}")
     return d, time.perf_counter() - t0
+
+
+def _box_corners(box):
+    """The 8 corners ``(ms, ks, cs)`` of a box ``{name: [lo, hi]}``, ``(8, 3)``."""
+    import itertools
+
+    return np.array(list(itertools.product(box["ms"], box["ks"], box["cs"])))
+
+
+def _qc(sd, ms, ks, cs):
+    """Seed 003 quarter car (Table 1 elsewhere) with the force bound ``u_max`` [N]."""
+    from jaxsusp import plants
+
+    p = {**presets.PRESETS[sd["preset"]].params, "ms": ms, "ks": ks, "cs": cs}
+    return plants.quarter_car(**p, u_max=sd["u_max"])
+
+
+def _burkan_box_design(rho):
+    """Seed 003's robust H-inf state feedback over the box, rebuilt as
+    quarter_adaptive_robust does: one common Lyapunov matrix for the 8 corner plants
+    (:func:`synthesis.hinf.fuzzy_hinf_state_feedback`, all-pairs relaxation; the quarter
+    car is multilinear in ``(1/ms, ks, cs)``, so the corners' convex hull covers the box),
+    peak constraints on ``defl``, ``tyre_load`` and ``force`` (u_max = 2000 N); the gain
+    applied is the one at equal memberships (a convex combination, robust as well)."""
+    from synthesis import hinf
+
+    from jaxsusp import plants
+
+    sd = SEEDS["quarter_adaptive_robust"]
+    base = dict(presets.PRESETS["quarter_burkan2017_nominal"].params)
+    rules = [plants.quarter_car(**{**base, "ms": a, "ks": b, "cs": c}, u_max=sd["u_max"])
+             for a, b, c in _box_corners(sd["box"])]
+    d = hinf.fuzzy_hinf_state_feedback(rules, rho=float(rho), name="hinf",
+                                       peak_outputs=["defl", "tyre_load", "force"])
+    d.structure = "state_feedback"
+    return d
+
+
+def _verify_burkan(sd, K, design) -> dict:
+    """H-inf norm body_acc <- road velocity (Hamiltonian bisection) at the box corners and
+    the Table-1 plant, delay margin at Table 1; the certificate holds when every norm stays
+    below the certified gamma and the loop is Hurwitz at each of those plants."""
+    from synthesis import analysis as an
+    from synthesis import hinf
+
+    pre = presets.PRESETS[sd["preset"]].params
+    pts = np.vstack([_box_corners(sd["box"]), [[pre["ms"], pre["ks"], pre["cs"]]]])
+    norms = []
+    for a, b, c in pts:
+        A, B, Cz, D = hinf.closed_loop(_qc(sd, a, b, c), K, outputs=["body_acc"])
+        norms.append(float(an.hinf_norm(A, B, Cz, D)) if an.is_hurwitz(A) else math.inf)
+    p1 = hinf.plant_arrays(_qc(sd, pre["ms"], pre["ks"], pre["cs"]))
+    A1 = p1["A"] + p1["B_u"] @ K
+    dm = float(an.delay_margin(p1["A"], p1["B_u"], K)) if an.is_hurwitz(A1) else 0.0
+    gamma = float(design.certified["hinf_gamma"])
+    return {"hinf_norm": norms[-1], "hinf_norm_max_over_corners": max(norms[:-1]),
+            "delay_margin": dm, "certified_gamma": gamma,
+            "certified_gamma_holds": bool(max(norms) < gamma),
+            "note": "hinf_norm at the Table-1 plant (ms = 253 kg); body_acc <- road velocity; "
+                    "certificate checked at the 8 box corners and Table 1 (the LMI's common "
+                    "Lyapunov matrix covers the box; a refined gain is only checked there)"}
 
 
 def _verify(seed, cfg, K, design) -> dict:
@@ -132,6 +237,8 @@ def _verify(seed, cfg, K, design) -> dict:
     from synthesis import analysis as an
 
     K = np.asarray(K, float)
+    if seed == "quarter_adaptive_robust":
+        return _verify_burkan(SEEDS[seed], K, design)
     if seed == "iwm_reliable_fuzzy":
         from synthesis import hinf
 
@@ -189,24 +296,72 @@ def _scenarios(sd, cfg, which="test"):
 
 
 def _spec(sd):
+    if "box" in sd:
+        return {k: mc.Uniform(*v) for k, v in sd["box"].items()}
     return {"ms": mc.Uniform(*sd["ms"]), "input_delay": mc.Uniform(*sd["delay"])}
+
+
+def _sine_ranges(sd, cfg, which):
+    s = sd["sine"]
+    amp = (s["amplitude"][1],) * 2 if (which != "test" and cfg["train"]["bump_at_max_height"]) \
+        else tuple(s["amplitude"])
+    return amp, tuple(s["frequency"])
+
+
+def _sine_batch(key, sd, cfg, which, n, dt, horizon):
+    """Seed 003 batch: box plants (uniform ``ms, ks, cs``; force bound ``u_max``) and the
+    paper's sine road ``A sin(2 pi f t)`` (:func:`jaxsusp.roads.sine_road`, ZOH of its
+    analytic velocity) with ``A, f`` drawn uniformly per sample. Plants use
+    ``fold_in(key, 0)``, roads ``fold_in(key, 1)``."""
+    from jaxsusp.discretize import discretize
+
+    p = mc.sample(jax.random.fold_in(key, 0), _spec(sd), n)
+    p = {k: jnp.asarray(v, float) for k, v in p.items()}
+    plant = discretize(_qc(sd, p["ms"], p["ks"], p["cs"]), dt)
+    g = np.random.default_rng(
+        np.asarray(jax.random.key_data(jax.random.fold_in(key, 1))).astype(np.uint64))
+    amp, frq = _sine_ranges(sd, cfg, which)
+    A = g.uniform(*amp, n) if amp[1] > amp[0] else np.full(n, amp[0])
+    f = g.uniform(*frq, n) if frq[1] > frq[0] else np.full(n, frq[0])
+    t = roads.time_grid(dt, horizon)
+    _, w = roads.sine_road(t[None, :], A[:, None], frequency=f[:, None])   # (n, T)
+    params = {**p, "amplitude": jnp.asarray(A), "frequency": jnp.asarray(f),
+              "scenario": jnp.zeros(n, int)}
+    return tune.Batch(plant, jnp.asarray(w)[..., None], None, None, params, 0.0, float(dt))
 
 
 def _batch(seed, cfg, which):
     sd = SEEDS[seed]
-    sc, wts = _scenarios(sd, cfg, which)
     n = int(cfg[which]["n"])
     horizon = float(cfg["test" if which == "test" else "train"]["horizon"])
     # separate streams: train 0, val 1, test 2 (never shared), per seed id
     k = jax.random.fold_in(jax.random.fold_in(jax.random.key(int(cfg.get("seed", 0))),
                                               int(sd["seed_id"])),
                            {"train": 0, "val": 1, "test": 2}[which])
+    if "sine" in sd:
+        return _sine_batch(k, sd, cfg, which, n, float(cfg["sim"]["dt"]), horizon)
+    sc, wts = _scenarios(sd, cfg, which)
     return tune.make_batch(k, sd["preset"], _spec(sd), n, dt=float(cfg["sim"]["dt"]),
                            horizon=horizon, scenarios=sc, weights=wts)
 
 
 def _batch_description(seed, cfg, which):
     sd = SEEDS[seed]
+    if "sine" in sd:
+        amp, frq = _sine_ranges(sd, cfg, which)
+        return {"n": int(cfg[which]["n"]),
+                "horizon": float(cfg["test" if which == "test" else "train"]["horizon"]),
+                "dt": float(cfg["sim"]["dt"]),
+                "sampling": {k: {"dist": "uniform", "range": list(v)}
+                             for k, v in sd["box"].items()},
+                "scenario_mix": [{"kind": "sine", "amplitude": list(amp),
+                                  "frequency": list(frq), "start": 0.0, "share": 1.0,
+                                  "profile": "z_r = A sin(2 pi f t) [m], w = z_r' (analytic), "
+                                             "zero-order hold; A, f uniform per sample"}],
+                "u_max": sd["u_max"],
+                "rng": f"jax.random.fold_in(fold_in(key(seed), {int(sd['seed_id'])}), "
+                       f"{ {'train': 0, 'val': 1, 'test': 2}[which]}); plants fold_in(., 0) "
+                       "mc.sample, roads numpy default_rng(key_data(fold_in(., 1)))"}
     sc, wts = _scenarios(sd, cfg, which)
     return {"n": int(cfg[which]["n"]),
             "horizon": float(cfg["test" if which == "test" else "train"]["horizon"]),
@@ -258,9 +413,17 @@ def _nominal_bump(seed, controller, cfg):
     """The paper's bump on the nominal plant, no delay (re-simulable scenario entry)."""
     sd = SEEDS[seed]
     pre = presets.PRESETS[sd["preset"]]
-    bp = roads.PAPER_BUMPS[sd["paper_bump"]]
     dt = float(cfg["sim"]["dt"])
     t = roads.time_grid(dt, 3.0)
+    if "paper_sine" in sd:  # seed 003: the paper's sine road on the Table-1 plant
+        rd = dict(roads.PAPER_SINES[sd["paper_sine"]])
+        _, w = roads.sine_road(t, **rd)
+        pl = _qc(sd, pre.params["ms"], pre.params["ks"], pre.params["cs"])
+        res = _bump_sim(pl, controller, jnp.asarray(w[:, None]), dt=dt)
+        desc = {"kind": "sine", **rd, "start": 0.0,
+                "profile": "z_r = A sin(2 pi f t) [m], w = z_r' (analytic), zero-order hold"}
+        return common.metrics_to_floats(metrics.summary(res)), desc, res
+    bp = roads.PAPER_BUMPS[sd["paper_bump"]]
     start = 0.5
     if pre.model == "half_car":
         _, w = roads.half_car_bump(t, bp.height, bp.length, bp.speed, pre.params["a"],
@@ -287,6 +450,9 @@ def _lmi_settings(cfg):
 def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
     sd = SEEDS[seed]
     plant0 = presets.build(sd["preset"])
+    if "u_max" in sd:  # the preset has no force bound: the case's own (SEEDS)
+        pp = presets.PRESETS[sd["preset"]].params
+        plant0 = _qc(sd, pp["ms"], pp["ks"], pp["cs"])
     names = plant0.output_names
     tm, tic = {}, time.perf_counter()
 
@@ -362,6 +528,15 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
     lmi_entry["name"] = lmi_name
     lmi_entry["verified"] = ver[lmi_name]
     lmi_entry["design_seconds"] = lmi_secs
+    if "box" in sd:
+        # one gain serves the whole box (equal memberships, not gain-scheduled): the corner
+        # rule gains are not a schedule (as in quarter_adaptive_robust)
+        lmi_entry["rule_gains_spread"] = float(max(
+            np.abs(np.asarray(k) - K0).max() for k in (design.rule_gains or [K0])))
+        lmi_entry["rule_gains"] = None
+        lmi_entry["certified"]["box"] = sd["box"]
+        lmi_entry["design_plant"] = ("the 8 corners of the box 253 <= ms <= 353 kg, ks, cs "
+                                     "+-10 % (common Lyapunov matrix), u_max = 2000 N")
     # a delay-free LMI (seed 002) is certified for tau = 0 only; say so, it runs with delay
     lmi_entry["certified"].setdefault("tau_bar", 0.0)
     ref_entry = {"name": ref_name, "structure": "state_feedback", "gain": K1.tolist(),
@@ -381,17 +556,31 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
                        "rule_gains": None, "certified": {}, "verified": {}, "solver": None},
                       lmi_entry, ref_entry]
     tb = _batch_description(seed, cfg, "test")
+    if "u_max" in sd:
+        # a hard peak-force bound of the training (|u| <= u_max on every sample), not a
+        # saturation: the simulated force is never clipped
+        out["plant"]["params"]["u_max"] = sd["u_max"]
+        umax = {"u_max": sd["u_max"],
+                "u_max_role": "hard peak-force constraint bound [N] (training and the "
+                              "peak_force_ratio metrics); no saturation is applied"}
+        delay = {"kind": "fixed", "seconds": 0.0}
+        pparams = {**out["plant"]["params"], **tb["sampling"]}
+    else:
+        umax = {"u_max": None}
+        delay = {"kind": "per_sample",
+                 "seconds": list(tb["sampling"]["input_delay"]["range"]),
+                 **tb["sampling"]["input_delay"]}
+        pparams = {**out["plant"]["params"], "ms": tb["sampling"]["ms"]}
     out["scenarios"] = [
-        {"name": "bump", "disturbance": bdesc, "dt": float(cfg["sim"]["dt"]), "horizon": 3.0,
+        {"name": "sine_nominal" if "paper_sine" in sd else "bump", "disturbance": bdesc,
+         "dt": float(cfg["sim"]["dt"]), "horizon": 3.0,
          "plant_params": out["plant"]["params"], "delay": {"kind": "fixed", "seconds": 0.0},
-         "u_max": None, "actuator_effectiveness": 1.0, "metrics": bump},
+         **umax, "actuator_effectiveness": 1.0, "metrics": bump},
         {"name": "heldout_test_batch",
          "disturbance": {"kind": "mix", "mix": tb["scenario_mix"]},
          "dt": tb["dt"], "horizon": tb["horizon"],
-         "plant_params": {**out["plant"]["params"], "ms": tb["sampling"]["ms"]},
-         "delay": {"kind": "per_sample", "seconds": list(tb["sampling"]["input_delay"]["range"]),
-                   **tb["sampling"]["input_delay"]},
-         "u_max": None, "actuator_effectiveness": 1.0, "sampling": tb,
+         "plant_params": pparams, "delay": delay,
+         **umax, "actuator_effectiveness": 1.0, "sampling": tb,
          "metrics": held},
     ]
     out["training"] = {"train": _batch_description(seed, cfg, "train"),
@@ -572,7 +761,8 @@ def _figures(seed, out_dir, r, per_sample, traces, names, sd, ctrls, test):
         ax.plot(np.asarray(res.t), np.asarray(res.z)[:, i], label=k, lw=1)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("body acc. [m/s$^2$]")
-    ax.set_title(f"seed {tag}: paper bump, nominal plant")
+    ax.set_title(f"seed {tag}: paper {'sine road' if 'paper_sine' in sd else 'bump'}, "
+                 "nominal plant")
     ax.legend(fontsize=7)
     figs.append(common.save_figure(fig, out_dir / f"tune_{tag}_bump.png"))
     return figs
@@ -612,10 +802,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     jax.config.update("jax_enable_x64", True)
     out_dir = Path(out_dir)
     progress = progress or (lambda k=1: None)
-    seeds = cfg["seeds"] if isinstance(cfg["seeds"], list) else [cfg["seeds"]]
-    unknown = [s for s in seeds if s not in SEEDS]
-    if unknown:
-        raise KeyError(f"seeds {unknown} have no LMI design wired here; valid: {sorted(SEEDS)}")
+    seeds = resolve_seeds(cfg["seeds"])  # names or ids ("003", --set seeds=003)
     t0 = time.perf_counter()
     cases = []
     for s in seeds:

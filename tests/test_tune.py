@@ -226,3 +226,73 @@ def test_tune_flag_runs_tune_vs_lmi_restricted_to_the_seed(monkeypatch, tmp_path
     assert seen["cfg_seeds"] == ["iwm_reliable_fuzzy"]
     with pytest.raises(SystemExit, match="no LMI design"):
         cli.main(["run", "passive", "--tune", "--out", str(tmp_path)])
+
+
+def test_seed003_case_refined_gain_feasible_on_training_and_heldout_matches_numpy_zoh(tmp_path):
+    """Seed 003 (Burkan 2017 box, sine road, hard defl + 2000 N force bounds) on a tiny
+    config: the refined gain meets every training bound with the margin (re-evaluated), and
+    the held-out metrics in results.json equal an independent re-simulation of each test
+    sample (continuous quarter car, scipy expm ZOH, ``u_k = K x_k``, numpy loop)."""
+    import scipy.linalg as sla
+
+    from experiments import common, tune_vs_lmi as tv
+    from jaxsusp import plants
+
+    cfg, _ = common.apply_overrides(tv.default_config(True), {
+        "seeds": 3, "train.n": 4, "train.horizon": 0.8, "val.n": 2, "test.n": 3,
+        "test.horizon": 0.8, "opt.steps": 6, "opt.val_every": 2})
+    assert tv.resolve_seeds(cfg["seeds"]) == ["quarter_adaptive_robust"]
+    assert "quarter_adaptive_robust" not in tv.default_config(True)["seeds"]  # quick stays fast
+    assert "quarter_adaptive_robust" in tv.default_config(False)["seeds"]
+    res = tv.run(cfg, tmp_path)
+    (case,) = res["cases"]
+    names = [d["name"] for d in case["designs"]]
+    assert names == ["passive", "lmi_hinf", "refined_hinf"]
+    sd = tv.SEEDS["quarter_adaptive_robust"]
+    K1 = np.asarray(case["designs"][2]["gain"])
+    held = next(s for s in case["scenarios"] if s["name"] == "heldout_test_batch")
+    assert held["u_max"] == 2000.0
+
+    # 1. feasible on its own training batch (every sample, with the training margin)
+    train = tv._batch("quarter_adaptive_robust", cfg, "train")
+    obj = tune.Objective(sd["weights"], sd["constraints"], margin=cfg["opt"]["margin"])
+    ev = tune.evaluate(ctl.StateFeedback(jnp.asarray(K1)), train, obj,
+                       presets.build("quarter_burkan2017").output_names)
+    assert not bool(np.any(ev.diverged))
+    assert float(np.max(ev.g)) <= 1e-12
+
+    # 2. held-out metrics vs a numpy ZOH loop on the same sampled plants and roads
+    test = tv._batch("quarter_adaptive_robust", cfg, "test")
+    prm = {k: np.asarray(v) for k, v in test.params.items()}
+    lo = {k: v[0] for k, v in sd["box"].items()}
+    hi = {k: v[1] for k, v in sd["box"].items()}
+    assert all(np.all((prm[k] >= lo[k]) & (prm[k] <= hi[k])) for k in lo)
+    dt, T = cfg["sim"]["dt"], test.n_steps
+    rms, worst = [], 0.0
+    base = dict(presets.PRESETS["quarter_burkan2017"].params)
+    for i in range(test.n):
+        p = plants.quarter_car(**{**base, "ms": prm["ms"][i], "ks": prm["ks"][i],
+                                  "cs": prm["cs"][i]}, u_max=2000.0)
+        A, Bu, Bw = (np.asarray(x, float) for x in (p.A, p.B_u, p.B_w))
+        C, Du, Dw = (np.asarray(x, float) for x in (p.C_z, p.D_zu, p.D_zw))
+        n = A.shape[0]
+        M = np.zeros((n + 2, n + 2))
+        M[:n, :n], M[:n, n:n + 1], M[:n, n + 1:] = A, Bu, Bw
+        E = sla.expm(M * dt)
+        Phi, Gu, Gw = E[:n, :n], E[:n, n:n + 1], E[:n, n + 1:]
+        t = np.arange(T) * dt
+        w = 2 * np.pi * prm["frequency"][i] * prm["amplitude"][i] * np.cos(
+            2 * np.pi * prm["frequency"][i] * t)
+        x, z = np.zeros(n), np.zeros((T, C.shape[0]))
+        for k in range(T):
+            u = K1 @ x
+            z[k] = C @ x + Du @ u + Dw[:, 0] * w[k]
+            x = Phi @ x + Gu @ u + Gw[:, 0] * w[k]
+        bi = [list(p.output_names).index(o) for o in ("body_acc", "defl", "force")]
+        rms.append(np.sqrt(np.mean(z[:, bi[0]] ** 2)))
+        worst = max(worst, np.max(np.abs(z[:, bi[1]])) / 0.1,
+                    np.max(np.abs(z[:, bi[2]])) / 2000.0)
+    m = held["metrics"]["refined_hinf"]
+    assert m["rms_body_acc_mean"] == pytest.approx(np.mean(rms), rel=1e-6)
+    assert m["rms_body_acc_max"] == pytest.approx(np.max(rms), rel=1e-6)
+    assert m["worst_ratio"] == pytest.approx(worst, rel=1e-6)
