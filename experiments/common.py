@@ -37,10 +37,16 @@ def versions() -> dict[str, str]:
 
 
 def parse_value(text: str):
-    """``"600"`` -> 600.0 ... ints stay ints, ``true``/``false``, lists ``a,b``, else str."""
+    """``"600"`` -> 600 ... ints stay ints, ``true``/``false``, lists ``a,b`` or JSON
+    ``[...]`` (``[]`` is the empty list), else str."""
     low = text.strip().lower()
     if low in ("true", "false"):
         return low == "true"
+    if text.strip().startswith("["):
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError:
+            raise ValueError(f"--set value {text!r} is not a JSON list") from None
     if "," in text:
         return [parse_value(t) for t in text.split(",") if t.strip()]
     try:

@@ -38,6 +38,10 @@ def test_overrides_parse_and_reject_unknown_keys():
     assert new["plant"]["ms"] == 600 and new["road"]["speed"] == 20.0 and cfg["road"]["speed"] == 12.5
     with pytest.raises(KeyError, match="plant.ms"):
         common.apply_overrides(cfg, {"plant.mass": 1.0})
+    assert common.parse_sets(["a=[]", "b=[0.05, 0.1]", "c=1,2", "d=x"]) == {
+        "a": [], "b": [0.05, 0.1], "c": [1, 2], "d": "x"}
+    with pytest.raises(ValueError, match="JSON list"):
+        common.parse_sets(["a=[1,"])
 
 
 def test_atomic_json_is_strict(tmp_path):
