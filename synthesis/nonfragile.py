@@ -107,7 +107,7 @@ from .lmi import (Certificate, Design, LMIProblem, Scaling, SynthesisError, auto
 __all__ = [
     "DelaySpec", "vertex_plants", "state_feedback", "output_feedback", "algorithm1",
     "theorem1_matrix", "lkf_matrices", "lkf_along", "delay_pmf", "ms_spectral_radius",
-    "Y_ROWS", "measurement_matrix",
+    "Y_ROWS", "measurement_matrix", "design_record", "load_design",
 ]
 
 Y_ROWS = (0, 1, 3)  # y = [x1, x2, x4] = [zs - zu, zs', zu'] (seed 001 eq. 29)
@@ -388,15 +388,19 @@ class _Solved:
     P_scaled: np.ndarray
 
 
-def _solve(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y_ROWS,
-           scaling=None, fuzzy=True, nonfragile="vertex", rel_margin=1e-7, solver_options=None,
-           tau=None):
+def _setup(rules, *, delay, he, rho, du_max, structure, L=None, rows=Y_ROWS, scaling=None,
+           fuzzy=True, nonfragile="vertex", tau=None, eps=1.0):
+    """Everything that defines the LMIs of Theorem 2 / 3 (variables, builder, scaling), so that
+    a solve and a re-verification from a stored point (:func:`load_design`) share one builder."""
     if nonfragile not in ("vertex", "lemma"):
         raise ValueError(f"nonfragile must be 'vertex' or 'lemma', got {nonfragile!r}")
+    if structure not in ("state", "output"):
+        raise ValueError(f"structure must be 'state' or 'output', got {structure!r}")
     u_max = float(rules[0]["u_max"])
     _check_design_args(float(rho), float(he), u_max, float(du_max))
     Tx, Tu = scaling if scaling is not None else default_scaling(rules)
     Tx = np.asarray(Tx, float)
+    Tu = float(Tu)
     tau = 1.0 if tau is None else float(tau)
     S = _scaled(rules, Tx, Tu, tau)
     sdelay = _scaled_delay(delay, tau)
@@ -428,38 +432,146 @@ def _solve(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y_ROW
 
     def build(vv):
         return _build_blocks(vv, S, sdelay, factors, rho, u_lim, f_max, structure, C,
-                             Sn, R, nonfragile, he)
+                             Sn, R, nonfragile, he, eps=eps)
 
-    prob = LMIProblem(variables=v, build=build, objective=lambda vv: vv["g"],
-                      bounds=lambda pt: {"hinf_gamma": float(pt["g"])},
-                      rel_margin=rel_margin)
-    point, cert = solve(prob, **{**SOLVER_OPTIONS, **(solver_options or {})})
-    pt = expand(point)
+    if not (np.isfinite(eps) and eps > 0):
+        raise ValueError(f"eps (the scalar of -P Z P <= eps^2 Z^-1 - 2 eps P) must be > 0, "
+                         f"got {eps!r}")
+    settings = {"eps": float(eps), "structure": structure, "beta": float(delay.beta), "phi_l": float(delay.phi_l),
+                "phi_u": float(delay.phi_u), "he": float(he), "rho": float(rho),
+                "du_max": float(du_max), "fuzzy": bool(fuzzy), "rows": [int(k) for k in rows],
+                "scaling_x": Tx.tolist(), "scaling_u": Tu, "tau": tau,
+                "L": None if L is None else np.asarray(L, float).tolist(),
+                "nonfragile": nonfragile}
+    return {"v": v, "build": build, "expand": expand, "Tx": Tx, "Tu": Tu, "tau": tau,
+            "factors": factors, "Sn": Sn, "R": R, "L": L, "u_max": u_max, "rows": rows,
+            "structure": structure, "fuzzy": fuzzy, "n_rules": len(S), "settings": settings,
+            "delay": delay, "rho": float(rho), "du_max": float(du_max)}
+
+
+def _finish(st, point, cert, name) -> "_Solved":
+    """Gains (SI) and the :class:`Design` from a verified point of :func:`_setup`'s LMIs."""
+    Tx, Tu, rows, structure, fuzzy = st["Tx"], st["Tu"], st["rows"], st["structure"], st["fuzzy"]
+    pt = st["expand"](point)
     if structure == "state":
         P = pt["P"]
-        Ks = [np.linalg.solve(P.T, pt[f"V{j}"].T).T for j in range(len(S))]
+        Ks = [np.linalg.solve(P.T, pt[f"V{j}"].T).T for j in range(st["n_rules"])]
         Kphys = [Tu * K / Tx for K in Ks]
         Psc = P
     else:
         PR = pt["PR"]
-        Ks = [np.linalg.solve(PR.T, pt[f"VR{j}"].T).T for j in range(len(S))]
+        Ks = [np.linalg.solve(PR.T, pt[f"VR{j}"].T).T for j in range(st["n_rules"])]
         Ty = Tx[list(rows)]
         Kphys = [Tu * K / Ty for K in Ks]
-        Psc = Sn @ pt["PN"] @ Sn.T + R @ PR @ R.T
+        Psc = st["Sn"] @ pt["PN"] @ st["Sn"].T + st["R"] @ PR @ st["R"].T
     gamma = float(point["g"])
-    certified = {"hinf_gamma": gamma, "rho": float(rho), "road_energy": tau * float(rho) / gamma,
+    delay, factors, tau, rho = st["delay"], st["factors"], st["tau"], st["rho"]
+    certified = {"hinf_gamma": gamma, "rho": rho, "road_energy": tau * rho / gamma,
                  "beta": float(delay.beta), "phi_l": float(delay.phi_l),
                  "phi_u": float(delay.phi_u), "tau_bar": float(delay.phi_u),
-                 "gain_factor": [factors[0], factors[-1]], "u_max": u_max,
-                 "du_max": float(du_max)}
+                 "gain_factor": [factors[0], factors[-1]], "u_max": st["u_max"],
+                 "du_max": st["du_max"]}
     struct = "state_feedback" if structure == "state" else "output_feedback"
+    L = st["L"]
     design = Design(name=name, structure=struct, gain=np.mean(Kphys, axis=0), certified=certified,
                     certificate=cert, rule_gains=Kphys if fuzzy else None,
                     info={"scaling_x": Tx.tolist(), "scaling_u": Tu, "tau": tau,
                           "n_blocks": len(cert.blocks),
                           "measured": [int(k) for k in rows] if structure == "output" else None,
-                          "L": None if L is None else np.asarray(L).tolist(), "fuzzy": fuzzy})
+                          "L": None if L is None else np.asarray(L).tolist(), "fuzzy": fuzzy,
+                          "settings": st["settings"]})
     return _Solved(design, point, Psc)
+
+
+def _solve(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y_ROWS,
+           scaling=None, fuzzy=True, nonfragile="vertex", rel_margin=1e-7, solver_options=None,
+           tau=None, eps=1.0, gamma_bound=None):
+    st = _setup(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure=structure, L=L,
+                rows=rows, scaling=scaling, fuzzy=fuzzy, nonfragile=nonfragile, tau=tau, eps=eps)
+    if gamma_bound is None:
+        objective, extra = (lambda vv: vv["g"]), None
+    else:
+        # Feasibility at gamma <= gamma_bound: minimising gamma on the quarter car ends in a
+        # Clarabel NumericalError (gamma grows along a thin face); the feasibility problem
+        # has an interior and Clarabel stops at a well-centred, strictly feasible point.
+        if not (np.isfinite(gamma_bound) and gamma_bound > 0):
+            raise ValueError(f"gamma_bound must be > 0, got {gamma_bound!r}")
+        objective, extra = None, (lambda vv: [vv["g"] <= float(gamma_bound)])
+    st["settings"]["gamma_bound"] = None if gamma_bound is None else float(gamma_bound)
+    prob = LMIProblem(variables=st["v"], build=st["build"], objective=objective,
+                      constraints=extra, bounds=lambda pt: {"hinf_gamma": float(pt["g"])},
+                      rel_margin=rel_margin)
+    point, cert = solve(prob, **{**SOLVER_OPTIONS, **(solver_options or {})})
+    return _finish(st, point, cert, name)
+
+
+def design_record(design: Design, rules=None) -> dict:
+    """JSON-friendly record of a Theorem 2 / 3 design: the LMI settings, EVERY decision
+    variable at the solver's point, the SI gains and the certified bounds, so that
+    :func:`load_design` can rebuild all blocks and re-verify the certificate without a solver.
+    ``rules`` (from :func:`vertex_plants`) adds their ``ms``/``mu`` ranges [kg]."""
+    st = design.info.get("settings")
+    if st is None:
+        raise ValueError("design has no 'settings' in info: not a synthesis.nonfragile design")
+    rec = {"format": "synthesis.nonfragile.design_record/1", "name": design.name,
+           "structure": design.structure, "settings": dict(st),
+           "point": {k: np.asarray(v, float).tolist() for k, v in design.certificate.point.items()},
+           "gain": np.asarray(design.gain).tolist(),
+           "rule_gains": None if design.rule_gains is None
+           else [np.asarray(k).tolist() for k in design.rule_gains],
+           "certified": dict(design.certified),
+           "solver": {"name": design.certificate.solver, "status": design.certificate.status,
+                      "iterations": design.certificate.iterations,
+                      "seconds": design.certificate.seconds, "notes": design.certificate.notes,
+                      "max_lmi_eig": design.certificate.max_lmi_eig}}
+    if rules is not None and all("ms" in r and "mu" in r for r in rules):
+        rec["settings"]["ms_range"] = [min(r["ms"] for r in rules), max(r["ms"] for r in rules)]
+        rec["settings"]["mu_range"] = [min(r["mu"] for r in rules), max(r["mu"] for r in rules)]
+    return rec
+
+
+def load_design(record: dict, rules=None, *, gain_rtol: float = 1e-9) -> Design:
+    """Rebuild a :func:`design_record` and re-verify it: every LMI block is re-assembled from
+    the stored point with the same builder as the solve and must be strictly negative definite
+    (:meth:`Certificate.verify`), and the stored gains must equal ``V P^-1`` (Theorem 2) or
+    ``VR PR^-1`` (Theorem 3) at that point within ``gain_rtol``. Raises
+    :class:`SynthesisError` otherwise. ``rules`` default: :func:`vertex_plants` over the
+    stored ``ms_range``, ``mu_range``."""
+    if record.get("format") != "synthesis.nonfragile.design_record/1":
+        raise ValueError(f"record format must be 'synthesis.nonfragile.design_record/1', got "
+                         f"{record.get('format')!r}")
+    s = record["settings"]
+    if rules is None:
+        if "ms_range" not in s:
+            raise ValueError("record has no ms_range/mu_range: pass rules=")
+        rules = vertex_plants(tuple(s["ms_range"]), tuple(s["mu_range"]))
+    st = _setup(rules, delay=DelaySpec(s["beta"], s["phi_l"], s["phi_u"]), he=s["he"],
+                rho=s["rho"], du_max=s["du_max"], structure=s["structure"], L=s["L"],
+                rows=tuple(s["rows"]), scaling=(np.asarray(s["scaling_x"]), s["scaling_u"]),
+                fuzzy=s["fuzzy"], nonfragile=s.get("nonfragile", "vertex"), tau=s["tau"],
+                eps=s.get("eps", 1.0))
+    shapes = {k: v.shape for k, v in st["v"].items()}
+    point = {}
+    for k, shp in shapes.items():
+        if k not in record["point"]:
+            raise SynthesisError(f"stored point lacks decision variable {k!r}")
+        point[k] = np.asarray(record["point"][k], float).reshape(shp)
+    extra = set(record["point"]) - set(shapes)
+    if extra:
+        raise SynthesisError(f"stored point has unknown variables {sorted(extra)}")
+    sv = record["solver"]
+    cert = Certificate(solver=sv["name"], status=sv["status"], iterations=sv["iterations"],
+                       seconds=sv["seconds"], blocks={}, bounds={"hinf_gamma": float(point["g"])},
+                       point=point, build=st["build"],
+                       notes=(sv.get("notes") or "") + " [re-verified from stored point]")
+    cert.verify()
+    d = _finish(st, point, cert, record["name"]).design
+    for a, b, what in ((d.gain, record["gain"], "gain"),):
+        if not np.allclose(a, np.asarray(b, float), rtol=gain_rtol, atol=0):
+            raise SynthesisError(f"stored {what} {b} differs from the one implied by the stored "
+                                 f"point {np.asarray(a).tolist()}")
+    d.info["loaded_from_record"] = True
+    return d
 
 
 def state_feedback(rules, *, delay: DelaySpec = DelaySpec(), he: float = 0.0, rho: float = 1.0,
@@ -695,6 +807,23 @@ def ms_spectral_radius(A, B, K, dt, pmf, *, iters: int = 3000, tol: float = 1e-1
         quad = float(np.einsum("d,di,ij,dj->", pmf, Cd, S, Cd))
         return GS @ G.T + GS @ cbar @ b.T + b @ (cbar.T @ S @ G.T) + quad * (b @ b.T)
 
+    # ARPACK on the operator: plain power iteration does not converge here, because the
+    # second moment of a lightly damped mode has eigenvalues |l|^2 (real) and l^2, conj(l)^2
+    # of the same modulus, so the norm ratio oscillates (passive quarter car at dt = 1 ms:
+    # 0.978 after 3000 steps against the exact |l_max|^2 = 0.9973).
+    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
+
+    def mv(vec):
+        S_ = np.real(vec).reshape(N, N)
+        return op(0.5 * (S_ + S_.T)).reshape(-1)
+
+    try:
+        vals = eigs(LinearOperator((N * N, N * N), matvec=mv, dtype=float), k=6, which="LM",
+                    tol=tol, maxiter=max(int(iters), 1000), return_eigenvectors=False,
+                    v0=np.eye(N).reshape(-1))
+        return float(np.max(np.abs(vals)))
+    except ArpackNoConvergence:
+        pass  # fall back to the power iteration below
     S = np.eye(N) / N
     lam = 0.0
     for it in range(iters):

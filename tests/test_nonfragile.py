@@ -221,3 +221,46 @@ def test_bad_inputs_raise():
         nf.delay_pmf(DELAY, 0.0)
     with pytest.raises(ValueError, match="phi1"):
         nf.theorem1_matrix(rules[0], np.zeros((1, 2)), {}, DELAY, 0.03, 0.04)
+    with pytest.raises(ValueError, match="eps"):
+        nf._setup(rules, delay=DELAY, he=0.0, rho=1.0, du_max=1.0, structure="state", eps=0.0)
+    with pytest.raises(ValueError, match="gamma_bound"):
+        nf._solve(rules, delay=DELAY, he=0.0, rho=1.0, du_max=1.0, structure="state",
+                  name="x", gamma_bound=-1.0)
+
+
+def test_design_record_roundtrip_reverifies_and_detects_tampering(designs):
+    """A stored record rebuilds every block from the stored point (same builder): the gains
+    and max eigenvalue come back identical; a perturbed variable fails the certificate."""
+    import copy
+    import json
+
+    from synthesis.lmi import SynthesisError
+
+    rules, sf, of = designs
+    for d in (sf, of):
+        rec = json.loads(json.dumps(nf.design_record(d)))  # through JSON text
+        back = nf.load_design(rec, rules=rules)
+        np.testing.assert_allclose(back.gain, d.gain, rtol=1e-12)
+        assert back.certificate.max_lmi_eig == pytest.approx(d.certificate.max_lmi_eig,
+                                                              rel=1e-9, abs=1e-15)
+        assert back.info["loaded_from_record"] is True
+        bad = copy.deepcopy(rec)
+        bad["point"]["M1"] = (np.asarray(bad["point"]["M1"]) + 10.0).tolist()
+        with pytest.raises(SynthesisError):
+            nf.load_design(bad, rules=rules)
+        bad = copy.deepcopy(rec)
+        del bad["point"]["Zc1"]
+        with pytest.raises(SynthesisError, match="Zc1"):
+            nf.load_design(bad, rules=rules)
+
+
+def test_feasibility_at_gamma_bound_is_certified():
+    """gamma_bound turns the gamma minimisation into a feasibility problem: the point must
+    satisfy gamma <= bound and verify; eps < 1 (the -P Z P bound's scalar) is recorded."""
+    rules = [toy(1.0)]
+    s = nf._solve(rules, delay=DELAY, he=0.0, rho=1.0, du_max=1.0, structure="state",
+                  name="fb", gamma_bound=50.0, eps=0.5)
+    d = s.design
+    assert d.certified["hinf_gamma"] <= 50.0 * (1 + 1e-7)
+    assert d.certificate.verify() < 0
+    assert d.info["settings"]["eps"] == 0.5 and d.info["settings"]["gamma_bound"] == 50.0
