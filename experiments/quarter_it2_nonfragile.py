@@ -36,6 +36,8 @@ CACHE_FORMAT = "quarter_it2_nonfragile.design_cache/1"
 PAPER = "Non-fragile IT-2 fuzzy output feedback with network delay, seeds/001_0486c35b4b89ece0.txt"
 PRESET = "quarter_it2_nonfragile"
 ROWS = list(nf.Y_ROWS)
+# names of the quarter car's states (plants.quarter_car), for results.json's `measured`
+STATE_NAMES = ("defl", "body_vel", "tyre_defl", "wheel_vel")
 PAPER_GAINS = {  # spec/001 "Reported numbers" (Case 1)
     "paper_K": ("output_feedback", 1e4 * np.array([[-1.2089, -4.1497, -0.0079]])),
     "paper_K1": ("output_feedback", 2500 * np.array([[5.2122, -0.6415, -0.2503]])),
@@ -289,7 +291,8 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     for name, (structure, K) in designs.items():
         Kf = _full_gain(structure, K)
         entry = {"name": name, "structure": structure, "gain": np.asarray(K).tolist(),
-                 "rule_gains": None, "measured": ROWS if structure == "output_feedback" else None,
+                 "rule_gains": None, "measured": ([STATE_NAMES[i] for i in ROWS] if structure == "output_feedback" else None),
+                 "measured_rows": ROWS if structure == "output_feedback" else None,
                  "certified": {},
                  "verified": _stability(A, B, Kf, cfg, with_ms=not cfg["quick"] or name in ours
                                         or name == "paper_K"), "solver": None,
@@ -306,8 +309,8 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     # --- bump: nominal plant, Monte Carlo over delay draws, Table-4 factors
     d = cfg["delay"]
     nd, npl = int(cfg["mc"]["n_delay"]), int(cfg["mc"]["n_plants"])
-    delay_desc = {"kind": "bernoulli_two_interval", "beta": d["beta"], "phi_l": d["phi_l"],
-                  "phi_u": d["phi_u"], "update_every_steps": 1, "rounding": "nearest step",
+    delay_desc = {"kind": "bernoulli_two_interval", "seconds": [0.0, d["phi_u"]],
+                  "beta": d["beta"], "phi_l": d["phi_l"], "phi_u": d["phi_u"], "update_every_steps": 1, "rounding": "nearest step",
                   "reads": "u_cmd(t - phi), u_cmd = K x (equivalently K x(t - phi))"}
     passive = simulate(plant0, controllers.Passive(1), jnp.asarray(w), dt=cfg["sim"]["dt"])
     pm = common.metrics_to_floats(metrics.summary(passive))

@@ -31,7 +31,8 @@ def test_schema(result):
     for d in r["designs"]:
         assert {"name", "structure", "gain", "rule_gains", "certified", "verified", "solver"} <= set(d)
         if d["structure"] == "output_feedback":
-            assert d["measured"] == [0, 1, 3] and np.shape(d["gain"]) == (1, 3)
+            assert d["measured"] == ["defl", "body_vel", "wheel_vel"]
+            assert d["measured_rows"] == [0, 1, 3] and np.shape(d["gain"]) == (1, 3)
     for s in r["scenarios"]:
         for k in ("disturbance", "dt", "horizon", "plant_params", "delay", "metrics"):
             assert k in s
