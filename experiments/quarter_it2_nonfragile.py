@@ -68,9 +68,11 @@ def default_config(quick: bool) -> dict:
         "design": {"he": 0.4, "rho": 1e-4, "du_max": 50.0, "eps": 0.05, "tau": 0.095,
                    "gamma_bound": 100.0, "rel_margin": 1e-6, "solver_tol": 1e-6,
                    "output_feedback": True},
-        # "solve": run Theorem 2 here (minutes on 2 cores); "cache": load DESIGN_CACHE (written
-        # by a full solve) and re-verify every LMI block at the stored point.
-        "design_source": "cache" if quick else "solve",
+        # "cache" (default): load DESIGN_CACHE, written by a solve with these same settings
+        # (checked), and re-verify every LMI block at the stored point; "solve": run Theorem 2
+        # and Algorithm 1 here (about 10-20 minutes on 2 cores, which would put `run all` over
+        # its hour), e.g. `jaxsusp run quarter_it2_nonfragile --set design_source=solve`.
+        "design_source": "cache",
         "design_cache": str(DESIGN_CACHE),
         "ms_iters": 300 if quick else 3000,
     }
