@@ -507,6 +507,15 @@ def synthesize(params: Mapping | None = None, *, tau_bar: float = PAPER["tau_bar
                            max(lmi_secs), "certified")
 
 
+def _logged(log: list, key: str, value: float, **synth_kw):
+    """:func:`synthesize` once, appending ``{key: value, feasible, iterations, seconds, ...}``
+    to ``log`` (the search histories of :func:`minimise_gamma` and :func:`max_tau_bar`)."""
+    r = synthesize(**synth_kw)
+    log.append({key: value, "feasible": r.feasible, "iterations": r.iterations,
+                "seconds": r.seconds, "max_lmi_seconds": r.max_lmi_seconds, "status": r.status})
+    return r
+
+
 def minimise_gamma(params: Mapping | None = None, *, tau_bar: float = PAPER["tau_bar"],
                    gamma2: float = PAPER["gamma2"], gamma_start: float = PAPER["gamma"],
                    factor: float = 0.8, rtol: float = 0.02, method: str = "ccl",
@@ -524,11 +533,8 @@ def minimise_gamma(params: Mapping | None = None, *, tau_bar: float = PAPER["tau
     log = []
 
     def attempt(g):
-        r = synthesize(tau_bar=tau_bar, gamma=g, gamma2=gamma2, method=method, data=d, **kw)
-        log.append({"gamma": g, "feasible": r.feasible, "iterations": r.iterations,
-                    "seconds": r.seconds, "max_lmi_seconds": r.max_lmi_seconds,
-                    "status": r.status})
-        return r
+        return _logged(log, "gamma", g, tau_bar=tau_bar, gamma=g, gamma2=gamma2,
+                       method=method, data=d, **kw)
 
     best = attempt(gamma_start)
     if not best.feasible:
@@ -567,11 +573,8 @@ def max_tau_bar(params: Mapping | None = None, *, gamma: float, gamma2: float = 
     log = []
 
     def attempt(t):
-        r = synthesize(tau_bar=t, gamma=gamma, gamma2=gamma2, method=method, data=d, **kw)
-        log.append({"tau_bar": t, "feasible": r.feasible, "iterations": r.iterations,
-                    "seconds": r.seconds, "max_lmi_seconds": r.max_lmi_seconds,
-                    "status": r.status})
-        return r
+        return _logged(log, "tau_bar", t, tau_bar=t, gamma=gamma, gamma2=gamma2,
+                       method=method, data=d, **kw)
 
     best = attempt(tau_lo)
     if not best.feasible:

@@ -95,14 +95,13 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import time
 
 import cvxpy as cp
 import numpy as np
 
 from . import analysis
-from .lmi import (Certificate, Design, LMIProblem, Scaling, SynthesisError, auto_state_scaling,
-                  eye, robust_block, solve, sym, sym_bmat, zeros)
+from .lmi import (Certificate, Design, LMIProblem, SynthesisError, auto_state_scaling,
+                  robust_block, solve, sym, sym_bmat)
 
 __all__ = [
     "DelaySpec", "vertex_plants", "state_feedback", "output_feedback", "algorithm1",
@@ -264,13 +263,11 @@ def _build_blocks(v, S, delay, factors, rho, u_lim, f_max, structure, C, Sn, R,
     Pb1, Pb2, Zc1, Zc2, g = v["Pb1"], v["Pb2"], v["Zc1"], v["Zc2"], v["g"]
     M = [v[f"M{k}"] for k in range(1, 5)]
     beta, pl, pm, dl = float(delay.beta), float(delay.phi_l), delay.phi_m, delay.delta
-    Nxi = 5 * n + q
-    # N_k as (n, Nxi) with the w column zero
+    # N_k as (n, 5 n + q) with the w column zero
     E = [np.hstack([_sel(5, k, n), np.zeros((n, q))]) for k in range(5)]
     Ns = [E[0] - E[1], E[1] - E[2], E[2] - E[3], E[3] - E[4]]
     N1 = E[0]
     Zn = np.zeros((n, n))
-    diag_P = None  # built per call (affine in Pb)
 
     def diagP():
         rows = [[None] * 6 for _ in range(6)]
@@ -513,17 +510,11 @@ def design_record(design: Design, rules=None) -> dict:
     st = design.info.get("settings")
     if st is None:
         raise ValueError("design has no 'settings' in info: not a synthesis.nonfragile design")
-    rec = {"format": "synthesis.nonfragile.design_record/1", "name": design.name,
-           "structure": design.structure, "settings": dict(st),
-           "point": {k: np.asarray(v, float).tolist() for k, v in design.certificate.point.items()},
-           "gain": np.asarray(design.gain).tolist(),
-           "rule_gains": None if design.rule_gains is None
-           else [np.asarray(k).tolist() for k in design.rule_gains],
-           "certified": dict(design.certified),
-           "solver": {"name": design.certificate.solver, "status": design.certificate.status,
-                      "iterations": design.certificate.iterations,
-                      "seconds": design.certificate.seconds, "notes": design.certificate.notes,
-                      "max_lmi_eig": design.certificate.max_lmi_eig}}
+    rec = {"format": "synthesis.nonfragile.design_record/1", **design.to_dict(),
+           "settings": dict(st),
+           "point": {k: np.asarray(v, float).tolist() for k, v in design.certificate.point.items()}}
+    rec["solver"].update(notes=design.certificate.notes,
+                         max_lmi_eig=design.certificate.max_lmi_eig)
     if rules is not None and all("ms" in r and "mu" in r for r in rules):
         rec["settings"]["ms_range"] = [min(r["ms"] for r in rules), max(r["ms"] for r in rules)]
         rec["settings"]["mu_range"] = [min(r["mu"] for r in rules), max(r["mu"] for r in rules)]
@@ -803,7 +794,6 @@ def ms_spectral_radius(A, B, K, dt, pmf, *, iters: int = 3000, tol: float = 1e-1
 
     def op(S):
         GS = G @ S
-        SC = S @ cbar
         quad = float(np.einsum("d,di,ij,dj->", pmf, Cd, S, Cd))
         return GS @ G.T + GS @ cbar @ b.T + b @ (cbar.T @ S @ G.T) + quad * (b @ b.T)
 
