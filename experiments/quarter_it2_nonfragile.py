@@ -4,17 +4,25 @@ What runs (quick mode: small batches; full: >= 1000 delay realisations):
 - the paper's printed gains (output feedback K on y = [x1, x2, x4], comparison K1, K2) and our
   certified designs (:mod:`synthesis.nonfragile`, one common gain, HE = 0.4 so that one
   certificate covers all four Table-4 cases f in [0.6, 1.4]): Theorem 2 state feedback and
-  Algorithm 1's output feedback. Full mode solves them (~10 min each on 2 cores) and writes
-  ``seed001_designs.json`` to the output folder; quick mode loads ``DESIGN_CACHE`` and re-verifies
-  every LMI block at the stored point (fails loudly otherwise);
+  Algorithm 1's output feedback. By default both modes load ``DESIGN_CACHE`` and re-verify
+  every LMI block at the stored point (fails loudly otherwise); ``design_source = "solve"``
+  solves them (~10 min each on 2 cores) and writes ``seed001_designs.json`` to the output
+  folder;
 - stability: continuous closed loop without delay, deterministic delays phi_l and phi_u
   (spectral radius of the lifted sampled loop), mean-square spectral radius under the
   Bernoulli delay process for beta in {0.5, 0.8, 0.95} (exact second-moment recursion);
 - bump (eq. 35) RMS body acceleration, Table 5/6 side by side, Monte Carlo over delay draws
-  and over sampled (ms, mu) with peaks of |z2| and |u| (no saturation, so a violation shows).
+  and over sampled (ms, mu) with peaks of |z2| and |u| (no saturation, so a violation shows);
+- the printed gains (and ours) on the bump at small fixed delays (0-35 ms): the delays at
+  which Table 5's reductions are reachable;
+- Figs. 4-6: frequency responses from road displacement (sampled loop at a fixed 35 ms delay,
+  every design and Table-4 case; loops unstable there are listed, not drawn);
+- the Table 7 rig with the eq.-36 sine road, the Table-8 gains and K3 under the Bernoulli
+  delay (stability at fixed delays and in mean square, RMS reduction).
 
-Not done here (see docs/reproduction.md, seed 001): frequency responses (Figs 4-6), fuzzy (rule-wise)
-designs of the quarter car (128 blocks of 47x47), the test-rig preset.
+Not done here (see docs/reproduction.md, seed 001): fuzzy (rule-wise) designs of the quarter
+car (128 blocks of 47x47); our own rig design. The gradient-refined output feedback from our
+certified gain is ``tune_vs_lmi``'s seed-001 case.
 """
 from __future__ import annotations
 
@@ -28,6 +36,7 @@ import numpy as np
 from experiments import common
 from jaxsusp import controllers, delays, metrics, presets, roads
 from jaxsusp.simulate import simulate
+from synthesis import analysis
 from synthesis import nonfragile as nf
 
 NAME = "quarter_it2_nonfragile"
@@ -42,6 +51,13 @@ PAPER_GAINS = {  # spec/001 "Reported numbers" (Case 1)
     "paper_K": ("output_feedback", 1e4 * np.array([[-1.2089, -4.1497, -0.0079]])),
     "paper_K1": ("output_feedback", 2500 * np.array([[5.2122, -0.6415, -0.2503]])),
     "paper_K2": ("state_feedback", 1e4 * np.array([[1.7417, 0.5445, 0.0399, -0.0314]])),
+}
+RIG_PRESET = "quarter_it2_rig"
+RIG_GAINS = {  # Table 8 (output feedback on y, one per case) and the compared K3 (state)
+    **{f"rig_table8_case{c}": ("output_feedback", np.array([k])) for c, k in {
+        1: [-132.20, -131.24, 2.5056], 2: [-90.873, -114.59, 3.3945],
+        3: [-109.03, -124.38, 3.4842], 4: [-82.868, -105.05, 3.4398]}.items()},
+    "rig_K3": ("state_feedback", np.array([[70.785, -29.679, -12.852, -0.5105]])),
 }
 TABLE_CASES = {1: 0.0, 2: 0.2, 3: -0.3, 4: 0.4}  # Table 4: Delta K = HE F K with F = +-1
 REPORTED = {  # Tables 5 and 6, RMS body acceleration [m/s^2]
@@ -75,11 +91,18 @@ def default_config(quick: bool) -> dict:
         "design_source": "cache",
         "design_cache": str(DESIGN_CACHE),
         "ms_iters": 300 if quick else 3000,
+        # Figs. 4-6: sampled loop at a fixed delay (frequency responses need one), from road
+        # displacement; log grid [Hz]
+        "freq": {"hz": [0.1, 30.0], "n": 150 if quick else 600, "delay": 0.035},
+        # the printed gains at small fixed delays (which delay do Tables 5/6 reflect?)
+        "delay_sweep_s": [0.0, 0.005, 0.01, 0.02, 0.035],
+        # Table 7 rig with the eq.-36 sine road (roads.PAPER_SINES), Table 8 gains and K3
+        "rig": {"horizon": 3.0},
     }
 
 
 def n_units(cfg) -> int:
-    return 4
+    return 5
 
 
 def _full_gain(structure, K):
@@ -93,21 +116,6 @@ def _controller(structure, K):
         controllers.OutputFeedback(K, rows=tuple(ROWS))
 
 
-def _fixed_delay_radius(A, B, K, dt, D):
-    """Spectral radius of x_{k+1} = Phi x_k + Gam K x_{k-D} (lifted, exact eigenvalues)."""
-    from synthesis import analysis
-    Phi, Gam = analysis.zoh(A, B, dt)
-    n = A.shape[0]
-    if D == 0:
-        return float(np.max(np.abs(np.linalg.eigvals(Phi + Gam @ K))))
-    N = n * (D + 1)
-    G = np.zeros((N, N))
-    G[:n, :n] = Phi
-    G[:n, -n:] = Gam @ K
-    G[n:, :-n] = np.eye(n * D)
-    return float(np.max(np.abs(np.linalg.eigvals(G))))
-
-
 def _stability(A, B, Kf, cfg, with_ms=True) -> dict:
     """Eigen/spectral-radius stability numbers of u = K x(t - phi) (nominal plant)."""
     dt = cfg["sim"]["dt"]
@@ -115,7 +123,8 @@ def _stability(A, B, Kf, cfg, with_ms=True) -> dict:
     out = {"max_re_eig_no_delay": float(np.max(np.linalg.eigvals(A + B @ Kf).real))}
     D = int(round(d["phi_u"] / dt))
     for lab, sec in (("phi_l", d["phi_l"]), ("phi_u", d["phi_u"])):
-        out[f"spectral_radius_fixed_{lab}"] = _fixed_delay_radius(A, B, Kf, dt, int(round(sec / dt)))
+        out[f"spectral_radius_fixed_{lab}"] = analysis.sampled_delay_spectral_radius(
+            A, B, Kf, dt, int(round(sec / dt)))
     # the exact (ARPACK) mean-square radius costs seconds per call: quick mode computes it
     # only for our designs and the printed K, at the configured beta
     for beta in (d["betas"] if not cfg["quick"] else [d["beta"]]) if with_ms else []:
@@ -237,6 +246,145 @@ def _mc_metrics(plant, ctrl, w, cfg, key, beta, batch):
     return out
 
 
+FREQ_OUTPUTS = ("body_acc", "defl", "tyre_load")
+
+
+def frequency_responses(plant, designs: dict, cfg) -> dict:
+    """Figs. 4-6: ``|T(e^{j w dt})|`` from road displacement ``z_r`` [m] (``w = z_r' = j w
+    z_r``) to body acceleration [m/s^2 per m] and the constrained ratios ``defl / z_max`` and
+    ``tyre load / static load`` [1/m], for every design (``name -> (structure, K)``) and
+    Table-4 case, on the sampled loop (``dt``) with the fixed delay ``cfg["freq"]["delay"]``
+    [s] (a frequency response needs a fixed delay; the Bernoulli process has none). Loops
+    unstable at that delay are listed under ``unstable`` instead."""
+    from synthesis import hinf
+
+    r = hinf.plant_arrays(plant)
+    names = list(plant.output_names)
+    rows = [names.index(o) for o in FREQ_OUTPUTS]
+    b = np.asarray(plant.bounds, float)[rows]
+    scale = np.where(np.isfinite(b), 1.0 / b, 1.0)
+    fc, dt = cfg["freq"], float(cfg["sim"]["dt"])
+    d = int(round(float(fc["delay"]) / dt))
+    hz = np.geomspace(*fc["hz"], int(fc["n"]))
+    w = 2 * np.pi * hz
+    out = {"delay_s": d * dt, "dt": dt, "input": "road displacement z_r [m]",
+           "outputs": {"body_acc": "m/s^2 per m", "defl": "defl / z_max per m",
+                       "tyre_load": "kt (zu - zr) / ((ms + mu) g) per m"},
+           "freq_hz": hz.tolist(), "responses": {}, "peaks": {}, "unstable": []}
+    cases = {"passive": {1: 0.0}}
+    allg = {"passive": ("state_feedback", np.zeros((1, 4))), **designs}
+    for name, (structure, K) in allg.items():
+        for case, he in cases.get(name, TABLE_CASES).items():
+            Kf = (1.0 + he) * _full_gain(structure, K)
+            if analysis.sampled_delay_spectral_radius(r["A"], r["B_u"], Kf, dt, d) >= 1.0:
+                out["unstable"].append(f"{name} case{case}")
+                continue
+            T = analysis.sampled_delay_frequency_response(
+                r["A"], r["B_u"], Kf, r["B_w"], r["C_z"][rows], r["D_zu"][rows],
+                r["D_zw"][rows], dt=dt, d=d, omega=w)[:, :, 0]
+            mag = np.abs(T * (1j * w)[:, None]) * scale
+            out["responses"].setdefault(name, {})[f"case{case}"] = {
+                o: mag[:, i].tolist() for i, o in enumerate(FREQ_OUTPUTS)}
+            out["peaks"].setdefault(name, {})[f"case{case}"] = {
+                o: {"peak": float(mag[:, i].max()), "at_hz": float(hz[np.argmax(mag[:, i])])}
+                for i, o in enumerate(FREQ_OUTPUTS)}
+    return out
+
+
+def _frequency_figures(fr, out_dir) -> list[dict]:
+    import matplotlib.pyplot as plt
+
+    figs = []
+    labels = {"body_acc": ("Fig. 4", "body acc. / z_r [1/s$^2$]"),
+              "defl": ("Fig. 5", "(defl / z_max) / z_r [1/m]"),
+              "tyre_load": ("Fig. 6", "(tyre load / static) / z_r [1/m]")}
+    hz = np.asarray(fr["freq_hz"])
+    for o, (fig_no, yl) in labels.items():
+        fig, axs = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True, sharey=True)
+        for ax, case in zip(axs.flat, TABLE_CASES):
+            for i, (name, by_case) in enumerate(fr["responses"].items()):
+                c = by_case.get(f"case{case}", by_case.get("case1") if name == "passive" else None)
+                if c is not None:
+                    ax.loglog(hz, c[o], color=f"C{i}", label=name, lw=1)
+            ax.set_title(f"Case {case} (gain x {1 + TABLE_CASES[case]:g})", fontsize=9)
+            ax.grid(True, which="both", lw=0.3)
+        for ax in axs[1]:
+            ax.set_xlabel("frequency [Hz]")
+        for ax in axs[:, 0]:
+            ax.set_ylabel(yl)
+        axs[0, 0].legend(fontsize=7)
+        fig.suptitle(f"{fig_no}: frequency response at a fixed {fr['delay_s'] * 1e3:g} ms delay "
+                     f"(unstable there: {', '.join(fr['unstable']) or 'none'})", fontsize=9)
+        figs.append(common.save_figure(fig, Path(out_dir) / f"freq_{o}.png"))
+        plt.close(fig)
+    return figs
+
+
+def _delay_sweep(plant0, designs, w, desc, pm, p0, cfg) -> tuple[list, dict]:
+    """Bump (Case 1) at each fixed delay of ``cfg["delay_sweep_s"]``: the delays at which the
+    printed gains' Table-5 reductions are reachable."""
+    dt = float(cfg["sim"]["dt"])
+    scen, table = [], {}
+    for sec in cfg["delay_sweep_s"]:
+        mets = {"passive": pm}
+        for name, (structure, K) in designs.items():
+            r = simulate(plant0, _controller(structure, K), jnp.asarray(w), dt=dt,
+                         input_delay=float(sec) if sec > 0 else None)
+            m = common.metrics_to_floats(metrics.summary(r))
+            m["reduction_vs_passive"] = (None if m["diverged"]
+                                         else 1 - m["rms_body_acc"] / pm["rms_body_acc"])
+            mets[name] = m
+            table.setdefault(name, {})[f"{sec * 1e3:g} ms"] = m["reduction_vs_passive"]
+        scen.append({"name": f"bump_fixed_delay_{sec * 1e3:g}ms_case1", "disturbance": desc,
+                     "dt": dt, "horizon": cfg["sim"]["horizon"], "plant_params": p0,
+                     "delay": {"kind": "fixed", "seconds": float(sec)}, "gain_factor": 1.0,
+                     "u_max": None, "actuator_effectiveness": 1.0, "metrics": mets})
+    return scen, table
+
+
+def rig_study(cfg, key) -> tuple[list, dict, dict]:
+    """Table 7 rig, eq.-36 sine road, Table 8 gains (each as printed, factor 1) and K3 under
+    the Bernoulli delay: design entries with their stability numbers on the rig plant, one
+    scenario (RMS and peaks averaged / maximised over delay draws) and the rig's description."""
+    plant = presets.build(RIG_PRESET)
+    A, B = np.asarray(plant.A), np.asarray(plant.B_u)
+    dt, hor = cfg["sim"]["dt"], float(cfg["rig"]["horizon"])
+    rd = dict(roads.PAPER_SINES[RIG_PRESET])
+    t = roads.time_grid(dt, hor)
+    _, w = roads.sine_road(t, **rd)
+    w = np.asarray(w)[:, None]
+    entries, mets = [], {}
+    passive = simulate(plant, controllers.Passive(1), jnp.asarray(w), dt=dt)
+    mets["passive"] = common.metrics_to_floats(metrics.summary(passive))
+    for i, (name, (structure, K)) in enumerate(RIG_GAINS.items()):
+        entries.append({"name": name, "structure": structure, "gain": K.tolist(),
+                        "rule_gains": None, "plant": RIG_PRESET,
+                        "measured": ([STATE_NAMES[j] for j in ROWS]
+                                     if structure == "output_feedback" else None),
+                        "measured_rows": ROWS if structure == "output_feedback" else None,
+                        "certified": {}, "solver": None, "source": "paper (printed, Table 8)",
+                        "verified": _stability(A, B, _full_gain(structure, K), cfg,
+                                               with_ms=True)})
+        mets[name] = _mc_metrics(plant, _controller(structure, K), w, cfg,
+                                 jax.random.fold_in(key, i), cfg["delay"]["beta"],
+                                 (int(cfg["mc"]["n_delay"]),))
+        r = mets[name]["rms_body_acc"]
+        mets[name]["reduction_vs_passive"] = (1 - r / mets["passive"]["rms_body_acc"]
+                                              if np.isfinite(r) else None)
+    d = cfg["delay"]
+    scen = {"name": "rig_sine_bernoulli_delay",
+            "disturbance": {"kind": "sine", **rd, "start": 0.0,
+                            "profile": "z_r = A sin(2 pi v t / l) [m], w = z_r' (analytic), "
+                                       "zero-order hold; v = 10 m/s reads the printed "
+                                       "'36 km/s' as km/h"},
+            "dt": dt, "horizon": hor, "plant_params": dict(presets.PRESETS[RIG_PRESET].params),
+            "delay": {"kind": "bernoulli_two_interval", "seconds": [0.0, d["phi_u"]],
+                      "beta": d["beta"], "phi_l": d["phi_l"], "phi_u": d["phi_u"],
+                      "realisations": int(cfg["mc"]["n_delay"])},
+            "gain_factor": 1.0, "u_max": None, "actuator_effectiveness": 1.0, "metrics": mets}
+    return entries, scen, {"w": w, "t": t}
+
+
 def _our_findings(res, ours, provenance, w, cfg) -> dict:
     """Targets of issue 6 for our designs: bump reduction per case, constraint peaks over every
     sampled plant and delay draw, mean-square radii, certified gamma and road energy."""
@@ -347,6 +495,18 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                      "metrics": mets})
     if progress:
         progress(1)
+    # --- the printed gains (and ours) at small fixed delays
+    sweep, sweep_table = _delay_sweep(plant0, designs, w, desc, pm, p0, cfg)
+    scen += sweep
+    # --- Figs. 4-6 (numbers; figures below)
+    fr = frequency_responses(plant0, designs, cfg)
+    # --- Table 7 rig with the sine road
+    key, sub = jax.random.split(key)
+    rig_entries, rig_scen, rig_sig = rig_study(cfg, sub)
+    res["designs"] += rig_entries
+    scen.append(rig_scen)
+    if progress:
+        progress(1)
     # --- sampled (ms, mu), one delay draw each, Case 1 gains, and beta sensitivity
     rng = np.random.default_rng(int(cfg.get("seed", 0)))
     ms = rng.uniform(*presets.RANGES[PRESET]["ms"], npl)
@@ -374,6 +534,25 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                                    f"mu = {p0['mu']} kg; RMS averaged over delay draws",
     }
     res["findings"]["our_design"] = _our_findings(res, ours, provenance, w, cfg)
+    paper_red = {"paper_K": 0.8638, "paper_K1": 0.5731, "paper_K2": 0.4411}  # Table 5 text
+    res["findings"]["printed_gains_vs_fixed_delay"] = {
+        "reduction_vs_passive": sweep_table, "paper_reduction_case1": paper_red,
+        "closest_delay": {k: min((abs(v - paper_red[k]), d) for d, v in sweep_table[k].items()
+                                 if v is not None)[1] if any(
+                              v is not None for v in sweep_table[k].values()) else None
+                          for k in paper_red},
+        "note": "bump (eq. 35), nominal plant, Case 1, fixed input delay; None = diverged"}
+    res["frequency_response"] = fr
+    res["findings"]["rig"] = {
+        "plant": RIG_PRESET, "road": "eq. 36, 2 Hz",
+        "stable_fixed_phi_l": {e["name"]: e["verified"]["spectral_radius_fixed_phi_l"] < 1
+                               for e in rig_entries},
+        "stable_fixed_phi_u": {e["name"]: e["verified"]["spectral_radius_fixed_phi_u"] < 1
+                               for e in rig_entries},
+        "mean_square_stable": {e["name"]: e["verified"][f"ms_radius_beta_{d['beta']}"] < 1
+                               for e in rig_entries},
+        "reduction_vs_passive": {k: m.get("reduction_vs_passive")
+                                 for k, m in rig_scen["metrics"].items() if k != "passive"}}
     if progress:
         progress(1)
     # --- figure: bump response, one delay draw, Case 1
@@ -398,6 +577,20 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     ax[0].set_title("bump (eq. 35), Bernoulli delay draw, beta = 0.8")
     out_dir = Path(out_dir)
     res["figures"].append(common.save_figure(fig, out_dir / "bump_response.png"))
+    plt.close(fig)
+    res["figures"] += _frequency_figures(fr, out_dir)
+    fig, ax = plt.subplots(figsize=(7, 3.4))
+    for i, (name, (structure, K)) in enumerate({"passive": ("state_feedback", np.zeros((1, 4))),
+                                                **RIG_GAINS}.items()):
+        r = simulate(presets.build(RIG_PRESET), _controller(structure, K),
+                     jnp.asarray(rig_sig["w"]), dt=cfg["sim"]["dt"], input_delay=proc,
+                     key=jax.random.PRNGKey(7), save_every=1)
+        ax.plot(np.asarray(r.t), np.asarray(r.z)[:, 0], label=name, color=f"C{i}", lw=0.8)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("body acceleration [m/s$^2$]")
+    ax.set_title("Table 7 rig, eq. 36 sine road, Bernoulli delay draw (beta = 0.8)")
+    ax.legend(fontsize=7)
+    res["figures"].append(common.save_figure(fig, out_dir / "rig_sine.png"))
     plt.close(fig)
     return res
 

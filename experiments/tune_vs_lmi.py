@@ -10,7 +10,9 @@ For each seed with an LMI state-feedback design (``cfg["seeds"]``, experiment id
    ``--set seeds=003``) the robust H-inf gain over the Burkan 2017 box
    (``fuzzy_hinf_state_feedback`` on its 8 corners, as quarter_adaptive_robust), trained on
    box plants and the paper's sine road with hard deflection and ``u_max = 2000 N`` force
-   bounds;
+   bounds; seed 001 (full mode, or ``--set seeds=001``) our certified output feedback
+   (Algorithm 1, quarter_it2_nonfragile's re-verified record), trained under one Bernoulli
+   network-delay history per sample and the Table-4 gain factor as actuator effectiveness;
 2. :func:`jaxsusp.tune.refine` from that gain on a training batch of sampled plants, input
    delays and roads (bumps + ISO 8608 roads, :mod:`jaxsusp.tune` scenario mix): minimise the
    mean RMS body acceleration (normalised by the LMI's) subject to every hard peak ratio
@@ -44,7 +46,7 @@ from jaxsusp.simulate import simulate
 
 NAME = "tune_vs_lmi"
 PAPER = ("gradient refinement (optax, augmented Lagrangian) of the LMI designs of seeds 000, "
-         "002 and 003, compared on held-out sampled plants/delays/roads")
+         "001, 002 and 003, compared on held-out sampled plants/delays/roads")
 
 # per seed: the preset, the LMI design's name, sampled distributions, scenario mix,
 # objective and hard constraints (output names of the preset's plant)
@@ -87,6 +89,30 @@ SEEDS = {
         "constraints": ["defl", "force"],
         "paper_sine": "quarter_adaptive_robust",
     },
+}
+
+# seed 001: our certified output-feedback design (Algorithm 1, quarter_it2_nonfragile's stored
+# record, re-verified on load) on y = [defl, body_vel, wheel_vel]; training and test batches
+# draw (ms, mu) over the IT-2 ranges, the Table-4 gain perturbation as an actuator
+# effectiveness in [0.6, 1.4] (u = f K y: Delta K = -0.4 K ... 0.4 K, the HE = 0.4 the LMI
+# covers) and one Bernoulli two-interval delay history per sample (beta = 0.8, 35/95 ms).
+SEEDS["quarter_it2_nonfragile"] = {
+    "seed_id": "001", "preset": "quarter_it2_nonfragile", "lmi": "ours_of",
+    "paper": "IT-2 fuzzy non-fragile output feedback, network delay, seeds/001",
+    "structure": "output_feedback", "rows": [0, 1, 3],
+    "measured": [1, 4, 5],  # output names of the rows' states: defl, body_vel, wheel_vel
+    # the certified gain is small (|K| ~ 100): steps relative to it need a larger rate to
+    # reach skyhook-sized gains within the step budget
+    "opt": {"lr": 0.3, "margin": 0.05},
+    "sampling": {"ms": [256.0, 384.0], "mu": [35.0, 45.0], "effectiveness": [0.6, 1.4]},
+    "delay_process": {"kind": "bernoulli_two_interval", "beta": 0.8, "phi_l": 0.035,
+                      "phi_u": 0.095, "update_every_steps": 1},
+    "bump": {"height": [0.03, 0.05], "length": 3.0, "speed": [10.0, 15.0]},
+    # class C above ~12 m/s lifts the tyre load past its bound even for passive (wheel hop)
+    "roads": [["B", [10.0, 25.0]], ["C", [5.0, 8.0]]],
+    "weights": {"body_acc": 1.0},
+    "constraints": ["defl", "tyre_load", "force"],
+    "paper_bump": "quarter_it2_nonfragile",
 }
 
 QUICK_SEEDS = ["iwm_reliable_fuzzy", "halfcar_mixed_delay"]
@@ -165,6 +191,10 @@ def _lmi_design(seed: str, settings: tuple):
         d = r.design
     elif seed == "quarter_adaptive_robust":
         d = _burkan_box_design(s["burkan_rho"])
+    elif seed == "quarter_it2_nonfragile":
+        from experiments import quarter_it2_nonfragile as q1
+
+        d = q1.load_design_cache(q1.default_config(False))["ours_of"]
     else:
         raise KeyError(f"no LMI design wired for seed {seed!r}; valid: {sorted(SEEDS)}")
     return d, time.perf_counter() - t0
@@ -231,6 +261,37 @@ def _verify_burkan(sd, K, design) -> dict:
                     "Lyapunov matrix covers the box; a refined gain is only checked there)"}
 
 
+def _verify_nonfragile(sd, cfg, K, design) -> dict:
+    """Seed 001 at the nominal plant (ms = 320, mu = 40 kg): delay-free eigenvalues, the lifted
+    loop's spectral radius at the fixed delays phi_l, phi_u, the mean-square radius under the
+    Bernoulli process (exact second moment, :func:`synthesis.nonfragile.ms_spectral_radius`),
+    the continuous delay margin and the delay-free H-inf norm body_acc <- road velocity.
+    The LMI certificate (Theorem 3 at the stored point) belongs to the LMI gain; a refined
+    gain would need the same LMIs re-solved with the gain fixed (~10 min): not re-checked."""
+    from experiments import quarter_it2_nonfragile as q1
+    from synthesis import analysis as an
+    from synthesis import hinf
+
+    qc = q1.default_config(bool(cfg.get("quick", False)))
+    plant = presets.build(sd["preset"])
+    A, B = np.asarray(plant.A, float), np.asarray(plant.B_u, float)
+    Kf = q1._full_gain(sd["structure"], K)
+    out = q1._stability(A, B, Kf, qc, with_ms=True)
+    stable = an.is_hurwitz(A + B @ Kf)
+    out["delay_margin"] = float(an.delay_margin(A, B, Kf)) if stable else 0.0
+    Acl, Bcl, Ccl, Dcl = hinf.closed_loop(plant, Kf, outputs=["body_acc"])
+    out["hinf_norm"] = float(an.hinf_norm(Acl, Bcl, Ccl, Dcl)) if stable else math.inf
+    is_lmi = np.allclose(np.asarray(design.gain, float), K, rtol=0, atol=0)
+    out["certified_gamma"] = float(design.certified["hinf_gamma"])
+    out["certified_gamma_holds"] = True if is_lmi else None
+    out["note"] = ("nominal ms = 320 kg, mu = 40 kg; ms_radius_* under the Bernoulli delay "
+                   "(beta as named, phi_l = 35 ms, phi_u = 95 ms); hinf_norm delay-free. " +
+                   ("Certificate: every Theorem-3 LMI block re-verified at the stored point."
+                    if is_lmi else "Certificate not re-checked for this gain (the Theorem-3 "
+                    "LMIs with the gain fixed are a ~10 min solve); null, not false."))
+    return out
+
+
 def _verify(seed, cfg, K, design) -> dict:
     """Delay margin and closed-loop H-inf norm at the nominal plant (synthesis.analysis),
     and whether the LMI's certified bound holds for gain ``K``."""
@@ -239,6 +300,8 @@ def _verify(seed, cfg, K, design) -> dict:
     K = np.asarray(K, float)
     if seed == "quarter_adaptive_robust":
         return _verify_burkan(SEEDS[seed], K, design)
+    if seed == "quarter_it2_nonfragile":
+        return _verify_nonfragile(SEEDS[seed], cfg, K, design)
     if seed == "iwm_reliable_fuzzy":
         from synthesis import hinf
 
@@ -298,6 +361,9 @@ def _scenarios(sd, cfg, which="test"):
 def _spec(sd):
     if "box" in sd:
         return {k: mc.Uniform(*v) for k, v in sd["box"].items()}
+    if "sampling" in sd:
+        return {tune.EFFECT_KEY if k == "effectiveness" else k: mc.Uniform(*v)
+                for k, v in sd["sampling"].items()}
     return {"ms": mc.Uniform(*sd["ms"]), "input_delay": mc.Uniform(*sd["delay"])}
 
 
@@ -341,8 +407,32 @@ def _batch(seed, cfg, which):
     if "sine" in sd:
         return _sine_batch(k, sd, cfg, which, n, float(cfg["sim"]["dt"]), horizon)
     sc, wts = _scenarios(sd, cfg, which)
-    return tune.make_batch(k, sd["preset"], _spec(sd), n, dt=float(cfg["sim"]["dt"]),
-                           horizon=horizon, scenarios=sc, weights=wts)
+    b = tune.make_batch(k, sd["preset"], _spec(sd), n, dt=float(cfg["sim"]["dt"]),
+                        horizon=horizon, scenarios=sc, weights=wts)
+    if "delay_process" in sd:  # one network-delay history per sample, key fold_in(k, 2)
+        b = tune.with_delay_history(b, _delay_process(sd), jax.random.fold_in(k, 2))
+    return b
+
+
+def _delay_process(sd):
+    from jaxsusp import delays
+
+    d = sd["delay_process"]
+    return delays.BernoulliTwoInterval(d["beta"], d["phi_l"], d["phi_u"],
+                                       d["update_every_steps"])
+
+
+def _policy(sd, K0):
+    if sd.get("structure") == "output_feedback":
+        return tune.output_feedback_policy(K0, sd["rows"], 4)
+    return tune.state_feedback_policy(K0)
+
+
+def _controller(sd, K):
+    K = jnp.asarray(K)
+    if sd.get("structure") == "output_feedback":
+        return ctl.OutputFeedback(K, tuple(sd["rows"]))
+    return ctl.StateFeedback(K)
 
 
 def _batch_description(seed, cfg, which):
@@ -363,6 +453,21 @@ def _batch_description(seed, cfg, which):
                        f"{ {'train': 0, 'val': 1, 'test': 2}[which]}); plants fold_in(., 0) "
                        "mc.sample, roads numpy default_rng(key_data(fold_in(., 1)))"}
     sc, wts = _scenarios(sd, cfg, which)
+    if "sampling" in sd:
+        d = sd["delay_process"]
+        return {"n": int(cfg[which]["n"]),
+                "horizon": float(cfg["test" if which == "test" else "train"]["horizon"]),
+                "dt": float(cfg["sim"]["dt"]),
+                "sampling": {k: {"dist": "uniform", "range": list(v)}
+                             for k, v in sd["sampling"].items()},
+                "effectiveness_role": "u_applied = f u_cmd, u_cmd = K y: the Table-4 gain "
+                                      "perturbation Delta K = (f - 1) K",
+                "delay_process": {**d, "rounding": "nearest step", "draw": "one history per "
+                                  "sample, jaxsusp.delays.BernoulliTwoInterval.offsets with key "
+                                  "fold_in(batch key, 2)"},
+                "scenario_mix": [dict(s.describe(), share=w) for s, w in zip(sc, wts)],
+                "rng": f"jax.random.fold_in(fold_in(key(seed), {int(sd['seed_id'])}), "
+                       f"{ {'train': 0, 'val': 1, 'test': 2}[which]}); tune.make_batch"}
     return {"n": int(cfg[which]["n"]),
             "horizon": float(cfg["test" if which == "test" else "train"]["horizon"]),
             "dt": float(cfg["sim"]["dt"]),
@@ -439,6 +544,33 @@ def _nominal_bump(seed, controller, cfg):
     return common.metrics_to_floats(metrics.summary(res)), desc, res
 
 
+def _paper_bump_under_delay(sd, cfg, ctrls) -> dict:
+    """Seed 001's Table-5 scenario as quarter_it2_nonfragile runs it: the paper's bump on the
+    nominal plant, averaged over Bernoulli delay draws (its ``_mc_metrics``), Case 1."""
+    from experiments import quarter_it2_nonfragile as q1
+
+    qc = q1.default_config(bool(cfg.get("quick", False)))
+    _, w, desc = q1._bump(qc)
+    plant0 = presets.build(sd["preset"])
+    d = qc["delay"]
+    key = jax.random.PRNGKey(int(cfg.get("seed", 0)))
+    mets = {}
+    for i, (nm, c) in enumerate(ctrls.items()):
+        mets[nm] = q1._mc_metrics(plant0, c, w, qc, jax.random.fold_in(key, i), d["beta"],
+                                  (int(qc["mc"]["n_delay"]),))
+    p = mets["passive"]["rms_body_acc"]
+    for nm, m in mets.items():
+        r = m["rms_body_acc"]
+        m["reduction_vs_passive"] = 1 - r / p if np.isfinite(r) else None
+    return {"name": "paper_bump_bernoulli_delay", "disturbance": desc, "dt": qc["sim"]["dt"],
+            "horizon": qc["sim"]["horizon"], "plant_params": dict(presets.PRESETS[sd["preset"]].params),
+            "delay": {"kind": "bernoulli_two_interval", "seconds": [0.0, d["phi_u"]],
+                      "beta": d["beta"], "phi_l": d["phi_l"], "phi_u": d["phi_u"],
+                      "realisations": int(qc["mc"]["n_delay"]),
+                      "key": "jax.random.fold_in(PRNGKey(seed), design index)"},
+            "u_max": None, "actuator_effectiveness": 1.0, "metrics": mets}
+
+
 # --------------------------------------------------------------------------------------
 # one seed
 
@@ -470,13 +602,13 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
 
     # normalise the objective by the LMI design's training RMS (J = 1 at the warm start)
     base = tune.Objective(sd["weights"], sd["constraints"])
-    ev0 = jax.jit(lambda K: tune.evaluate(ctl.StateFeedback(K), train, base, names))(
+    ev0 = jax.jit(lambda K: tune.evaluate(_controller(sd, K), train, base, names))(
         jnp.asarray(K0))
     scales = {o: float(jnp.mean(ev0.rms[:, list(names).index(o)])) for o in sd["weights"]}
-    oc = cfg["opt"]
+    oc = {**cfg["opt"], **sd.get("opt", {})}
     obj = tune.Objective(sd["weights"], sd["constraints"], scales=scales,
                          margin=float(oc["margin"]))
-    policy = tune.state_feedback_policy(K0)
+    policy = _policy(sd, K0)
     r = tune.refine(policy, train, obj, names, val=val, remat=bool(oc["remat"]),
                     steps=int(oc["steps"]), lr=float(oc["lr"]),
                     inner_steps=int(oc["inner_steps"]), val_every=int(oc["val_every"]),
@@ -488,9 +620,8 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
 
     lmi_name, ref_name = f"lmi_{sd['lmi']}", f"refined_{sd['lmi']}"
     # passive as a zero gain: the same controller structure, one compilation for all three
-    ctrls = {"passive": ctl.StateFeedback(jnp.zeros_like(jnp.asarray(K0))),
-             lmi_name: ctl.StateFeedback(jnp.asarray(K0)),
-             ref_name: ctl.StateFeedback(jnp.asarray(K1))}
+    ctrls = {"passive": _controller(sd, np.zeros_like(K0)), lmi_name: _controller(sd, K0),
+             ref_name: _controller(sd, K1)}
     held, per_sample = {}, {}
     for nm, c in ctrls.items():
         held[nm], per_sample[nm] = _test_metrics(c, test, names, sd["constraints"], cfg)
@@ -539,7 +670,12 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
                                      "+-10 % (common Lyapunov matrix), u_max = 2000 N")
     # a delay-free LMI (seed 002) is certified for tau = 0 only; say so, it runs with delay
     lmi_entry["certified"].setdefault("tau_bar", 0.0)
-    ref_entry = {"name": ref_name, "structure": "state_feedback", "gain": K1.tolist(),
+    if sd.get("structure") == "output_feedback":
+        lmi_entry["measured_rows"] = list(sd["rows"])
+        lmi_entry["measured"] = [names[i] for i in sd["measured"]]
+    ref_entry = {"name": ref_name, "structure": policy.structure, "gain": K1.tolist(),
+                 "measured_rows": list(sd["rows"]) if "rows" in sd else None,
+                 "measured": lmi_entry.get("measured"),
                  "rule_gains": None, "certified": {},
                  "verified": ver[ref_name],
                  "lmi_certificate_holds": ver[ref_name]["certified_gamma_holds"],
@@ -565,6 +701,10 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
                               "peak_force_ratio metrics); no saturation is applied"}
         delay = {"kind": "fixed", "seconds": 0.0}
         pparams = {**out["plant"]["params"], **tb["sampling"]}
+    elif "delay_process" in sd:
+        umax = {"u_max": None}
+        delay = {"seconds": [0.0, sd["delay_process"]["phi_u"]], **tb["delay_process"]}
+        pparams = {**out["plant"]["params"], **tb["sampling"]}
     else:
         umax = {"u_max": None}
         delay = {"kind": "per_sample",
@@ -580,9 +720,12 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
          "disturbance": {"kind": "mix", "mix": tb["scenario_mix"]},
          "dt": tb["dt"], "horizon": tb["horizon"],
          "plant_params": pparams, "delay": delay,
-         **umax, "actuator_effectiveness": 1.0, "sampling": tb,
+         # seed 001 samples it per test sample (the Table-4 gain factor): see sampling
+         **umax, "actuator_effectiveness": None if "sampling" in sd else 1.0, "sampling": tb,
          "metrics": held},
     ]
+    if "delay_process" in sd:
+        out["scenarios"].append(_paper_bump_under_delay(sd, cfg, ctrls))
     out["training"] = {"train": _batch_description(seed, cfg, "train"),
                        "val": _batch_description(seed, cfg, "val"),
                        "history": [{k: v for k, v in h.items()} for h in r.opt.history]}
@@ -609,18 +752,17 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
 
 def _pareto(seed, cfg, *, policy_K0, train, val, test, names, scales, main, sd):
     """Refinements at other training margins, evaluated on the test batch."""
-    pc, oc = cfg["pareto"], cfg["opt"]
+    pc, oc = cfg["pareto"], {**cfg["opt"], **sd.get("opt", {})}
     rows = [{"margin": main[0], "rms_body_acc_mean": main[1]["rms_body_acc_mean"],
              "fraction_violating_any": main[1]["fraction_violating_any"],
              "worst_ratio": main[1]["worst_ratio"], "main": True}]
-    for mg in np.atleast_1d(pc["margins"]).tolist():
+    for mg in [m for m in np.atleast_1d(pc["margins"]).tolist() if m != main[0]]:
         obj = tune.Objective(sd["weights"], sd["constraints"], scales=scales, margin=float(mg))
-        r = tune.refine(tune.state_feedback_policy(policy_K0), train, obj, names, val=val,
+        r = tune.refine(_policy(sd, policy_K0), train, obj, names, val=val,
                         steps=int(pc["steps"]), lr=float(oc["lr"]),
                         inner_steps=int(oc["inner_steps"]), val_every=int(oc["val_every"]),
                         patience=int(oc["patience"]), rel_floor=float(oc["rel_floor"]))
-        h, _ = _test_metrics(ctl.StateFeedback(jnp.asarray(r.params)), test, names,
-                             sd["constraints"], cfg)
+        h, _ = _test_metrics(_controller(sd, r.params), test, names, sd["constraints"], cfg)
         rows.append({"margin": float(mg), "rms_body_acc_mean": h["rms_body_acc_mean"],
                      "fraction_violating_any": h["fraction_violating_any"],
                      "worst_ratio": h["worst_ratio"], "feasible_on_training": r.feasible,

@@ -5,7 +5,8 @@ Small pieces that compose (each usable alone):
 1. **Training data** — :func:`scenario_mix` draws road velocities for a mix of scenarios
    (:class:`Bump`, :class:`RandomRoad`) and :func:`make_batch` pairs them with sampled plants,
    input delays and actuator effectiveness (:mod:`jaxsusp.montecarlo` distributions) into a
-   :class:`Batch` pytree (the plant already discretised: it does not depend on the gain).
+   :class:`Batch` pytree (the plant already discretised: it does not depend on the gain);
+   :func:`with_delay_history` fixes one draw of a stochastic network delay per sample.
 2. **Policies** — :class:`Policy` = trainable parameter pytree + ``make(params, batch) ->
    controller`` (+ optional ``gains(params, batch) -> (N, m, n)`` effective state-feedback
    gains for the stability guard): :func:`state_feedback_policy`,
@@ -48,7 +49,7 @@ from jaxsusp.discretize import DiscretePlant, discretize
 from jaxsusp.simulate import simulate
 
 __all__ = [
-    "Bump", "RandomRoad", "scenario_mix", "Batch", "make_batch", "Policy",
+    "Bump", "RandomRoad", "scenario_mix", "Batch", "make_batch", "with_delay_history", "Policy",
     "state_feedback_policy", "output_feedback_policy", "fuzzy_policy", "Objective",
     "simulate_batch", "evaluate", "smooth_max", "spectral_radius", "MinimizeResult",
     "minimize", "RefineResult", "refine", "make_sensitivity", "sensitivity", "central_difference",
@@ -226,7 +227,9 @@ class Batch:
     """One set of sampled closed-loop experiments (a pytree; ``N`` samples).
 
     Fields: ``plant`` :class:`~jaxsusp.discretize.DiscretePlant` with batch ``(N,)``; ``w``
-    ``(N, T, q)`` [m/s]; ``delay`` ``(N,)`` input delay [s] (``None``: none);
+    ``(N, T, q)`` [m/s]; ``delay`` input delay [s]: ``(N,)`` one per sample, ``(T, N)`` a
+    history per sample (e.g. drawn once from a stochastic network-delay process, so every
+    training iteration sees the same draws), or ``None``;
     ``effectiveness`` ``(N,)`` actuator effectiveness (``None``: 1); ``params`` dict of
     ``(N,)`` sampled parameters (SI). Static: ``max_delay`` [s] (sizes the delay buffer),
     ``dt`` [s].
@@ -312,6 +315,17 @@ def make_batch(key, preset: str, spec: Mapping[str, Any], n: int, *, dt: float,
                  float(dt))
 
 
+def with_delay_history(batch: Batch, process, key) -> Batch:
+    """``batch`` with its input delay replaced by one draw of a stochastic delay process per
+    sample (:mod:`jaxsusp.delays`: ``BernoulliTwoInterval``, ``MarkovChain``, ...), a
+    ``(T, N)`` history [s] fixed once, so training sees the same realisations every iteration
+    (sample-average approximation of the expectation over the process)."""
+    off, varying = process.offsets(batch.dt, batch.n_steps, (batch.n,), mc.as_key(key))
+    hist = jnp.broadcast_to(jnp.asarray(off) * batch.dt, (batch.n_steps, batch.n)) if varying \
+        else jnp.broadcast_to(jnp.asarray(off) * batch.dt, (batch.n,))
+    return dataclasses.replace(batch, delay=hist, max_delay=float(process.max_delay()))
+
+
 # --------------------------------------------------------------------------------------
 # policies
 
@@ -391,7 +405,9 @@ def simulate_batch(controller, batch: Batch, *, remat=False, block_size=None,
     if batch.effectiveness is not None:
         act = ctl.Actuator(jnp.inf, jnp.asarray(batch.effectiveness)[:, None])
     delay = None
-    if batch.delay is not None:
+    if batch.delay is not None and jnp.ndim(batch.delay) == 2:
+        delay = _delays.TimeVarying(batch.delay, max_seconds=batch.max_delay)
+    elif batch.delay is not None:
         delay = _delays.PerSample(batch.delay, max_seconds=batch.max_delay)
     return simulate(batch.plant, controller, batch.w, dt=batch.dt, input_delay=delay,
                     actuator=act, remat=remat, block_size=block_size,
@@ -680,7 +696,10 @@ def refine(policy: Policy, train: Batch, objective: Objective, output_names: Seq
 
     Feasible means, on **every** training sample: every constrained peak ratio ``<= 1 -
     objective.margin``, no divergence, and (``spectral_guard`` and a policy with ``gains``)
-    the sampled delayed loop's spectral radius ``< 1``. With ``val``, early stopping picks the
+    the sampled delayed loop's spectral radius ``< 1`` (at each sample's delay; with a delay
+    *history* ``(T, N)`` at zero delay, a necessary condition only: the divergence flag on the
+    drawn histories and a mean-square check afterwards carry the rest). With ``val``, early
+    stopping picks the
     iterate with the best validation objective among those whose validation peak ratios stay
     ``<= 1 - val_margin`` (``None``: no validation constraint).
     """
@@ -693,7 +712,7 @@ def refine(policy: Policy, train: Batch, objective: Objective, output_names: Seq
 
     accept = None
     if spectral_guard and policy.gains is not None:
-        dsteps = (np.zeros(train.n, int) if train.delay is None
+        dsteps = (np.zeros(train.n, int) if train.delay is None or np.ndim(train.delay) == 2
                   else np.round(np.asarray(train.delay) / train.dt).astype(int))
         gains_j = jax.jit(policy.gains)
 

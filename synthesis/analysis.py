@@ -460,3 +460,39 @@ def sampled_delay_spectral_radius(A, B, K, dt, d: int) -> float:
     for i in range(1, d):
         F[n + m * i:n + m * (i + 1), n + m * (i - 1):n + m * i] = np.eye(m)
     return float(np.max(np.abs(np.linalg.eigvals(F))))
+
+
+def sampled_delay_frequency_response(A, B_u, K, B_w, C_z, D_zu=None, D_zw=None, *, dt: float,
+                                     d: int, omega) -> np.ndarray:
+    """Frequency response of the ZOH-sampled loop with a ``d``-step input delay.
+
+    ``x_{k+1} = Phi x_k + Gamma_u K x_{k-d} + Gamma_w w_k``, ``z_k = C_z x_k + D_zu K x_{k-d}
+    + D_zw w_k`` (the simulator's convention, :func:`sampled_delay_spectral_radius`), at
+    ``z = e^{j omega dt}``: ``T = (C_z + D_zu K z^-d) (z I - Phi - Gamma_u K z^-d)^-1 Gamma_w
+    + D_zw``. Meaningful for a stable loop (check that first) and ``omega`` below the Nyquist
+    rate ``pi / dt``.
+
+    ``A`` ``(n, n)``, ``B_u`` ``(n, m)``, ``K`` ``(m, n)``, ``B_w`` ``(n, q)``, ``C_z``
+    ``(p, n)``, ``D_zu`` ``(p, m)``, ``D_zw`` ``(p, q)`` (``None``: zero), ``dt > 0`` [s],
+    ``d >= 0`` steps, ``omega`` ``(k,)`` rad/s. Returns ``(k, p, q)`` complex.
+    """
+    A = _mat("A", A)
+    n = A.shape[0]
+    B_u, B_w = _mat("B_u", B_u, rows=n), _mat("B_w", B_w, rows=n)
+    m, q = B_u.shape[1], B_w.shape[1]
+    K = _mat("K", K, m, n)
+    C_z = _mat("C_z", C_z, cols=n)
+    p = C_z.shape[0]
+    D_zu = np.zeros((p, m)) if D_zu is None else _mat("D_zu", D_zu, p, m)
+    D_zw = np.zeros((p, q)) if D_zw is None else _mat("D_zw", D_zw, p, q)
+    if int(d) != d or d < 0:
+        raise ValueError(f"d must be a non-negative integer number of steps, got {d!r}")
+    w = np.atleast_1d(np.asarray(omega, dtype=float))
+    if np.any(w < 0) or np.any(w >= np.pi / _scalar("dt", dt, positive=True)):
+        raise ValueError(f"omega must lie in [0, pi/dt) = [0, {np.pi / dt:.4g}) rad/s")
+    Phi, G = zoh(A, np.hstack([B_u, B_w]), dt)
+    Gu, Gw = G[:, :m], G[:, m:]
+    z = np.exp(1j * w * dt)[:, None, None]
+    zd = z ** (-int(d))
+    X = np.linalg.solve(z * np.eye(n) - Phi - zd * (Gu @ K), np.broadcast_to(Gw, (len(w), n, q)))
+    return (C_z + zd * (D_zu @ K)) @ X + D_zw

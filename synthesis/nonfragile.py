@@ -792,9 +792,14 @@ def ms_spectral_radius(A, B, K, dt, pmf, *, iters: int = 3000, tol: float = 1e-1
         Cd[d, n + d - 1] = 1.0
     cbar = (pmf @ Cd)[:, None]
 
+    # sum_d p_d c_d^T S c_d with c_0 = [K, 0] and c_d = e_{n+d-1}: a quadratic form plus a
+    # weighted diagonal (the dense einsum over all d cost 10 ms per operator application)
+    K0 = Cd[0, :n]
+    diag_idx = np.arange(n, N)
+
     def op(S):
         GS = G @ S
-        quad = float(np.einsum("d,di,ij,dj->", pmf, Cd, S, Cd))
+        quad = float(pmf[0] * (K0 @ S[:n, :n] @ K0) + pmf[1:] @ S[diag_idx, diag_idx])
         return GS @ G.T + GS @ cbar @ b.T + b @ (cbar.T @ S @ G.T) + quad * (b @ b.T)
 
     # ARPACK on the operator: plain power iteration does not converge here, because the

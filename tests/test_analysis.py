@@ -179,3 +179,44 @@ def test_bad_inputs_raise_value_error_naming_the_parameter():
         an.sampled_delay_spectral_radius([[-1.0]], [[1.0]], [[0.0]], 0.01, 1.5)
     with pytest.raises(ValueError, match="^K must"):
         an.delay_margin(A, B, np.zeros((1, 6)))
+
+
+def test_sampled_delay_frequency_response_matches_a_steady_state_sine_loop():
+    """|T(e^{j w dt})| and its phase against a plain numpy loop driven by a sampled sine
+    (ZOH plant, 30-step input delay): the steady state's first harmonic, fitted by least
+    squares, is the response at that frequency; at d = 0 the result also tends to the
+    continuous C (jw I - A_cl)^-1 B as dt -> 0."""
+    import scipy.linalg as sla
+
+    ms, mu, ks, cs, kt = 320.0, 40.0, 18e3, 1e3, 2e5
+    A = np.array([[0, 1, 0, -1], [-ks / ms, -cs / ms, 0, cs / ms], [0, 0, 0, 1],
+                  [ks / mu, cs / mu, -kt / mu, -cs / mu]])
+    Bu = np.array([[0], [1 / ms], [0], [-1 / mu]])
+    Bw = np.array([[0], [0], [-1], [0]])
+    C = np.array([[-ks / ms, -cs / ms, 0, cs / ms], [1, 0, 0, 0]])
+    Du = np.array([[1 / ms], [0]])
+    K = np.array([[500.0, -800.0, 0.0, -200.0]])
+    dt, d, f = 1e-3, 30, 1.7
+    w = 2 * np.pi * f
+    T = an.sampled_delay_frequency_response(A, Bu, K, Bw, C, Du, dt=dt, d=d, omega=[w])[0]
+    E = sla.expm(np.block([[A, Bu, Bw], [np.zeros((2, 6))]]) * dt)
+    Phi, Gu, Gw = E[:4, :4], E[:4, 4:5], E[:4, 5:]
+    N = 20000
+    x, xs, zs = np.zeros(4), [], np.zeros((N, 2))
+    for k in range(N):
+        xs.append(x)
+        u = K @ xs[k - d] if k >= d else np.zeros(1)
+        wk = np.cos(w * k * dt)
+        zs[k] = C @ x + Du @ u
+        x = Phi @ x + Gu @ u + Gw[:, 0] * wk
+    t = np.arange(N) * dt
+    sel = t > 10.0  # transients (slowest pole ~ -1.4 1/s) gone
+    M = np.c_[np.cos(w * t[sel]), -np.sin(w * t[sel])]
+    coef = np.linalg.lstsq(M, zs[sel], rcond=None)[0]  # z = Re(T e^{j w t})
+    np.testing.assert_allclose(coef[0] + 1j * coef[1], T[:, 0], rtol=1e-6)
+    # d = 0, small dt: the continuous closed-loop response
+    Tc = an.frequency_response(A + Bu @ K, Bw, C + Du @ K, omega=[w])[0]
+    T0 = an.sampled_delay_frequency_response(A, Bu, K, Bw, C, Du, dt=1e-5, d=0, omega=[w])[0]
+    np.testing.assert_allclose(T0, Tc, rtol=1e-3)
+    with pytest.raises(ValueError, match="omega"):
+        an.sampled_delay_frequency_response(A, Bu, K, Bw, C, dt=dt, d=d, omega=[4000.0])

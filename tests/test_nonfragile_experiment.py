@@ -36,8 +36,8 @@ def test_schema(result):
     for s in r["scenarios"]:
         for k in ("disturbance", "dt", "horizon", "plant_params", "delay", "metrics"):
             assert k in s
-        if s["delay"]["kind"] == "fixed":  # the deterministic worst case phi_u
-            assert s["delay"]["seconds"] == cfg["delay"]["phi_u"]
+        if s["delay"]["kind"] == "fixed":  # the worst case phi_u, or the printed-gain sweep
+            assert s["delay"]["seconds"] in [cfg["delay"]["phi_u"], *cfg["delay_sweep_s"]]
             continue
         assert s["delay"]["kind"] == "bernoulli_two_interval"
         assert {"beta", "phi_l", "phi_u"} <= set(s["delay"])
@@ -167,3 +167,101 @@ def test_our_bump_metrics_match_numpy_resimulation(result):
         assert m[key] == pytest.approx(np.max(np.abs(z[:, i])) / bnd[i], rel=1e-6)
     rp = sc["metrics"]["passive"]["rms_body_acc"]
     assert m["reduction_vs_passive"] == pytest.approx(1 - rms / rp, rel=1e-6)
+
+
+def _bump_w(sc):
+    T = int(round(sc["horizon"] / sc["dt"]))
+    bp = sc["disturbance"]
+    tau = np.arange(T) * sc["dt"] - bp["start"]
+    on = (tau >= 0) & (tau <= bp["length"] / bp["speed"])
+    om = 2 * np.pi * bp["speed"] / bp["length"]
+    return np.where(on, bp["height"] / 2 * om * np.sin(om * tau), 0.0)
+
+
+def test_printed_gains_reach_table5_only_at_small_fixed_delays(result):
+    """The printed K1 at a 10 ms fixed delay (NumPy re-simulation) and the printed K's
+    divergence from 20 ms on (lifted eigenvalue > 1): Table 5's reductions belong to delays
+    well below the stated 35-95 ms."""
+    from synthesis import analysis as an
+
+    cfg, r = result
+    sc = {s["name"]: s for s in r["scenarios"]}
+    p = presets.build(exp.PRESET)
+    A, B, Bw, Cz, Dzu = (np.asarray(getattr(p, k), float)
+                         for k in ("A", "B_u", "B_w", "C_z", "D_zu"))
+    sel = np.eye(4)[[0, 1, 3]]
+    g = {x["name"]: np.asarray(x["gain"]) @ sel for x in r["designs"]
+         if x["name"] in ("paper_K", "paper_K1")}
+    s10 = sc["bump_fixed_delay_10ms_case1"]
+    z = _numpy_delayed_bump(A, B, Bw, Cz, Dzu, g["paper_K1"][0], _bump_w(s10), s10["dt"], 10)
+    rms = np.sqrt(np.mean(z[:, 0] ** 2))
+    m = s10["metrics"]["paper_K1"]
+    assert m["rms_body_acc"] == pytest.approx(rms, rel=1e-6)
+    red = 1 - rms / s10["metrics"]["passive"]["rms_body_acc"]
+    assert abs(red - 0.5731) < 0.03  # Table 5's 57.31 % for K1
+    assert an.sampled_delay_spectral_radius(A, B, g["paper_K"], s10["dt"], 20) > 1
+    assert sc["bump_fixed_delay_20ms_case1"]["metrics"]["paper_K"]["reduction_vs_passive"] is None
+    f = r["findings"]["printed_gains_vs_fixed_delay"]
+    assert f["closest_delay"]["paper_K1"] == "10 ms"
+
+
+def test_frequency_responses_match_the_continuous_delayed_loop_at_low_frequency(result):
+    """Figs. 4-6 numbers against T(jw) = C (jw I - A - B K e^{-jw tau})^-1 B_w jw (continuous
+    loop, exact delay): the sampled loop differs by the hold's half-step lag only, < 2 %
+    below 3 Hz; unstable loops (printed K at 35 ms) are omitted, not plotted."""
+    cfg, r = result
+    fr = r["frequency_response"]
+    hz = np.asarray(fr["freq_hz"])
+    p = presets.build(exp.PRESET)
+    A, B, Bw, Cz, Dzu, bnd = (np.asarray(getattr(p, k), float)
+                              for k in ("A", "B_u", "B_w", "C_z", "D_zu", "bounds"))
+    names = list(p.output_names)
+    K = np.asarray({x["name"]: x for x in r["designs"]}["ours_of"]["gain"]) @ np.eye(4)[[0, 1, 3]]
+    tau = fr["delay_s"]
+    for case, f in ((1, 1.0), (4, 1.4)):
+        mags = fr["responses"]["ours_of"][f"case{case}"]
+        sel = hz < 3.0
+        for o in ("body_acc", "defl", "tyre_load"):
+            i = names.index(o)
+            ref = []
+            for h in hz[sel]:
+                jw = 2j * np.pi * h
+                e = np.exp(-jw * tau)
+                X = np.linalg.solve(jw * np.eye(4) - A - e * f * B @ K, Bw)
+                ref.append(abs(((Cz[i] + e * f * Dzu[i] @ K) @ X)[0] * jw)
+                           / (bnd[i] if np.isfinite(bnd[i]) else 1.0))
+            np.testing.assert_allclose(np.asarray(mags[o])[sel], ref, rtol=0.02)
+    assert "paper_K case1" in fr["unstable"]
+    assert "paper_K" not in fr["responses"]
+
+
+def test_rig_table8_gains_unstable_at_fixed_delay_yet_mean_square_stable(result):
+    """Table 7 rig: the Table-8 Case-1 gain has lifted spectral radius > 1 at a fixed
+    35 ms delay (recomputed with scipy expm here) while its mean-square radius under the
+    Bernoulli delay is < 1 and no Monte-Carlo draw diverged; the passive sine-road RMS
+    matches a NumPy ZOH loop."""
+    from synthesis import analysis as an
+
+    cfg, r = result
+    d = {x["name"]: x for x in r["designs"]}["rig_table8_case1"]
+    assert d["plant"] == exp.RIG_PRESET
+    p = presets.build(exp.RIG_PRESET)
+    A, B, Bw, Cz = (np.asarray(getattr(p, k), float) for k in ("A", "B_u", "B_w", "C_z"))
+    K = np.asarray(d["gain"]) @ np.eye(4)[[0, 1, 3]]
+    dt = cfg["sim"]["dt"]
+    assert an.sampled_delay_spectral_radius(A, B, K, dt, 35) > 1
+    assert d["verified"]["spectral_radius_fixed_phi_l"] > 1
+    assert d["verified"]["ms_radius_beta_0.8"] < 1
+    sc = {s["name"]: s for s in r["scenarios"]}["rig_sine_bernoulli_delay"]
+    assert sc["metrics"]["rig_table8_case1"]["n_diverged"] == 0
+    rd = sc["disturbance"]
+    T = int(round(sc["horizon"] / dt))
+    om = 2 * np.pi * rd["speed"] / rd["wavelength"]
+    w = rd["amplitude"] * om * np.cos(om * np.arange(T) * dt)
+    M = sl.expm(np.block([[A, Bw], [np.zeros((1, 5))]]) * dt)
+    x, acc = np.zeros(4), []
+    for k in range(T):
+        acc.append(Cz[0] @ x)
+        x = M[:4, :4] @ x + M[:4, 4] * w[k]
+    assert sc["metrics"]["passive"]["rms_body_acc"] == pytest.approx(
+        np.sqrt(np.mean(np.square(acc))), rel=1e-6)

@@ -296,3 +296,80 @@ def test_seed003_case_refined_gain_feasible_on_training_and_heldout_matches_nump
     assert m["rms_body_acc_mean"] == pytest.approx(np.mean(rms), rel=1e-6)
     assert m["rms_body_acc_max"] == pytest.approx(np.max(rms), rel=1e-6)
     assert m["worst_ratio"] == pytest.approx(worst, rel=1e-6)
+
+
+def test_delay_history_batch_matches_a_numpy_loop_with_the_same_draws():
+    """tune.with_delay_history (seed 001's Bernoulli network delay, one history per sample)
+    and tune.simulate_batch against a NumPy ZOH loop that reads u_{k - round(phi_k / dt)}
+    with the sample's effectiveness; the draws have the process's interval statistics."""
+    import scipy.linalg as sla
+
+    from jaxsusp import delays
+
+    pre = "quarter_it2_nonfragile"
+    spec = {"ms": mc.Uniform(256.0, 384.0), "mu": mc.Uniform(35.0, 45.0),
+            tune.EFFECT_KEY: mc.Uniform(0.6, 1.4)}
+    b = tune.make_batch(3, pre, spec, 3, dt=DT, horizon=0.5,
+                        scenarios=[tune.Bump(height=0.05, length=3.0, speed=15.0, start=0.05)])
+    proc = delays.BernoulliTwoInterval(0.8, 0.035, 0.095)
+    b = tune.with_delay_history(b, proc, 11)
+    h = np.asarray(b.delay)
+    assert h.shape == (b.n_steps, b.n) and b.max_delay == 0.095
+    assert 0.0 <= h.min() and h.max() <= 0.095
+    low = np.mean(h <= 0.035)
+    assert abs(low - 0.8) < 4 * np.sqrt(0.16 / h.size)
+    K = np.array([[4000.0, -1400.0, -470.0]])
+    res = tune.simulate_batch(ctl.OutputFeedback(jnp.asarray(K), (0, 1, 3)), b, save_every=1)
+    z = np.asarray(res.z)  # (N, T, p)
+    prm = {k: np.asarray(v) for k, v in b.params.items()}
+    from jaxsusp import plants
+
+    base = dict(presets.PRESETS[pre].params)
+    for i in range(b.n):
+        p = plants.quarter_car(**{**base, "ms": prm["ms"][i], "mu": prm["mu"][i]})
+        A, Bu, Bw, C, Du = (np.asarray(x, float) for x in (p.A, p.B_u, p.B_w, p.C_z, p.D_zu))
+        E = sla.expm(np.block([[A, Bu, Bw], [np.zeros((2, 6))]]) * DT)
+        Phi, Gu, Gw = E[:4, :4], E[:4, 4], E[:4, 5]
+        x, cmd, zi = np.zeros(4), [], []
+        w = np.asarray(b.w)[i, :, 0]
+        for k in range(b.n_steps):
+            cmd.append(float(K[0] @ x[[0, 1, 3]]))
+            d = int(np.round(h[k, i] / DT))
+            u = prm[tune.EFFECT_KEY][i] * (cmd[k - d] if k >= d else 0.0)
+            zi.append(C @ x + Du[:, 0] * u)
+            x = Phi @ x + Gu * u + Gw * w[k]
+        np.testing.assert_allclose(z[i], np.asarray(zi), rtol=1e-7, atol=1e-9)
+
+
+def test_seed001_case_refined_output_feedback_feasible_under_the_drawn_delays(tmp_path):
+    """Seed 001 on a tiny config: warm start = our certified output feedback (re-verified
+    record); the refined gain meets every training bound with the margin under the training
+    delay histories (re-evaluated), its mean-square radius under the Bernoulli process is
+    < 1 (exact second moment, recomputed here) and the LMI entry keeps its certificate."""
+    from experiments import common, tune_vs_lmi as tv
+    from synthesis import nonfragile as nf
+
+    cfg, _ = common.apply_overrides(tv.default_config(True), {
+        "seeds": "001", "train.n": 4, "train.horizon": 0.8, "val.n": 2, "test.n": 3,
+        "test.horizon": 0.8, "opt.steps": 6, "opt.val_every": 2})
+    res = tv.run(cfg, tmp_path)
+    (case,) = res["cases"]
+    assert [d["name"] for d in case["designs"]] == ["passive", "lmi_ours_of", "refined_ours_of"]
+    sd = tv.SEEDS["quarter_it2_nonfragile"]
+    lmi, ref = case["designs"][1], case["designs"][2]
+    assert ref["structure"] == "output_feedback" and ref["measured_rows"] == [0, 1, 3]
+    assert lmi["verified"]["certified_gamma_holds"] is True
+    assert ref["verified"]["certified_gamma_holds"] is None
+    K1 = np.asarray(ref["gain"])
+    train = tv._batch("quarter_it2_nonfragile", cfg, "train")
+    assert np.ndim(train.delay) == 2
+    obj = tune.Objective(sd["weights"], sd["constraints"], margin=sd["opt"]["margin"])
+    ev = tune.evaluate(tv._controller(sd, K1), train, obj,
+                       presets.build(sd["preset"]).output_names)
+    assert not bool(np.any(ev.diverged)) and float(np.max(ev.g)) <= 1e-12
+    p = presets.build(sd["preset"])
+    Kf = K1 @ np.eye(4)[[0, 1, 3]]
+    pmf = nf.delay_pmf(nf.DelaySpec(0.8, 0.035, 0.095), DT)
+    r = nf.ms_spectral_radius(np.asarray(p.A), np.asarray(p.B_u), Kf, DT, pmf)
+    assert r < 1
+    assert ref["verified"]["ms_radius_beta_0.8"] == pytest.approx(r, rel=1e-6)
