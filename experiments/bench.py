@@ -3,8 +3,10 @@
 The workload (issue 3): the half car with per-sample matrices (sprung mass sampled in
 ``[454.5, 555.5]`` kg), a 20 ms input delay, actuator saturation at 1500 N and a class-B ISO
 road at 12.5 m/s (rear wheel lagged by (a + b)/v), 10 s at 1 kHz, online metrics only.
-Every implementation runs the same sampled-data loop (exact ZOH per sample); the NumPy and
-scipy baselines run fewer steps and are reported per sample-step, which is what they scale by.
+Every implementation runs the same sampled-data loop (exact ZOH per sample): jaxsusp's
+``lax.scan`` simulator, the compiled kernel :func:`jaxsusp.fastsim.simulate_lti` (when a C++
+compiler is available), NumPy and scipy; the NumPy and scipy baselines run fewer steps and are
+reported per sample-step, which is what they scale by.
 
 Prints sample-steps per second and the ratios, the gradient's time and memory relative to
 the forward pass, and the scaling exponents in batch and horizon. ``--json FILE`` writes the
@@ -41,6 +43,25 @@ def _workload(batch: int, steps: int, seed: int = 0):
 
 
 BLOCK = 512  # samples per cache block (docs/performance.md)
+
+
+def bench_kernel(batch, steps, dtype, n_threads=None):
+    """:func:`jaxsusp.fastsim.simulate_lti` (the compiled C++ loop through the XLA FFI) on
+    the same workload, plant discretised outside the timing as the jax path does inside."""
+    from jaxsusp import fastsim
+    from jaxsusp.discretize import discretize
+
+    ms, w = _workload(batch, steps)
+    plant = discretize(presets.build("halfcar_liu2020", ms=jnp.asarray(ms)), DT)
+
+    @jax.jit
+    def f(plant, K, w):
+        res = fastsim.simulate_lti(plant, K, w, input_delay=DELAY, u_max=U_MAX, dtype=dtype,
+                                   n_threads=n_threads)
+        return metrics.summary(res)["rms_body_acc"]
+
+    t = _time(f, plant, jnp.asarray(K_BENCH, dtype), jnp.asarray(w, dtype))
+    return batch * steps / t
 
 
 def _jax_fn(dtype, remat=False, block_size=BLOCK):
@@ -171,6 +192,9 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
     batches = [64, 1024] if quick else [64, 256, 1024, 4096, 16384]
     base_steps = 200 if quick else 1000
     records = []
+    from jaxsusp import fastsim
+
+    kernel = fastsim.available()
     print(f"jaxsusp bench: half car, per-sample matrices, 20 ms input delay, saturation, "
           f"class-B road; {steps} steps of 1 ms; {devices} JAX device(s) "
           f"({jax.devices()[0].platform}); {os.cpu_count()} CPU cores")
@@ -190,6 +214,11 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
         if devices > 1 and b % devices == 0:
             rec("jaxsusp", "float32", b, steps, bench_jax(b, steps, jnp.float32, devices),
                 n_dev=devices, block_size=BLOCK)
+        if kernel:
+            for dt_name, dt in (("float32", jnp.float32), ("float64", jnp.float64)):
+                for nt in sorted({1, os.cpu_count() or 1}):
+                    rec("kernel", dt_name, b, steps, bench_kernel(b, steps, dt, nt),
+                        threads=nt)
         rec("numpy", "float64", b, base_steps, bench_numpy(b, base_steps)[0])
     # the cache-blocking effect, side by side
     bb = batches[-1]
@@ -206,6 +235,18 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
     rms_np = bench_numpy(8, 1000)[1]
     rms_sp = bench_scipy(8, 1000)[1]
     agree = float(max(np.max(np.abs(rms_jax / rms_np - 1)), np.max(np.abs(rms_jax / rms_sp - 1))))
+    if kernel:
+        from jaxsusp import fastsim
+        from jaxsusp.discretize import discretize
+
+        res = fastsim.simulate_lti(discretize(presets.build("halfcar_liu2020",
+                                                            ms=jnp.asarray(ms)), DT),
+                                   jnp.asarray(K_BENCH), jnp.asarray(w), input_delay=DELAY,
+                                   u_max=U_MAX, dtype=jnp.float64)
+        rms_k = np.asarray(metrics.summary(res)["rms_body_acc"])
+        agree = max(agree, float(np.max(np.abs(rms_k / rms_np - 1))))
+    else:
+        print("(compiled kernel unavailable: no C++ compiler; its rows are skipped)")
     print(f"agreement of rms_body_acc across implementations: max rel. difference {agree:.1e}")
 
     print("\nratios (jaxsusp / baseline, same batch):")
@@ -217,10 +258,18 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
                  if r["impl"] == "jaxsusp" and r["batch"] == b and r["devices"] > 1]
         nr = next(r["sample_steps_per_s"] for r in records if r["impl"] == "numpy" and r["batch"] == b)
         sr = next(r["sample_steps_per_s"] for r in records if r["impl"] == "scipy")
+        kr = {(r["dtype"], r["threads"]): r["sample_steps_per_s"] for r in records
+              if r["impl"] == "kernel" and r["batch"] == b}
+        nt = max((t for _, t in kr), default=1)
         print(f"  batch {b:6d}: f32/numpy {jr['float32'] / nr:7.1f}x  f64/numpy "
               f"{jr['float64'] / nr:7.1f}x  f32/scipy {jr['float32'] / sr:8.1f}x  "
               f"f32/f64 {jr['float32'] / jr['float64']:.2f}"
               + (f"  {devices} devices/1 device {multi[0] / jr['float32']:.2f}" if multi else ""))
+        if kr:
+            print(f"  {'':13s} kernel ({nt} threads) f32/numpy {kr['float32', nt] / nr:7.1f}x  "
+                  f"kernel f32/jaxsusp f32 {kr['float32', nt] / jr['float32']:5.2f}x  kernel "
+                  f"f32/f64 {kr['float32', nt] / kr['float64', nt]:.2f}  kernel {nt} threads/1 "
+                  f"{kr['float32', nt] / kr['float32', 1]:.2f}")
 
     gb = 256 if quick else 1024
     print(f"\ngradient (value_and_grad of mean rms_body_acc wrt K, remat), batch {gb}:")

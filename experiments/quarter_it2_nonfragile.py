@@ -15,6 +15,7 @@ What runs (quick mode: small batches; full: >= 1000 delay realisations):
   and over sampled (ms, mu) with peaks of |z2| and |u| (no saturation, so a violation shows);
 - the printed gains (and ours) on the bump at small fixed delays (0-35 ms): the delays at
   which Table 5's reductions are reachable;
+- Figs. 7-9: bump responses (body acceleration, deflection, tyre load) for Cases 1-4;
 - Figs. 4-6: frequency responses from road displacement (sampled loop at a fixed 35 ms delay,
   every design and Table-4 case; loops unstable there are listed, not drawn);
 - the Table 7 rig with the eq.-36 sine road, the Table-8 gains and K3 under the Bernoulli
@@ -313,9 +314,51 @@ def _frequency_figures(fr, out_dir) -> list[dict]:
         for ax in axs[:, 0]:
             ax.set_ylabel(yl)
         axs[0, 0].legend(fontsize=7)
+        bad = sorted({u.split()[0] for u in fr["unstable"]})
         fig.suptitle(f"{fig_no}: frequency response at a fixed {fr['delay_s'] * 1e3:g} ms delay "
-                     f"(unstable there: {', '.join(fr['unstable']) or 'none'})", fontsize=9)
+                     f"(not drawn, unstable there in some case: {', '.join(bad) or 'none'})",
+                     fontsize=9)
         figs.append(common.save_figure(fig, Path(out_dir) / f"freq_{o}.png"))
+        plt.close(fig)
+    return figs
+
+
+def _bump_case_figures(plant0, designs, w, cfg, proc, out_dir) -> list[dict]:
+    """Figs. 7-9: body acceleration, deflection / z_max and tyre load / static load on the
+    bump for Cases 1-4 (gain x 1, 1.2, 0.7, 1.4), one Bernoulli delay draw (key 7); the
+    stable designs only (the printed K and K2 diverge)."""
+    import matplotlib.pyplot as plt
+
+    show = {"passive": ("state_feedback", np.zeros((1, 4)))}
+    show.update({k: v for k, v in designs.items() if k in ("paper_K1", "ours_sf", "ours_of")})
+    names = list(plant0.output_names)
+    bnd = np.asarray(plant0.bounds, float)
+    figs, traces = [], {}
+    for case, he in TABLE_CASES.items():
+        for name, (structure, K) in show.items():
+            r = simulate(plant0, _controller(structure, (1.0 + he) * np.asarray(K)),
+                         jnp.asarray(w), dt=cfg["sim"]["dt"], input_delay=proc,
+                         key=jax.random.PRNGKey(7), save_every=1)
+            traces[case, name] = (np.asarray(r.t), np.asarray(r.z))
+    for fig_no, o, yl in (("Fig. 7", "body_acc", "body acc. [m/s$^2$]"),
+                          ("Fig. 8", "defl", "defl / z_max [-]"),
+                          ("Fig. 9", "tyre_load", "tyre load / static [-]")):
+        i = names.index(o)
+        sc = 1.0 / bnd[i] if np.isfinite(bnd[i]) else 1.0
+        fig, axs = plt.subplots(2, 2, figsize=(10, 6), sharex=True, sharey=True)
+        for ax, case in zip(axs.flat, TABLE_CASES):
+            for j, name in enumerate(show):
+                t, z = traces[case, name]
+                ax.plot(t, z[:, i] * sc, color=f"C{j}", label=name, lw=0.8)
+            ax.set_title(f"Case {case} (gain x {1 + TABLE_CASES[case]:g})", fontsize=9)
+        for ax in axs[1]:
+            ax.set_xlabel("time [s]")
+        for ax in axs[:, 0]:
+            ax.set_ylabel(yl)
+        axs[0, 0].legend(fontsize=7)
+        fig.suptitle(f"{fig_no}: bump (eq. 35), Bernoulli delay draw, beta = "
+                     f"{cfg['delay']['beta']}", fontsize=9)
+        figs.append(common.save_figure(fig, Path(out_dir) / f"bump_cases_{o}.png"))
         plt.close(fig)
     return figs
 
@@ -579,6 +622,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     res["figures"].append(common.save_figure(fig, out_dir / "bump_response.png"))
     plt.close(fig)
     res["figures"] += _frequency_figures(fr, out_dir)
+    res["figures"] += _bump_case_figures(plant0, designs, w, cfg, proc, out_dir)
     fig, ax = plt.subplots(figsize=(7, 3.4))
     for i, (name, (structure, K)) in enumerate({"passive": ("state_feedback", np.zeros((1, 4))),
                                                 **RIG_GAINS}.items()):

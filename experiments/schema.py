@@ -76,8 +76,13 @@ def _is_fault_design(d: dict) -> bool:
             or any("fault" in k or "effectiveness" in k for k in cert))
 
 
+# operating points that RESULTS.md puts in `certified` without their being bounds
+_NOT_BOUNDS = ("vx",)
+
+
 def _has_numeric_bound(cert) -> bool:
-    return isinstance(cert, dict) and any(_finite(v) for v in cert.values())
+    return isinstance(cert, dict) and any(_finite(v) for k, v in cert.items()
+                                          if k not in _NOT_BOUNDS)
 
 
 def _check_design(d, i, n_states, n_inputs, ctx, problems):

@@ -115,6 +115,29 @@ SEEDS["quarter_it2_nonfragile"] = {
     "paper_bump": "quarter_it2_nonfragile",
 }
 
+# seed 004: the RGCSC guaranteed-cost gain at 100 km/h with R = 1000 (Q = I, R = 1 has a
+# 13-17 ms transport-delay margin, so no delayed training sample would be stable), on the
+# physical loop: linear single track, 50 ms actuator lag, transport delay on the AFS command,
+# cornering-stiffness uncertainty Ne in [-1, 1]; single lane changes; RMS yaw-rate error
+# against Eq. 28's reference; hard bounds: 3 deg of AFS authority and 3 deg of side slip
+# (no values in the paper: the usual active-front-steering authority and a linear-tyre range).
+SEEDS["lateral_guaranteed_cost"] = {
+    "seed_id": "004", "preset": None, "lmi": "rgcsc_100kmh_R1000",
+    "paper": "Jin, Yin, Bian, Li (ACC 2015), seeds/004",
+    "metric": "yaw_rate_error", "structure": "output_feedback", "rows": [0, 1], "n_states": 3,
+    "measured": [0, 1], "speed_kmh": 100.0, "R": 1000.0,
+    "sampling": {"ne": [-1.0, 1.0], "input_delay": [0.0, 0.06], "sw_deg": [20.0, 40.0],
+                 "period": [3.0, 5.0]},
+    "slc_start": 1.0, "bounds": {"side_slip": float(np.deg2rad(3.0)),
+                                 "steer_afs": float(np.deg2rad(3.0))},
+    "weights": {"yaw_rate_error": 1.0},
+    "constraints": ["side_slip", "steer_afs"],
+    "opt": {"lr": 0.05},
+    # every batch covers a whole lane change (start 1 s + period <= 5 s) in both modes; the
+    # slowest loop dynamics (actuator lag 50 ms) allow 2 ms steps
+    "sim": {"dt": 2e-3, "horizon": 7.0},
+}
+
 QUICK_SEEDS = ["iwm_reliable_fuzzy", "halfcar_mixed_delay"]
 """Seeds run by default in quick mode (``run all --quick`` stays short); full mode runs all."""
 
@@ -191,6 +214,11 @@ def _lmi_design(seed: str, settings: tuple):
         d = r.design
     elif seed == "quarter_adaptive_robust":
         d = _burkan_box_design(s["burkan_rho"])
+    elif seed == "lateral_guaranteed_cost":
+        from experiments import lateral_guaranteed_cost as q4
+
+        sd = SEEDS[seed]
+        _, d, _ = q4._design_pair(q4.default_config(False), sd["speed_kmh"] / 3.6, sd["R"])
     elif seed == "quarter_it2_nonfragile":
         from experiments import quarter_it2_nonfragile as q1
 
@@ -279,6 +307,7 @@ def _verify_nonfragile(sd, cfg, K, design) -> dict:
     out = q1._stability(A, B, Kf, qc, with_ms=True)
     stable = an.is_hurwitz(A + B @ Kf)
     out["delay_margin"] = float(an.delay_margin(A, B, Kf)) if stable else 0.0
+    out["delay_independent_stable"] = bool(np.isinf(out["delay_margin"]))
     Acl, Bcl, Ccl, Dcl = hinf.closed_loop(plant, Kf, outputs=["body_acc"])
     out["hinf_norm"] = float(an.hinf_norm(Acl, Bcl, Ccl, Dcl)) if stable else math.inf
     is_lmi = np.allclose(np.asarray(design.gain, float), K, rtol=0, atol=0)
@@ -292,6 +321,34 @@ def _verify_nonfragile(sd, cfg, K, design) -> dict:
     return out
 
 
+def _verify_lateral(sd, K, design) -> dict:
+    """Seed 004: exact transport-delay margins of the physical loop (actuator lag, no state
+    delay; :func:`experiments.lateral_guaranteed_cost.transport_delay_margin`) at the
+    corners ``Ne = -1, 0, 1``, and the closed-loop eigenvalues there. The guaranteed-cost
+    certificate belongs to the LMI gain (re-verified when it was solved); for a refined gain
+    it is not re-checked (null)."""
+    from experiments import lateral_guaranteed_cost as q4
+    from synthesis import guaranteed_cost as gc
+
+    lc = q4.default_config(False)
+    d = gc.lateral_data(*q4._linear(lc, sd["speed_kmh"] / 3.6))
+    T = float(lc["vehicle"]["T_act"])
+    margins = {f"{ne:+.0f}": q4.transport_delay_margin(d, K, T, ne) for ne in (-1.0, 0.0, 1.0)}
+    is_lmi = np.array_equal(np.asarray(design.gain, float), np.asarray(K, float))
+    dmax = float(sd["sampling"]["input_delay"][1])
+    return {"delay_margin": min(margins.values()), "delay_margin_per_corner": margins,
+            "delay_independent_stable": bool(np.isinf(min(margins.values()))),
+            "stable_over_training_delays": bool(min(margins.values()) > dmax),
+            "stable_80ms": bool(min(margins.values()) > 0.08),
+            "certified_cost_bound": float(design.certified["cost_bound"]),
+            "certified_gamma_holds": True if is_lmi else None,
+            "note": f"transport-delay margin [s] of the physical loop with the "
+                    f"{T * 1e3:g} ms actuator lag, min over Ne = -1, 0, 1 (exact, "
+                    "synthesis.analysis.delay_margin). Guaranteed-cost certificate: "
+                    + ("the LMI's own (re-verified at the solve)." if is_lmi else
+                       "not re-checked for this gain (null, not false).")}
+
+
 def _verify(seed, cfg, K, design) -> dict:
     """Delay margin and closed-loop H-inf norm at the nominal plant (synthesis.analysis),
     and whether the LMI's certified bound holds for gain ``K``."""
@@ -302,6 +359,8 @@ def _verify(seed, cfg, K, design) -> dict:
         return _verify_burkan(SEEDS[seed], K, design)
     if seed == "quarter_it2_nonfragile":
         return _verify_nonfragile(SEEDS[seed], cfg, K, design)
+    if seed == "lateral_guaranteed_cost":
+        return _verify_lateral(SEEDS[seed], K, design)
     if seed == "iwm_reliable_fuzzy":
         from synthesis import hinf
 
@@ -396,6 +455,79 @@ def _sine_batch(key, sd, cfg, which, n, dt, horizon):
     return tune.Batch(plant, jnp.asarray(w)[..., None], None, None, params, 0.0, float(dt))
 
 
+LATERAL_OUTPUTS = ("side_slip", "yaw_rate", "yaw_rate_error", "steer_afs")
+
+
+def _lateral_plant(sd, ne):
+    """Seed 004's physical loop at cornering-stiffness corners ``ne`` ``(N,)`` in [-1, 1]:
+    states ``[beta, r, delta_afs]`` (side slip [rad], yaw rate [rad/s], actual AFS angle
+    [rad]), input the AFS command [rad] through the actuator lag ``T_act``, disturbances
+    ``w = [delta_drv, r_ref]`` [rad, rad/s]; outputs :data:`LATERAL_OUTPUTS` (yaw-rate error
+    ``r - r_ref``) with the case's bounds. Batch ``(N,)``; no state delay (the transport delay
+    is the simulator's input delay)."""
+    from experiments import lateral_guaranteed_cost as q4
+    from jaxsusp import plants
+    from synthesis import guaranteed_cost as gc
+
+    lc = q4.default_config(False)
+    d = gc.lateral_data(*q4._linear(lc, sd["speed_kmh"] / 3.6))
+    T = float(lc["vehicle"]["T_act"])
+    ne = np.atleast_1d(np.asarray(ne, float))
+    N = ne.size
+    A = np.zeros((N, 3, 3))
+    A[:, :2, :2] = d["A"] + ne[:, None, None] * d["Aa"]
+    A[:, :2, 2:] = d["B"] + ne[:, None, None] * d["Bu"]
+    A[:, 2, 2] = -1.0 / T
+    B = np.zeros((N, 3, 1))
+    B[:, 2, 0] = 1.0 / T
+    Bw = np.zeros((N, 3, 2))
+    Bw[:, :2, :1] = A[:, :2, 2:]  # the driver's angle adds to the AFS angle at the wheel
+    C = np.array([[1.0, 0, 0], [0, 1, 0], [0, 1, 0], [0, 0, 1]])
+    Dw = np.array([[0.0, 0], [0, 0], [0, -1], [0, 0]])
+    b = sd["bounds"]
+    bnd = np.array([b["side_slip"], np.inf, np.inf, b["steer_afs"]])
+    bc = lambda x: jnp.asarray(np.broadcast_to(x, (N,) + x.shape))  # noqa: E731
+    return plants.LinearPlant(jnp.asarray(A), jnp.asarray(B), jnp.asarray(Bw), bc(C),
+                              bc(np.zeros((4, 1))), bc(Dw), bc(bnd),
+                              state_names=("side_slip", "yaw_rate", "steer_afs"),
+                              input_names=("steer_afs_cmd",),
+                              disturbance_names=("steer_driver", "yaw_rate_ref"),
+                              output_names=LATERAL_OUTPUTS, model="bicycle_lateral_lag")
+
+
+def _lateral_w(sd, t, sw_deg, period):
+    """``(N, T, 2)`` ``[delta_drv, r_ref]``: single lane changes (steering-wheel amplitude
+    ``sw_deg`` [deg], ``period`` [s], start ``sd["slc_start"]``, ratio 16) and Eq. 28's
+    reference with the nominal stiffnesses."""
+    from experiments import lateral_guaranteed_cost as q4
+
+    v = q4.VEHICLE
+    vx = sd["speed_kmh"] / 3.6
+    delta = np.asarray(roads.single_lane_change(
+        t[None, :], np.deg2rad(np.asarray(sw_deg, float))[:, None], sd["slc_start"],
+        np.asarray(period, float)[:, None], roads.STEERING_RATIO))
+    kus = roads.understeer_gradient(v["m"], v["lf"], v["lr"], v["Cf"], v["Cr"])
+    r_ref = np.asarray(roads.yaw_rate_reference(delta, vx, v["lf"], v["lr"], kus))
+    return np.stack([delta, r_ref], axis=-1)
+
+
+def _lateral_batch(key, sd, cfg, n, dt, horizon):
+    """Seed 004 batch: corners ``Ne``, transport delays and lane changes drawn uniformly
+    (``sd["sampling"]``, :func:`jaxsusp.montecarlo.sample` with ``fold_in(key, 0)``)."""
+    from jaxsusp.discretize import discretize
+
+    p = {k: np.asarray(v, float) for k, v in mc.sample(
+        jax.random.fold_in(key, 0), {k: mc.Uniform(*v) for k, v in sd["sampling"].items()},
+        n).items()}
+    plant = discretize(_lateral_plant(sd, p["ne"]), dt)
+    t = roads.time_grid(dt, horizon)
+    w = _lateral_w(sd, np.asarray(t), p["sw_deg"], p["period"])
+    params = {k: jnp.asarray(v) for k, v in p.items()}
+    params["scenario"] = jnp.zeros(n, int)
+    return tune.Batch(plant, jnp.asarray(w), jnp.asarray(p["input_delay"]), None, params,
+                      float(p["input_delay"].max()), float(dt))
+
+
 def _batch(seed, cfg, which):
     sd = SEEDS[seed]
     n = int(cfg[which]["n"])
@@ -406,6 +538,8 @@ def _batch(seed, cfg, which):
                            {"train": 0, "val": 1, "test": 2}[which])
     if "sine" in sd:
         return _sine_batch(k, sd, cfg, which, n, float(cfg["sim"]["dt"]), horizon)
+    if sd["preset"] is None:
+        return _lateral_batch(k, sd, cfg, n, float(cfg["sim"]["dt"]), horizon)
     sc, wts = _scenarios(sd, cfg, which)
     b = tune.make_batch(k, sd["preset"], _spec(sd), n, dt=float(cfg["sim"]["dt"]),
                         horizon=horizon, scenarios=sc, weights=wts)
@@ -424,7 +558,7 @@ def _delay_process(sd):
 
 def _policy(sd, K0):
     if sd.get("structure") == "output_feedback":
-        return tune.output_feedback_policy(K0, sd["rows"], 4)
+        return tune.output_feedback_policy(K0, sd["rows"], sd.get("n_states", 4))
     return tune.state_feedback_policy(K0)
 
 
@@ -452,6 +586,21 @@ def _batch_description(seed, cfg, which):
                 "rng": f"jax.random.fold_in(fold_in(key(seed), {int(sd['seed_id'])}), "
                        f"{ {'train': 0, 'val': 1, 'test': 2}[which]}); plants fold_in(., 0) "
                        "mc.sample, roads numpy default_rng(key_data(fold_in(., 1)))"}
+    if sd["preset"] is None:
+        return {"n": int(cfg[which]["n"]),
+                "horizon": float(cfg["test" if which == "test" else "train"]["horizon"]),
+                "dt": float(cfg["sim"]["dt"]),
+                "sampling": {k: {"dist": "uniform", "range": list(v)}
+                             for k, v in sd["sampling"].items()},
+                "units": {"ne": "-", "input_delay": "s (transport delay of the AFS command, "
+                          "whole steps)", "sw_deg": "deg", "period": "s"},
+                "scenario_mix": [{"kind": "single_lane_change", "start": sd["slc_start"],
+                                  "speed": sd["speed_kmh"] / 3.6, "share": 1.0,
+                                  "steering_ratio": roads.STEERING_RATIO,
+                                  "profile": "delta = (sw / 16) sin(2 pi (t - start) / period) "
+                                             "on one period; r_ref Eq. 28, nominal Cf, Cr"}],
+                "rng": f"jax.random.fold_in(fold_in(key(seed), {int(sd['seed_id'])}), "
+                       f"{ {'train': 0, 'val': 1, 'test': 2}[which]}); mc.sample fold_in(., 0)"}
     sc, wts = _scenarios(sd, cfg, which)
     if "sampling" in sd:
         d = sd["delay_process"]
@@ -488,13 +637,13 @@ def _sim_batch(controller, batch, block_size):
     return tune.simulate_batch(controller, batch, block_size=block_size)
 
 
-def _test_metrics(controller, batch, names, constraints, cfg):
+def _test_metrics(controller, batch, names, constraints, cfg, metric="body_acc"):
     res = _sim_batch(controller, batch, int(cfg["sim"]["block_size"]))
     m = {k: np.asarray(v) for k, v in metrics.summary(res).items()}
     div = m["diverged"]
     ok = ~div
     out = {"n": int(len(div)), "n_diverged": int(div.sum())}
-    for o in ("body_acc", "pitch_acc"):
+    for o in dict.fromkeys((metric, "body_acc", "pitch_acc")):
         if f"rms_{o}" in m:
             x = m[f"rms_{o}"][ok]
             out[f"rms_{o}_mean"] = float(x.mean()) if x.size else math.nan
@@ -517,8 +666,19 @@ def _bump_sim(plant, controller, w, dt):
 def _nominal_bump(seed, controller, cfg):
     """The paper's bump on the nominal plant, no delay (re-simulable scenario entry)."""
     sd = SEEDS[seed]
-    pre = presets.PRESETS[sd["preset"]]
     dt = float(cfg["sim"]["dt"])
+    if sd["preset"] is None:  # seed 004: the paper's lane change (40 deg, 4 s), Ne = 0
+        t = roads.time_grid(dt, 8.0)
+        w = _lateral_w(sd, np.asarray(t), np.array([40.0]), np.array([4.0]))[0]
+        pl = jax.tree_util.tree_map(lambda a: a[0], _lateral_plant(sd, [0.0]))
+        res = _bump_sim(pl, controller, jnp.asarray(w), dt=dt)
+        desc = {"kind": "single_lane_change", "steering_wheel_deg": 40.0, "period": 4.0,
+                "start": sd["slc_start"], "speed": sd["speed_kmh"] / 3.6,
+                "steering_ratio": roads.STEERING_RATIO, "ne": 0.0,
+                "profile": "delta = (40 deg / 16) sin(2 pi (t - start) / 4 s) on one period; "
+                           "r_ref Eq. 28"}
+        return common.metrics_to_floats(metrics.summary(res)), desc, res
+    pre = presets.PRESETS[sd["preset"]]
     t = roads.time_grid(dt, 3.0)
     if "paper_sine" in sd:  # seed 003: the paper's sine road on the Table-1 plant
         rd = dict(roads.PAPER_SINES[sd["paper_sine"]])
@@ -575,13 +735,50 @@ def _paper_bump_under_delay(sd, cfg, ctrls) -> dict:
 # one seed
 
 
+def _case_config(sd, cfg) -> dict:
+    """``cfg`` with the seed's own step and horizon (``sd["sim"]``), if it has them."""
+    if "sim" not in sd:
+        return cfg
+    h = float(sd["sim"]["horizon"])
+    return {**cfg, "sim": {**cfg["sim"], "dt": float(sd["sim"]["dt"])},
+            "train": {**cfg["train"], "horizon": h}, "test": {**cfg["test"], "horizon": h}}
+
+
+def _metric(sd) -> str:
+    """The output whose RMS the case minimises (``body_acc`` unless the seed says)."""
+    return sd.get("metric", "body_acc")
+
+
+def _plant_description(sd, names, plant0) -> dict:
+    bounds = np.asarray(plant0.bounds).reshape(-1, len(names))[0].tolist()
+    if sd["preset"] is None:
+        from experiments import lateral_guaranteed_cost as q4
+
+        lc = q4.default_config(False)
+        return {"model": "bicycle_lateral_lag", "preset": None,
+                "params": {**{k: float(v) for k, v in q4.VEHICLE.items()},
+                           "Cf_spread": lc["vehicle"]["Cf_spread"],
+                           "Cr_spread": lc["vehicle"]["Cr_spread"],
+                           "T_act": lc["vehicle"]["T_act"], "vx": sd["speed_kmh"] / 3.6},
+                "description": "linear single track (lateral_guaranteed_cost._linear, "
+                               "norm-bounded Cf, Cr uncertainty at corner Ne) + first-order "
+                               "AFS actuator lag T_act; no state delay",
+                "output_names": list(names), "bounds": bounds}
+    pre = presets.PRESETS[sd["preset"]]
+    return {"model": pre.model, "preset": sd["preset"],
+            "params": {k: float(v) for k, v in pre.params.items()},
+            "output_names": list(names), "bounds": bounds}
+
+
 def _lmi_settings(cfg):
     return tuple(sorted(cfg["design"].items()))
 
 
 def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
     sd = SEEDS[seed]
-    plant0 = presets.build(sd["preset"])
+    cfg = _case_config(sd, cfg)
+    obj_out = _metric(sd)
+    plant0 = _lateral_plant(sd, [0.0]) if sd["preset"] is None else presets.build(sd["preset"])
     if "u_max" in sd:  # the preset has no force bound: the case's own (SEEDS)
         pp = presets.PRESETS[sd["preset"]].params
         plant0 = _qc(sd, pp["ms"], pp["ks"], pp["cs"])
@@ -624,7 +821,7 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
              ref_name: _controller(sd, K1)}
     held, per_sample = {}, {}
     for nm, c in ctrls.items():
-        held[nm], per_sample[nm] = _test_metrics(c, test, names, sd["constraints"], cfg)
+        held[nm], per_sample[nm] = _test_metrics(c, test, names, sd["constraints"], cfg, obj_out)
     lap("test_batch")
     bump = {}
     traces = {}
@@ -644,17 +841,14 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
         held[nm]["n_violating"] = int(viol[nm].sum())
     pareto = _pareto(seed, cfg, policy_K0=K0, train=train, val=val, test=test, names=names,
                      scales=scales, main=(float(oc["margin"]), held[ref_name]), sd=sd)
-    lm, rm = held[lmi_name]["rms_body_acc_mean"], held[ref_name]["rms_body_acc_mean"]
+    lm, rm = held[lmi_name][f"rms_{obj_out}_mean"], held[ref_name][f"rms_{obj_out}_mean"]
     improvement = 1.0 - rm / lm
     figs = _figures(seed, out_dir, r, per_sample, traces, names, sd, ctrls, test)
 
-    pre = presets.PRESETS[sd["preset"]]
     out = common.results_skeleton(seed, sd["paper"], quick=cfg.get("quick", False),
                                   seed=cfg.get("seed", 0))
     out["seed_id"] = sd["seed_id"]
-    out["plant"] = {"model": pre.model, "preset": sd["preset"],
-                    "params": {k: float(v) for k, v in pre.params.items()},
-                    "output_names": list(names), "bounds": np.asarray(plant0.bounds).tolist()}
+    out["plant"] = _plant_description(sd, names, plant0)
     lmi_entry = design.to_dict()
     lmi_entry["name"] = lmi_name
     lmi_entry["verified"] = ver[lmi_name]
@@ -671,6 +865,8 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
     # a delay-free LMI (seed 002) is certified for tau = 0 only; say so, it runs with delay
     lmi_entry["certified"].setdefault("tau_bar", 0.0)
     if sd.get("structure") == "output_feedback":
+        # seed 004's 2-state gain acts on [beta, r] of the 3-state loop with the actuator lag
+        lmi_entry["structure"] = "output_feedback"
         lmi_entry["measured_rows"] = list(sd["rows"])
         lmi_entry["measured"] = [names[i] for i in sd["measured"]]
     ref_entry = {"name": ref_name, "structure": policy.structure, "gain": K1.tolist(),
@@ -688,6 +884,8 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
                                                            "scales": scales},
                                 "constraints": sd["constraints"], "margin": obj.margin,
                                 "settings": dict(oc)}}
+    if sd["preset"] is None:  # the speed the gain is for (RESULTS.md: lateral designs)
+        ref_entry["certified"] = {"vx": sd["speed_kmh"] / 3.6}
     out["designs"] = [{"name": "passive", "structure": "passive", "gain": None,
                        "rule_gains": None, "certified": {}, "verified": {}, "solver": None},
                       lmi_entry, ref_entry]
@@ -710,10 +908,12 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
         delay = {"kind": "per_sample",
                  "seconds": list(tb["sampling"]["input_delay"]["range"]),
                  **tb["sampling"]["input_delay"]}
-        pparams = {**out["plant"]["params"], "ms": tb["sampling"]["ms"]}
+        pparams = {**out["plant"]["params"], **({"ms": tb["sampling"]["ms"]} if "ms" in
+                                                tb["sampling"] else tb["sampling"])}
     out["scenarios"] = [
-        {"name": "sine_nominal" if "paper_sine" in sd else "bump", "disturbance": bdesc,
-         "dt": float(cfg["sim"]["dt"]), "horizon": 3.0,
+        {"name": ("sine_nominal" if "paper_sine" in sd else "lane_change_nominal"
+                  if sd["preset"] is None else "bump"), "disturbance": bdesc,
+         "dt": float(cfg["sim"]["dt"]), "horizon": 8.0 if sd["preset"] is None else 3.0,
          "plant_params": out["plant"]["params"], "delay": {"kind": "fixed", "seconds": 0.0},
          **umax, "actuator_effectiveness": 1.0, "metrics": bump},
         {"name": "heldout_test_batch",
@@ -730,7 +930,7 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
                        "val": _batch_description(seed, cfg, "val"),
                        "history": [{k: v for k, v in h.items()} for h in r.opt.history]}
     out["comparison"] = {
-        "heldout_rms_body_acc_reduction_vs_lmi": improvement,
+        f"heldout_rms_{obj_out}_reduction_vs_lmi": improvement,
         "target_reduction": 0.15,
         "target_met": bool(improvement >= 0.15
                            and held[ref_name]["fraction_violating_any"] == 0.0),
@@ -753,7 +953,8 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
 def _pareto(seed, cfg, *, policy_K0, train, val, test, names, scales, main, sd):
     """Refinements at other training margins, evaluated on the test batch."""
     pc, oc = cfg["pareto"], {**cfg["opt"], **sd.get("opt", {})}
-    rows = [{"margin": main[0], "rms_body_acc_mean": main[1]["rms_body_acc_mean"],
+    key = f"rms_{_metric(sd)}_mean"
+    rows = [{"margin": main[0], key: main[1][key],
              "fraction_violating_any": main[1]["fraction_violating_any"],
              "worst_ratio": main[1]["worst_ratio"], "main": True}]
     for mg in [m for m in np.atleast_1d(pc["margins"]).tolist() if m != main[0]]:
@@ -762,8 +963,9 @@ def _pareto(seed, cfg, *, policy_K0, train, val, test, names, scales, main, sd):
                         steps=int(pc["steps"]), lr=float(oc["lr"]),
                         inner_steps=int(oc["inner_steps"]), val_every=int(oc["val_every"]),
                         patience=int(oc["patience"]), rel_floor=float(oc["rel_floor"]))
-        h, _ = _test_metrics(_controller(sd, r.params), test, names, sd["constraints"], cfg)
-        rows.append({"margin": float(mg), "rms_body_acc_mean": h["rms_body_acc_mean"],
+        h, _ = _test_metrics(_controller(sd, r.params), test, names, sd["constraints"], cfg,
+                             _metric(sd))
+        rows.append({"margin": float(mg), key: h[key],
                      "fraction_violating_any": h["fraction_violating_any"],
                      "worst_ratio": h["worst_ratio"], "feasible_on_training": r.feasible,
                      "seconds": r.opt.seconds, "gain": np.asarray(r.params).tolist()})
@@ -777,17 +979,18 @@ def _pareto_figure(sd, pareto, held, lmi_name, out_dir):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    key = f"rms_{_metric(sd)}_mean"
     x = [p["fraction_violating_any"] * 100 for p in pareto]
-    y = [p["rms_body_acc_mean"] for p in pareto]
+    y = [p[key] for p in pareto]
     ax.plot(x, y, "o-", label="refined (training margin)")
     for p, xi, yi in zip(pareto, x, y):
         ax.annotate(f"{p['margin']:g}", (xi, yi), fontsize=7)
-    ax.plot([held[lmi_name]["fraction_violating_any"] * 100], [held[lmi_name]["rms_body_acc_mean"]],
+    ax.plot([held[lmi_name]["fraction_violating_any"] * 100], [held[lmi_name][key]],
             "s", label=lmi_name)
-    ax.plot([held["passive"]["fraction_violating_any"] * 100],
-            [held["passive"]["rms_body_acc_mean"]], "^", label="passive")
+    ax.plot([held["passive"]["fraction_violating_any"] * 100], [held["passive"][key]], "^",
+            label="passive")
     ax.set_xlabel("held-out samples violating a hard constraint [%]")
-    ax.set_ylabel("held-out mean RMS body acc. [m/s$^2$]")
+    ax.set_ylabel(f"held-out mean RMS {_metric(sd)} [SI]")
     ax.set_title(f"seed {sd['seed_id']}: trade-off over the training margin")
     ax.legend(fontsize=7)
     return common.save_figure(fig, out_dir / f"tune_{sd['seed_id']}_pareto.png")
@@ -870,10 +1073,11 @@ def _figures(seed, out_dir, r, per_sample, traces, names, sd, ctrls, test):
     tag = sd["seed_id"]
     fig, axs = plt.subplots(1, 3, figsize=(13, 3.6))
     labels = list(per_sample)
-    data = [per_sample[k]["rms_body_acc"][~per_sample[k]["diverged"]] for k in labels]
+    o = _metric(sd)
+    data = [per_sample[k][f"rms_{o}"][~per_sample[k]["diverged"]] for k in labels]
     axs[0].boxplot(data, showfliers=False)
     axs[0].set_xticks(range(1, len(labels) + 1), labels, rotation=15, fontsize=7)
-    axs[0].set_ylabel("RMS body acc. [m/s$^2$]")
+    axs[0].set_ylabel(f"RMS {o} [SI]")
     axs[0].set_title(f"seed {tag}: held-out test batch (n = {test.n})")
     worst = np.stack([np.max(np.stack([per_sample[k][f"peak_{o}_ratio"]
                                        for o in sd["constraints"]]), axis=0) for k in labels])
@@ -898,13 +1102,14 @@ def _figures(seed, out_dir, r, per_sample, traces, names, sd, ctrls, test):
     figs.append(common.save_figure(fig, out_dir / f"tune_{tag}_heldout.png"))
 
     fig, ax = plt.subplots(figsize=(6, 3.4))
-    i = list(names).index("body_acc")
+    i = list(names).index(o)
     for k, res in traces.items():
         ax.plot(np.asarray(res.t), np.asarray(res.z)[:, i], label=k, lw=1)
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("body acc. [m/s$^2$]")
-    ax.set_title(f"seed {tag}: paper {'sine road' if 'paper_sine' in sd else 'bump'}, "
-                 "nominal plant")
+    ax.set_ylabel(f"{o} [SI]")
+    what = ("sine road" if "paper_sine" in sd else "lane change, 100 km/h" if sd["preset"] is None
+            else "bump")
+    ax.set_title(f"seed {tag}: paper {what}, nominal plant")
     ax.legend(fontsize=7)
     figs.append(common.save_figure(fig, out_dir / f"tune_{tag}_bump.png"))
     return figs
@@ -970,9 +1175,10 @@ def summary_rows(res: dict) -> list[dict]:
         for d in c["designs"]:
             m = held[d["name"]]
             v = d.get("verified") or {}
+            o = _metric(SEEDS[c["experiment"]])
             rows.append({"experiment": NAME, "case": c["experiment"], "design": d["name"],
-                         "rms_body_acc_mean": m.get("rms_body_acc_mean"),
-                         "rms_body_acc_p95": m.get("rms_body_acc_p95"),
+                         "objective": f"rms_{o}",
+                         "mean": m.get(f"rms_{o}_mean"), "p95": m.get(f"rms_{o}_p95"),
                          "worst_ratio": m.get("worst_ratio"),
                          "frac_violating": m.get("fraction_violating_any"),
                          "n_diverged": m.get("n_diverged"),

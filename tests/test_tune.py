@@ -373,3 +373,69 @@ def test_seed001_case_refined_output_feedback_feasible_under_the_drawn_delays(tm
     r = nf.ms_spectral_radius(np.asarray(p.A), np.asarray(p.B_u), Kf, DT, pmf)
     assert r < 1
     assert ref["verified"]["ms_radius_beta_0.8"] == pytest.approx(r, rel=1e-6)
+
+
+def test_seed004_case_refined_afs_gain_feasible_and_heldout_matches_numpy(tmp_path):
+    """Seed 004 (RGCSC at 100 km/h, physical loop with the 50 ms actuator lag and a
+    transport delay): the refined gain meets the side-slip and AFS bounds on every training
+    sample; the held-out RMS yaw-rate error equals a NumPy re-simulation (expm ZOH of the
+    3-state loop built here from synthesis.guaranteed_cost.lateral_data, whole-step delay);
+    the reported transport-delay margin of the LMI gain brackets the sampled loop's
+    stability change (lifted spectral radius at 0.9x and 1.1x the margin)."""
+    import scipy.linalg as sla
+
+    from experiments import common, lateral_guaranteed_cost as q4, tune_vs_lmi as tv
+    from synthesis import guaranteed_cost as gc
+
+    cfg, _ = common.apply_overrides(tv.default_config(True), {
+        "seeds": "004", "train.n": 4, "val.n": 2, "test.n": 3, "opt.steps": 6,
+        "opt.val_every": 2})
+    res = tv.run(cfg, tmp_path)
+    (case,) = res["cases"]
+    sd = tv.SEEDS["lateral_guaranteed_cost"]
+    lmi, ref = case["designs"][1], case["designs"][2]
+    assert lmi["name"] == "lmi_rgcsc_100kmh_R1000" and ref["measured_rows"] == [0, 1]
+    ccfg = tv._case_config(sd, cfg)
+    train = tv._batch("lateral_guaranteed_cost", ccfg, "train")
+    K1 = np.asarray(ref["gain"])
+    obj = tune.Objective(sd["weights"], sd["constraints"], margin=cfg["opt"]["margin"])
+    ev = tune.evaluate(tv._controller(sd, K1), train, obj, tv.LATERAL_OUTPUTS)
+    assert not bool(np.any(ev.diverged)) and float(np.max(ev.g)) <= 1e-12
+
+    lc = q4.default_config(False)
+    d = gc.lateral_data(*q4._linear(lc, 100 / 3.6))
+    T_act, dt = lc["vehicle"]["T_act"], sd["sim"]["dt"]
+
+    def loop(ne):
+        A = np.zeros((3, 3))
+        A[:2, :2], A[:2, 2:], A[2, 2] = d["A"] + ne * d["Aa"], d["B"] + ne * d["Bu"], -1 / T_act
+        B = np.array([[0.0], [0.0], [1 / T_act]])
+        return A, B
+
+    test = tv._batch("lateral_guaranteed_cost", ccfg, "test")
+    prm = {k: np.asarray(v) for k, v in test.params.items()}
+    rms = []
+    for i in range(test.n):
+        A, B = loop(prm["ne"][i])
+        Bw = np.c_[np.r_[A[:2, 2], 0.0], np.zeros(3)]
+        E = sla.expm(np.block([[A, B, Bw], [np.zeros((3, 6))]]) * dt)
+        Phi, Gu, Gw = E[:3, :3], E[:3, 3], E[:3, 4:]
+        w = np.asarray(test.w)[i]
+        D = int(np.round(prm["input_delay"][i] / dt))
+        x, cmd, e = np.zeros(3), [], []
+        for k in range(test.n_steps):
+            cmd.append(float(K1[0] @ x[:2]))
+            u = cmd[k - D] if k >= D else 0.0
+            e.append(x[1] - w[k, 1])
+            x = Phi @ x + Gu * u + Gw @ w[k]
+        rms.append(np.sqrt(np.mean(np.square(e))))
+    held = next(s for s in case["scenarios"] if s["name"] == "heldout_test_batch")
+    m = held["metrics"][ref["name"]]
+    assert m["rms_yaw_rate_error_mean"] == pytest.approx(np.mean(rms), rel=1e-6)
+
+    K0 = np.hstack([np.asarray(lmi["gain"]), [[0.0]]])
+    dm = lmi["verified"]["delay_margin_per_corner"]["+1"]
+    A, B = loop(1.0)
+    fine = 1e-4  # s: the sampled loop approaches the continuous one
+    assert an.sampled_delay_spectral_radius(A, B, K0, fine, int(0.9 * dm / fine)) < 1
+    assert an.sampled_delay_spectral_radius(A, B, K0, fine, int(1.1 * dm / fine)) > 1
