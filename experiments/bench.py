@@ -64,6 +64,24 @@ def bench_kernel(batch, steps, dtype, n_threads=None):
     return batch * steps / t
 
 
+def bench_kernel_grad(batch, steps, dtype):
+    """``value_and_grad`` in K through the kernel's adjoint, against its own forward."""
+    from jaxsusp import fastsim
+    from jaxsusp.discretize import discretize
+
+    ms, w = _workload(batch, steps)
+    plant = discretize(presets.build("halfcar_liu2020", ms=jnp.asarray(ms)), DT)
+
+    def loss(K, plant, w):
+        res = fastsim.simulate_lti(plant, K, w, input_delay=DELAY, u_max=U_MAX, dtype=dtype)
+        return jnp.mean(metrics.summary(res)["rms_body_acc"])
+
+    args = (jnp.asarray(K_BENCH, dtype), plant, jnp.asarray(w, dtype))
+    t_f = _time(jax.jit(loss), *args)
+    t_g = _time(jax.jit(jax.value_and_grad(loss)), *args)
+    return dict(t_forward=t_f, t_grad=t_g, grad_over_forward=t_g / t_f)
+
+
 def _jax_fn(dtype, remat=False, block_size=BLOCK):
     def loss(K, ms, w):
         plant = presets.build("halfcar_liu2020", ms=ms)
@@ -284,6 +302,14 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
               f"{g['forward_temp_bytes'] / 1e6:.1f} MB, grad {g['grad_temp_bytes'] / 1e6:.1f} MB")
     print(f"  scaling exponents: grad time ~ steps^{_slope(horizons, g_times):.2f}, grad memory ~ "
           f"steps^{_slope(horizons, g_mem):.2f}")
+    if kernel:
+        print(f"gradient through the compiled kernel (adjoint kernel), batch {gb}:")
+        for st in horizons:
+            g = bench_kernel_grad(gb, st, jnp.float32)
+            rec("kernel_grad", "float32", gb, st, gb * st / g["t_grad"], **g)
+            print(f"    steps {st}: grad/forward {g['grad_over_forward']:.2f} (its own forward); "
+                  f"vs the lax.scan gradient above: "
+                  f"{g_times[horizons.index(st)] / g['t_grad']:.1f}x faster")
     f32 = [(r["batch"], r["batch"] * r["steps"] / r["sample_steps_per_s"]) for r in records
            if r["impl"] == "jaxsusp" and r["dtype"] == "float32" and r["devices"] == 1
            and r.get("block_size") == BLOCK]

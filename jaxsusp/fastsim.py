@@ -14,12 +14,18 @@ sample-steps/s per core for the half car in float32, 9e7 in float64 (``jaxsusp b
 The kernel is built on first use with the system C++ compiler (``$CXX`` or ``g++``, flags
 ``-O3 -march=native``) into ``$JAXSUSP_CACHE`` (default ``~/.cache/jaxsusp``), keyed by the
 source, the compiler and the jaxlib version. :func:`available` says whether that worked;
-without a compiler the rest of jaxsusp is unaffected. Not differentiable (no VJP): use
-:func:`jaxsusp.simulate.simulate` for gradients.
+without a compiler the rest of jaxsusp is unaffected.
+
+Reverse mode with respect to the gain ``K`` (``jax.grad`` of anything computed from
+``sum_sq``, e.g. RMS values) runs a second kernel: the forward pass storing the states, then
+the adjoint recursion backwards in time; a diverged sample's gradient is NaN. Gradients in the
+plant, the road or through peaks raise ``NotImplementedError`` (use
+:func:`jaxsusp.simulate.simulate` for those).
 """
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import math
 import os
@@ -111,6 +117,62 @@ def available() -> bool:
     return True
 
 
+_PLANT_ARGS = ("Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw", "w", "bounds")
+
+
+def _call(statics, K, Phi, Gu, Gw, C, Du, Dw, w, bounds, g_ss, adjoint):
+    """The FFI call on batch-last, padded operands: ``(sum_sq, peak, n_viol, diverged,
+    diverged_at, dK)``; ``dK`` only with ``adjoint`` (reverse mode for cotangent ``g_ss``)."""
+    dtype, delay_steps, u_max, div_bound, n_threads = statics
+    p, Bp = C.shape[0], C.shape[2]
+    m, n = K.shape[0], K.shape[1]
+    dt = jnp.dtype(dtype)
+    out_types = (jax.ShapeDtypeStruct((p, Bp), dt), jax.ShapeDtypeStruct((p, Bp), dt),
+                 jax.ShapeDtypeStruct((p, Bp), jnp.int32), jax.ShapeDtypeStruct((Bp,), jnp.int32),
+                 jax.ShapeDtypeStruct((Bp,), jnp.int32), jax.ShapeDtypeStruct((m, n, Bp), dt))
+    return jax.ffi.ffi_call(_TARGETS[dt], out_types)(
+        Phi, Gu, Gw, C, Du, Dw, K, w, bounds, g_ss, delay_steps=np.int64(delay_steps),
+        u_max=np.float64(u_max), div_bound=np.float64(div_bound),
+        n_threads=np.int64(n_threads), adjoint=np.int64(adjoint))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _core(statics, K, *plant):
+    g0 = jnp.zeros(plant[-1].shape, plant[-1].dtype)
+    return _call(statics, K, *plant, g0, 0)[:5]
+
+
+def _core_fwd(statics, K, *plant):
+    # symbolic_zeros: each argument says whether it is being differentiated
+    for name, a in zip(_PLANT_ARGS, plant):
+        if a.perturbed:
+            raise NotImplementedError(
+                f"simulate_lti differentiates with respect to K only, not {name}: use "
+                "jaxsusp.simulate.simulate for gradients in plant parameters or roads")
+    vals = tuple(a.value for a in plant)
+    g0 = jnp.zeros(vals[-1].shape, vals[-1].dtype)
+    return _call(statics, K.value, *vals, g0, 0)[:5], (K.value, vals)
+
+
+def _core_bwd(statics, res, ct):
+    from jax.custom_derivatives import SymbolicZero
+
+    K, plant = res
+    ct_ss, ct_peak = ct[0], ct[1]
+    if not isinstance(ct_peak, SymbolicZero):
+        raise NotImplementedError("simulate_lti: peaks are not differentiable here; "
+                                  "differentiate sum_sq (RMS) only")
+    if isinstance(ct_ss, SymbolicZero):
+        return (jnp.zeros_like(K),) + (None,) * len(plant)
+    out = _call(statics, K, *plant, ct_ss, 1)
+    # a diverged sample has no meaningful gradient: say so rather than return a number
+    dK = jnp.where(out[3].astype(bool)[None, None, :], jnp.nan, out[5])
+    return (dK,) + (None,) * len(plant)
+
+
+_core.defvjp(_core_fwd, _core_bwd, symbolic_zeros=True)
+
+
 def _batch_last(a, n_event):
     """``(B,) + event`` -> ``event + (B,)``."""
     return jnp.moveaxis(a, 0, -1) if n_event else a
@@ -199,14 +261,9 @@ def simulate_lti(plant, K, w, *, dt: float | None = None, input_delay: float = 0
         w_k = jnp.concatenate([w_k, jnp.broadcast_to(w_k[..., -1:], (T, q, Bp - B))], -1) \
             if Bp != B else w_k
     bl = _batch_last(pad(bounds), 1)
-    out_types = (jax.ShapeDtypeStruct((p, Bp), dtype), jax.ShapeDtypeStruct((p, Bp), dtype),
-                 jax.ShapeDtypeStruct((p, Bp), jnp.int32), jax.ShapeDtypeStruct((Bp,), jnp.int32),
-                 jax.ShapeDtypeStruct((Bp,), jnp.int32))
-    call = jax.ffi.ffi_call(_TARGETS[dtype], out_types)
-    ss, pk, nv, dv, da = call(
-        *args, w_k, bl, delay_steps=np.int64(round(input_delay / dt)),
-        u_max=np.float64(u_max), div_bound=np.float64(divergence_bound),
-        n_threads=np.int64(n_threads or os.cpu_count() or 1))
+    statics = (dtype.name, int(round(input_delay / dt)), float(u_max), float(divergence_bound),
+               int(n_threads or os.cpu_count() or 1))
+    ss, pk, nv, dv, da = _core(statics, args[6], *args[:6], w_k, bl)
     back = lambda a: jnp.moveaxis(a[..., :B], -1, 0)  # noqa: E731
     return SimResult(sum_sq=back(ss), peak=back(pk), n_violations=back(nv),
                      bounds=bounds, diverged=dv[:B].astype(bool), diverged_at=da[:B],

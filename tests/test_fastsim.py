@@ -124,3 +124,51 @@ def test_without_a_compiler_the_kernel_reports_unavailable(monkeypatch, tmp_path
     with pytest.raises(fastsim.KernelUnavailable):
         fastsim.simulate_lti(presets.build("quarter_it2_nonfragile"), np.zeros((1, 4)),
                              np.zeros((10, 1)), dt=DT)
+
+
+@needs_kernel
+def test_gradient_in_the_gain_matches_jax_grad_through_simulate():
+    """Reverse mode (the adjoint kernel) of the mean RMS body acceleration in K against
+    jax.grad through the lax.scan simulator, f64, with the delay and a binding saturation;
+    a shared gain (the VJP of the broadcast sums the per-sample gradients)."""
+    B, T = 21, 1200
+    ms = np.linspace(454.5, 555.5, B)
+    prm = presets.PRESETS["halfcar_liu2020"].params
+    w = roads.half_car_iso_road(jax.random.PRNGKey(5), DT, T, 12.5, "B", prm["a"], prm["b"])
+    w = np.asarray(w[0] if isinstance(w, tuple) else w).reshape(T, 2)
+    plant = presets.build("halfcar_liu2020", ms=jnp.asarray(ms))
+    K0 = np.zeros((2, 8))
+    K0[0, 2] = K0[1, 3] = -4000.0
+    K0[0, 0] = 800.0
+
+    def rms(res):
+        return jnp.mean(jnp.sqrt(res.sum_sq[:, 0] / res.n_steps))
+
+    ref = jax.grad(lambda K: rms(_reference(plant, K, w, 0.02, 150.0, jnp.float64)))(
+        jnp.asarray(K0))
+    got = jax.jit(jax.grad(lambda K: rms(fastsim.simulate_lti(
+        plant, K, w, dt=DT, input_delay=0.02, u_max=150.0, dtype=jnp.float64))))(
+        jnp.asarray(K0))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-9,
+                               atol=1e-12 * float(jnp.max(jnp.abs(ref))))
+    assert float(jnp.max(jnp.abs(ref))) > 0
+
+
+@needs_kernel
+def test_gradient_limits_are_explicit():
+    """Plant gradients raise (not a silent zero); a diverged sample's gradient is NaN."""
+    plant = presets.build("quarter_it2_nonfragile")
+    w = np.random.default_rng(2).normal(0, 0.1, (400, 1))
+
+    def f(ms, K):
+        p = presets.build("quarter_it2_nonfragile", ms=ms)
+        return jnp.sum(fastsim.simulate_lti(p, K, w, dt=DT, dtype=jnp.float64).sum_sq)
+
+    with pytest.raises(NotImplementedError, match="K only"):
+        jax.grad(f)(320.0, jnp.zeros((1, 4)))
+    K_bad = jnp.asarray([[0.0, 2e5, 0.0, 0.0]])  # positive body-velocity feedback: diverges
+    res = fastsim.simulate_lti(plant, K_bad, w, dt=DT, dtype=jnp.float64)
+    assert bool(res.diverged[0])
+    g = jax.grad(lambda K: jnp.sum(fastsim.simulate_lti(plant, K, w, dt=DT,
+                                                        dtype=jnp.float64).sum_sq))(K_bad)
+    assert np.all(np.isnan(np.asarray(g)))

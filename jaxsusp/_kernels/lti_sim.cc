@@ -32,6 +32,8 @@ struct Problem {
   const T *Phi, *Gu, *Gw, *C, *Du, *Dw, *K, *w, *bounds;
   T *sum_sq, *peak;
   int32_t *n_viol, *diverged, *diverged_at;
+  const T* g_ss = nullptr;  // adjoint only: cotangent of sum_sq, (p, B)
+  T* dK = nullptr;          // adjoint only: d(sum_i g_ss[i] sum_sq[i]) / dK, (m, n, B)
 };
 
 // size limits of the generic (runtime-size) instantiation
@@ -61,7 +63,8 @@ inline void load(const T* __restrict__ src, int rows, int cols, int64_t B, int64
 // One block of L samples over the whole horizon, one lane per sample. NT, MT, QT, PT:
 // compile-time sizes (0: take them from P, up to NMAX, MMAX, QMAX, PMAX).
 template <typename T, int NT, int MT, int QT, int PT>
-void run_block(const Problem<T>& P, int64_t b0) {
+void run_block(const Problem<T>& P, int64_t b0,
+               typename Lanes<T>::V* xs = nullptr) {  // xs: states x_0 .. x_{T-1} (adjoint)
   using V = typename Lanes<T>::V;
   using M = typename Lanes<T>::M;
   constexpr int L = Lanes<T>::L;
@@ -89,6 +92,8 @@ void run_block(const Problem<T>& P, int64_t b0) {
   std::vector<V> ring(cap * m, zero);
   const V lo = zero - P.u_max, hi = zero + P.u_max, bound = zero + P.div_bound;
   for (int64_t s = 0; s < P.steps; ++s) {
+    if (xs)
+      for (int i = 0; i < n; ++i) xs[s * n + i] = x[i];
     V* slot = &ring[(s % cap) * m];
     for (int a = 0; a < m; ++a) {
       V acc = zero;
@@ -111,7 +116,7 @@ void run_block(const Problem<T>& P, int64_t b0) {
     } else {
       for (int r = 0; r < q; ++r) wk[r] = zero + P.w[s * q + r];
     }
-    for (int i = 0; i < p; ++i) {  // outputs and metrics (a diverged lane adds zero)
+    for (int i = 0; i < (xs ? 0 : p); ++i) {  // outputs, metrics (the adjoint's pass skips)
       V acc = zero;
       for (int j = 0; j < n; ++j) acc += c[i * n + j] * x[j];
       for (int a = 0; a < m; ++a) acc += du[i * m + a] * u[a];
@@ -149,16 +154,109 @@ void run_block(const Problem<T>& P, int64_t b0) {
   }
 }
 
+// Reverse mode of sum_i g_ss[i] sum_sq[i] with respect to K, for one block: the forward pass
+// storing every state, then the adjoint recursion backwards in time (lambda_k = dL/dx_k):
+//   e_k = 2 g_ss z_k,  ubar_k = G_u' lambda_{k+1} + D_u' e_k,
+//   cbar_{k-d} = ubar_k where |cmd_{k-d}| < u_max (0 where saturated),
+//   lambda_k = Phi' lambda_{k+1} + C' e_k + K' cbar_k,  dK += cbar_k x_k'.
+// cbar_k is produced d steps earlier in the backward sweep: a ring of d + 1 slots holds it.
+// Samples that diverged get garbage here; the Python side replaces their gradient by NaN.
+template <typename T, int NT, int MT, int QT, int PT>
+void adjoint_block(const Problem<T>& P, int64_t b0) {
+  using V = typename Lanes<T>::V;
+  constexpr int L = Lanes<T>::L;
+  constexpr int NA = NT ? NT : NMAX, MA = MT ? MT : MMAX, QA = QT ? QT : QMAX,
+                PA = PT ? PT : PMAX;
+  const int n = NT ? NT : static_cast<int>(P.n), m = MT ? MT : static_cast<int>(P.m),
+            q = QT ? QT : static_cast<int>(P.q), p = PT ? PT : static_cast<int>(P.p);
+  const int64_t B = P.B, cap = P.d + 1, d = P.d, steps = P.steps;
+  std::vector<V> xs(steps * n);
+  run_block<T, NT, MT, QT, PT>(P, b0, xs.data());
+  V phi[NA * NA], gu[NA * MA], gw[NA * QA], c[PA * NA], du[PA * MA], dw[PA * QA], k[MA * NA],
+      g[PA];
+  load(P.Phi, n, n, B, b0, phi);
+  load(P.Gu, n, m, B, b0, gu);
+  load(P.Gw, n, q, B, b0, gw);
+  load(P.C, p, n, B, b0, c);
+  load(P.Du, p, m, B, b0, du);
+  load(P.Dw, p, q, B, b0, dw);
+  load(P.K, m, n, B, b0, k);
+  load(P.g_ss, p, 1, B, b0, g);
+  const V zero = V{} * T(0);
+  const V lo = zero - P.u_max, hi = zero + P.u_max;
+  V lam[NA], u[MA], msk[MA], wk[QA], e[PA], ub[MA], dk[MA * NA];
+  for (int i = 0; i < n; ++i) lam[i] = zero;
+  for (int i = 0; i < m * n; ++i) dk[i] = zero;
+  std::vector<V> cring(cap * m, zero);
+  for (int64_t s = steps - 1; s >= 0; --s) {
+    const V* x = &xs[s * n];
+    if (s >= d) {  // u_s = clip(K x_{s-d}) and where it is not saturated
+      const V* xd = &xs[(s - d) * n];
+      for (int a = 0; a < m; ++a) {
+        V cmd = zero;
+        for (int j = 0; j < n; ++j) cmd += k[a * n + j] * xd[j];
+        const V cl = cmd < lo ? lo : (cmd > hi ? hi : cmd);
+        u[a] = cl;
+        msk[a] = (cmd > lo) & (cmd < hi) ? zero + T(1) : zero;
+      }
+    } else {
+      for (int a = 0; a < m; ++a) u[a] = msk[a] = zero;
+    }
+    if (P.w_per_sample) {
+      for (int r = 0; r < q; ++r)
+        for (int l = 0; l < L; ++l) wk[r][l] = P.w[(s * q + r) * B + b0 + l];
+    } else {
+      for (int r = 0; r < q; ++r) wk[r] = zero + P.w[s * q + r];
+    }
+    for (int i = 0; i < p; ++i) {
+      V z = zero;
+      for (int j = 0; j < n; ++j) z += c[i * n + j] * x[j];
+      for (int a = 0; a < m; ++a) z += du[i * m + a] * u[a];
+      for (int r = 0; r < q; ++r) z += dw[i * q + r] * wk[r];
+      e[i] = T(2) * g[i] * z;
+    }
+    for (int a = 0; a < m; ++a) {
+      V acc = zero;
+      for (int i = 0; i < n; ++i) acc += gu[i * m + a] * lam[i];
+      for (int i = 0; i < p; ++i) acc += du[i * m + a] * e[i];
+      ub[a] = acc * msk[a];
+    }
+    if (s >= d)  // cbar of the command issued at s - d
+      for (int a = 0; a < m; ++a) cring[((s - d) % cap) * m + a] = ub[a];
+    V cb[MA];
+    for (int a = 0; a < m; ++a) cb[a] = s + d < steps ? cring[(s % cap) * m + a] : zero;
+    for (int a = 0; a < m; ++a)
+      for (int j = 0; j < n; ++j) dk[a * n + j] += cb[a] * x[j];
+    V nl[NA];
+    for (int i = 0; i < n; ++i) {
+      V acc = zero;
+      for (int r = 0; r < n; ++r) acc += phi[r * n + i] * lam[r];
+      for (int o = 0; o < p; ++o) acc += c[o * n + i] * e[o];
+      for (int a = 0; a < m; ++a) acc += k[a * n + i] * cb[a];
+      nl[i] = acc;
+    }
+    for (int i = 0; i < n; ++i) lam[i] = nl[i];
+  }
+  for (int i = 0; i < m * n; ++i)
+    for (int l = 0; l < L; ++l) P.dK[i * B + b0 + l] = dk[i][l];
+}
+
 // the project's plant sizes (n, m, q, p) get fully unrolled instantiations
+template <typename T, int NT, int MT, int QT, int PT>
+void block(const Problem<T>& P, int64_t b0) {
+  if (P.dK) return adjoint_block<T, NT, MT, QT, PT>(P, b0);
+  run_block<T, NT, MT, QT, PT>(P, b0);
+}
+
 template <typename T>
 void run_block_any(const Problem<T>& P, int64_t b0) {
   const auto is = [&P](int n, int m, int q, int p) {
     return P.n == n && P.m == m && P.q == q && P.p == p;
   };
-  if (is(8, 2, 2, 8)) return run_block<T, 8, 2, 2, 8>(P, b0);   // half car
-  if (is(4, 1, 1, 6)) return run_block<T, 4, 1, 1, 6>(P, b0);   // quarter car
-  if (is(6, 1, 1, 6)) return run_block<T, 6, 1, 1, 6>(P, b0);   // in-wheel-motor car
-  return run_block<T, 0, 0, 0, 0>(P, b0);
+  if (is(8, 2, 2, 8)) return block<T, 8, 2, 2, 8>(P, b0);   // half car
+  if (is(4, 1, 1, 6)) return block<T, 4, 1, 1, 6>(P, b0);   // quarter car
+  if (is(6, 1, 1, 6)) return block<T, 6, 1, 1, 6>(P, b0);   // in-wheel-motor car
+  return block<T, 0, 0, 0, 0>(P, b0);
 }
 
 template <typename T>
@@ -178,11 +276,12 @@ template <ffi::DataType DT>
 ffi::Error Impl(ffi::Buffer<DT, 3> Phi, ffi::Buffer<DT, 3> Gu, ffi::Buffer<DT, 3> Gw,
                 ffi::Buffer<DT, 3> C, ffi::Buffer<DT, 3> Du, ffi::Buffer<DT, 3> Dw,
                 ffi::Buffer<DT, 3> K, ffi::AnyBuffer w, ffi::Buffer<DT, 2> bounds,
-                int64_t delay_steps, double u_max, double div_bound, int64_t n_threads,
-                ffi::ResultBuffer<DT, 2> sum_sq, ffi::ResultBuffer<DT, 2> peak,
-                ffi::ResultBuffer<ffi::DataType::S32, 2> n_viol,
+                ffi::Buffer<DT, 2> g_ss, int64_t delay_steps, double u_max, double div_bound,
+                int64_t n_threads, int64_t adjoint, ffi::ResultBuffer<DT, 2> sum_sq,
+                ffi::ResultBuffer<DT, 2> peak, ffi::ResultBuffer<ffi::DataType::S32, 2> n_viol,
                 ffi::ResultBuffer<ffi::DataType::S32, 1> diverged,
-                ffi::ResultBuffer<ffi::DataType::S32, 1> diverged_at) {
+                ffi::ResultBuffer<ffi::DataType::S32, 1> diverged_at,
+                ffi::ResultBuffer<DT, 3> dK) {
   using T = ffi::NativeType<DT>;
   auto pd = Phi.dimensions(), gud = Gu.dimensions(), gwd = Gw.dimensions(),
        cd = C.dimensions(), wd = w.dimensions();
@@ -223,6 +322,9 @@ ffi::Error Impl(ffi::Buffer<DT, 3> Phi, ffi::Buffer<DT, 3> Gu, ffi::Buffer<DT, 3
   P.n_viol = n_viol->typed_data();
   P.diverged = diverged->typed_data();
   P.diverged_at = diverged_at->typed_data();
+  P.g_ss = g_ss.typed_data();
+  std::fill(dK->typed_data(), dK->typed_data() + P.m * P.n * P.B, T(0));
+  P.dK = adjoint ? dK->typed_data() : nullptr;
   run(P, n_threads);
   return ffi::Error::Success();
 }
@@ -238,15 +340,18 @@ ffi::Error Impl(ffi::Buffer<DT, 3> Phi, ffi::Buffer<DT, 3> Gu, ffi::Buffer<DT, 3
       .Arg<ffi::Buffer<DT, 3>>()                          \
       .Arg<ffi::AnyBuffer>()                              \
       .Arg<ffi::Buffer<DT, 2>>()                          \
+      .Arg<ffi::Buffer<DT, 2>>()                          \
       .Attr<int64_t>("delay_steps")                       \
       .Attr<double>("u_max")                              \
       .Attr<double>("div_bound")                          \
       .Attr<int64_t>("n_threads")                         \
+      .Attr<int64_t>("adjoint")                           \
       .Ret<ffi::Buffer<DT, 2>>()                          \
       .Ret<ffi::Buffer<DT, 2>>()                          \
       .Ret<ffi::Buffer<ffi::DataType::S32, 2>>()          \
       .Ret<ffi::Buffer<ffi::DataType::S32, 1>>()          \
-      .Ret<ffi::Buffer<ffi::DataType::S32, 1>>()
+      .Ret<ffi::Buffer<ffi::DataType::S32, 1>>()          \
+      .Ret<ffi::Buffer<DT, 3>>()
 
 }  // namespace
 
