@@ -27,6 +27,7 @@ certified gain is ``tune_vs_lmi``'s seed-001 case.
 """
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -227,12 +228,18 @@ def _bump(cfg):
     return t, np.asarray(w)[:, None], desc
 
 
+@functools.partial(jax.jit, static_argnames=("dt", "proc"))
+def _mc_summary(plant, ctrl, w, key, *, dt, proc):
+    # one compilation per plant batch, controller structure and batch size: the 35 Monte-
+    # Carlo calls of a run re-trace otherwise (about 0.6 s each)
+    return metrics.summary(simulate(plant, ctrl, w, dt=dt, input_delay=proc, key=key))
+
+
 def _mc_metrics(plant, ctrl, w, cfg, key, beta, batch):
     d = cfg["delay"]
     proc = delays.BernoulliTwoInterval(beta, d["phi_l"], d["phi_u"])
-    res = simulate(plant, ctrl, jnp.asarray(np.broadcast_to(w, batch + w.shape)),
-                   dt=cfg["sim"]["dt"], input_delay=proc, key=key)
-    m = metrics.summary(res)
+    m = _mc_summary(plant, ctrl, jnp.asarray(np.broadcast_to(w, batch + w.shape)), key,
+                    dt=float(cfg["sim"]["dt"]), proc=proc)
     div = np.asarray(m["diverged"])
     out = {"n_realisations": int(div.size), "n_diverged": int(div.sum())}
     for k in ("rms_body_acc", "peak_defl_ratio", "peak_tyre_load_ratio", "peak_force_ratio"):

@@ -45,8 +45,8 @@ from jaxsusp import montecarlo as mc
 from jaxsusp.simulate import simulate
 
 NAME = "tune_vs_lmi"
-PAPER = ("gradient refinement (optax, augmented Lagrangian) of the LMI designs of seeds 000, "
-         "001, 002 and 003, compared on held-out sampled plants/delays/roads")
+PAPER = ("gradient refinement (optax, augmented Lagrangian) of the LMI designs of seeds 000-004, "
+         "compared on held-out sampled plants/delays/roads")
 
 # per seed: the preset, the LMI design's name, sampled distributions, scenario mix,
 # objective and hard constraints (output names of the preset's plant)

@@ -21,6 +21,7 @@ reports it as unstable (``inf``), never as a finite RMS.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -218,6 +219,14 @@ def _run(ops, cfg):
     return carry[-1], zs, us, xs_saved
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _run_compiled(ops, cfg_items, block):
+    cfg = dict(cfg_items)
+    if block:
+        return _run_blocked(ops, cfg, ops[3].shape[-1], block)
+    return _run(ops, cfg)
+
+
 def _run_blocked(ops, cfg, B, bs):
     """:func:`_run` over blocks of ``bs`` samples in sequence (``lax.map``).
 
@@ -379,10 +388,11 @@ def simulate(
                st_cap=st_cap, fractional=fractional_delay, foh=disturbance_hold == "foh",
                save_every=int(save_every), remat=remat, unroll=unroll,
                bound=divergence_bound, dtype=dtype)
-    if block_size and B > block_size:
-        acc, zs, us, xs_saved = _run_blocked(ops, cfg, B, int(block_size))
-    else:
-        acc, zs, us, xs_saved = _run(ops, cfg)
+    # one compiled loop per configuration and operand shapes: an eager call would trace and
+    # compile the scan body afresh every time (a new closure each call)
+    acc, zs, us, xs_saved = _run_compiled(ops, tuple(sorted(cfg.items())),
+                                          int(block_size) if block_size and B > block_size
+                                          else 0)
 
     back = lambda a: _from_batch_last(a, S)  # noqa: E731
     res = SimResult(

@@ -60,6 +60,26 @@ inline void load(const T* __restrict__ src, int rows, int cols, int64_t B, int64
     for (int l = 0; l < L; ++l) dst[i][l] = src[i * B + b0 + l];
 }
 
+// A block's matrices as lane vectors (NT, MT, QT, PT: compile-time sizes, 0 = runtime)
+template <typename T, int NT, int MT, int QT, int PT>
+struct BlockMatrices {
+  using V = typename Lanes<T>::V;
+  static constexpr int NA = NT ? NT : NMAX, MA = MT ? MT : MMAX, QA = QT ? QT : QMAX,
+                       PA = PT ? PT : PMAX;
+  V phi[NA * NA], gu[NA * MA], gw[NA * QA], c[PA * NA], du[PA * MA], dw[PA * QA], k[MA * NA];
+  BlockMatrices(const Problem<T>& P, int64_t b0) {
+    const int n = NT ? NT : static_cast<int>(P.n), m = MT ? MT : static_cast<int>(P.m),
+              q = QT ? QT : static_cast<int>(P.q), p = PT ? PT : static_cast<int>(P.p);
+    load(P.Phi, n, n, P.B, b0, phi);
+    load(P.Gu, n, m, P.B, b0, gu);
+    load(P.Gw, n, q, P.B, b0, gw);
+    load(P.C, p, n, P.B, b0, c);
+    load(P.Du, p, m, P.B, b0, du);
+    load(P.Dw, p, q, P.B, b0, dw);
+    load(P.K, m, n, P.B, b0, k);
+  }
+};
+
 // One block of L samples over the whole horizon, one lane per sample. NT, MT, QT, PT:
 // compile-time sizes (0: take them from P, up to NMAX, MMAX, QMAX, PMAX).
 template <typename T, int NT, int MT, int QT, int PT>
@@ -73,15 +93,10 @@ void run_block(const Problem<T>& P, int64_t b0,
   const int n = NT ? NT : static_cast<int>(P.n), m = MT ? MT : static_cast<int>(P.m),
             q = QT ? QT : static_cast<int>(P.q), p = PT ? PT : static_cast<int>(P.p);
   const int64_t B = P.B, cap = P.d + 1;
-  V phi[NA * NA], gu[NA * MA], gw[NA * QA], c[PA * NA], du[PA * MA], dw[PA * QA], k[MA * NA],
-      bnd[PA];
-  load(P.Phi, n, n, B, b0, phi);
-  load(P.Gu, n, m, B, b0, gu);
-  load(P.Gw, n, q, B, b0, gw);
-  load(P.C, p, n, B, b0, c);
-  load(P.Du, p, m, B, b0, du);
-  load(P.Dw, p, q, B, b0, dw);
-  load(P.K, m, n, B, b0, k);
+  BlockMatrices<T, NT, MT, QT, PT> mats(P, b0);
+  auto &phi = mats.phi, &gu = mats.gu, &gw = mats.gw, &c = mats.c, &du = mats.du,
+       &dw = mats.dw, &k = mats.k;
+  V bnd[PA];
   load(P.bounds, p, 1, B, b0, bnd);
   const V zero = V{} * T(0);
   V x[NA], xn[NA], u[MA], wk[QA], ss[PA], pk[PA], nv[PA];
@@ -172,15 +187,10 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
   const int64_t B = P.B, cap = P.d + 1, d = P.d, steps = P.steps;
   std::vector<V> xs(steps * n);
   run_block<T, NT, MT, QT, PT>(P, b0, xs.data());
-  V phi[NA * NA], gu[NA * MA], gw[NA * QA], c[PA * NA], du[PA * MA], dw[PA * QA], k[MA * NA],
-      g[PA];
-  load(P.Phi, n, n, B, b0, phi);
-  load(P.Gu, n, m, B, b0, gu);
-  load(P.Gw, n, q, B, b0, gw);
-  load(P.C, p, n, B, b0, c);
-  load(P.Du, p, m, B, b0, du);
-  load(P.Dw, p, q, B, b0, dw);
-  load(P.K, m, n, B, b0, k);
+  BlockMatrices<T, NT, MT, QT, PT> mats(P, b0);
+  auto &phi = mats.phi, &gu = mats.gu, &gw = mats.gw, &c = mats.c, &du = mats.du,
+       &dw = mats.dw, &k = mats.k;
+  V g[PA];
   load(P.g_ss, p, 1, B, b0, g);
   const V zero = V{} * T(0);
   const V lo = zero - P.u_max, hi = zero + P.u_max;
