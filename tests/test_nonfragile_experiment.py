@@ -22,6 +22,16 @@ def result(tmp_path_factory):
     return cfg, json.loads((out / "results.json").read_text())
 
 
+def _bump_w(sc):
+    """Road velocity [m/s] of a scenario's bump (eq. 35), sampled as the simulator holds it."""
+    T = int(round(sc["horizon"] / sc["dt"]))
+    bp = sc["disturbance"]
+    tau = np.arange(T) * sc["dt"] - bp["start"]
+    on = (tau >= 0) & (tau <= bp["length"] / bp["speed"])
+    om = 2 * np.pi * bp["speed"] / bp["length"]
+    return np.where(on, bp["height"] / 2 * om * np.sin(om * tau), 0.0)
+
+
 def test_schema(result):
     cfg, r = result
     for k in ("experiment", "paper", "quick", "seed", "versions", "plant", "designs",
@@ -50,12 +60,7 @@ def test_passive_bump_rms_matches_numpy_resimulation(result):
     p = presets.build(exp.PRESET)
     A, Bw, C = (np.asarray(getattr(p, k), float) for k in ("A", "B_w", "C_z"))
     dt, T = sc["dt"], int(round(sc["horizon"] / sc["dt"]))
-    bp = sc["disturbance"]
-    t = np.arange(T) * dt
-    tau = t - bp["start"]
-    on = (tau >= 0) & (tau <= bp["length"] / bp["speed"])
-    om = 2 * np.pi * bp["speed"] / bp["length"]
-    w = np.where(on, bp["height"] / 2 * om * np.sin(om * tau), 0.0)
+    w = _bump_w(sc)
     M = sl.expm(np.block([[A, Bw], [np.zeros((1, 5))]]) * dt)
     x, acc = np.zeros(4), []
     for k in range(T):
@@ -149,12 +154,7 @@ def test_our_bump_metrics_match_numpy_resimulation(result):
     A, B, Bw, Cz, Dzu, bnd = (np.asarray(getattr(p, k), float)
                               for k in ("A", "B_u", "B_w", "C_z", "D_zu", "bounds"))
     dt, T = sc["dt"], int(round(sc["horizon"] / sc["dt"]))
-    bp = sc["disturbance"]
-    t = np.arange(T) * dt
-    tau = t - bp["start"]
-    on = (tau >= 0) & (tau <= bp["length"] / bp["speed"])
-    om = 2 * np.pi * bp["speed"] / bp["length"]
-    w = np.where(on, bp["height"] / 2 * om * np.sin(om * tau), 0.0)
+    w = _bump_w(sc)
     D = int(round(sc["delay"]["seconds"] / dt))
     z = _numpy_delayed_bump(A, B, Bw, Cz, Dzu, K, w, dt, D)
     names = list(p.output_names)
@@ -167,15 +167,6 @@ def test_our_bump_metrics_match_numpy_resimulation(result):
         assert m[key] == pytest.approx(np.max(np.abs(z[:, i])) / bnd[i], rel=1e-6)
     rp = sc["metrics"]["passive"]["rms_body_acc"]
     assert m["reduction_vs_passive"] == pytest.approx(1 - rms / rp, rel=1e-6)
-
-
-def _bump_w(sc):
-    T = int(round(sc["horizon"] / sc["dt"]))
-    bp = sc["disturbance"]
-    tau = np.arange(T) * sc["dt"] - bp["start"]
-    on = (tau >= 0) & (tau <= bp["length"] / bp["speed"])
-    om = 2 * np.pi * bp["speed"] / bp["length"]
-    return np.where(on, bp["height"] / 2 * om * np.sin(om * tau), 0.0)
 
 
 def test_printed_gains_reach_table5_only_at_small_fixed_delays(result):
