@@ -152,6 +152,16 @@ def test_gradient_in_the_gain_matches_jax_grad_through_simulate():
     np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-9,
                                atol=1e-12 * float(jnp.max(jnp.abs(ref))))
     assert float(jnp.max(jnp.abs(ref))) > 0
+    # every output row weighted (the kernel drops rows with a zero cotangent: test both)
+    wts = jnp.linspace(0.5, 2.0, 8)
+    mix = lambda res: jnp.sum(wts * jnp.mean(res.sum_sq, 0)) / res.n_steps  # noqa: E731
+    ref = jax.grad(lambda K: mix(_reference(plant, K, w, 0.02, 150.0, jnp.float64)))(
+        jnp.asarray(K0))
+    got = jax.grad(lambda K: mix(fastsim.simulate_lti(
+        plant, K, w, dt=DT, input_delay=0.02, u_max=150.0, dtype=jnp.float64)))(
+        jnp.asarray(K0))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-9,
+                               atol=1e-12 * float(jnp.max(jnp.abs(ref))))
 
 
 @needs_kernel

@@ -195,6 +195,14 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
   const V zero = V{} * T(0);
   const V lo = zero - P.u_max, hi = zero + P.u_max;
   V lam[NA], u[MA], msk[MA], wk[QA], e[PA], ub[MA], dk[MA * NA];
+  // outputs whose cotangent is zero on every lane drop out of the recursion (a loss on the
+  // body acceleration alone touches one row of eight)
+  int rows[PA], na = 0;
+  for (int i = 0; i < p; ++i) {
+    bool any = false;
+    for (int l = 0; l < L; ++l) any |= g[i][l] != T(0);
+    if (any) rows[na++] = i;
+  }
   for (int i = 0; i < n; ++i) lam[i] = zero;
   for (int i = 0; i < m * n; ++i) dk[i] = zero;
   std::vector<V> cring(cap * m, zero);
@@ -218,7 +226,8 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
     } else {
       for (int r = 0; r < q; ++r) wk[r] = zero + P.w[s * q + r];
     }
-    for (int i = 0; i < p; ++i) {
+    for (int ii = 0; ii < na; ++ii) {
+      const int i = rows[ii];
       V z = zero;
       for (int j = 0; j < n; ++j) z += c[i * n + j] * x[j];
       for (int a = 0; a < m; ++a) z += du[i * m + a] * u[a];
@@ -228,7 +237,7 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
     for (int a = 0; a < m; ++a) {
       V acc = zero;
       for (int i = 0; i < n; ++i) acc += gu[i * m + a] * lam[i];
-      for (int i = 0; i < p; ++i) acc += du[i * m + a] * e[i];
+      for (int ii = 0; ii < na; ++ii) acc += du[rows[ii] * m + a] * e[rows[ii]];
       ub[a] = acc * msk[a];
     }
     if (s >= d)  // cbar of the command issued at s - d
@@ -241,7 +250,7 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
     for (int i = 0; i < n; ++i) {
       V acc = zero;
       for (int r = 0; r < n; ++r) acc += phi[r * n + i] * lam[r];
-      for (int o = 0; o < p; ++o) acc += c[o * n + i] * e[o];
+      for (int ii = 0; ii < na; ++ii) acc += c[rows[ii] * n + i] * e[rows[ii]];
       for (int a = 0; a < m; ++a) acc += k[a * n + i] * cb[a];
       nl[i] = acc;
     }
