@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsusp import controllers, metrics, presets, roads
+from jaxsusp import controllers, fastsim, metrics, presets, roads
+from jaxsusp.discretize import discretize
 from jaxsusp.simulate import simulate
 
 DT = 1e-3
@@ -45,38 +46,36 @@ def _workload(batch: int, steps: int, seed: int = 0):
 BLOCK = 512  # samples per cache block (docs/performance.md)
 
 
-def bench_kernel(batch, steps, dtype, n_threads=None):
-    """:func:`jaxsusp.fastsim.simulate_lti` (the compiled C++ loop through the XLA FFI) on
-    the same workload, plant discretised outside the timing as the jax path does inside."""
-    from jaxsusp import fastsim
-    from jaxsusp.discretize import discretize
-
-    ms, w = _workload(batch, steps)
-    plant = discretize(presets.build("halfcar_liu2020", ms=jnp.asarray(ms)), DT)
-
-    @jax.jit
-    def f(plant, K, w):
+def _kernel_fn(dtype, n_threads=None):
+    """``rms_body_acc (B,)`` of the workload through :func:`jaxsusp.fastsim.simulate_lti`
+    (the compiled C++ loop through the XLA FFI), ``f(K, plant, w)`` with the plant already
+    discretised (:func:`_kernel_plant`)."""
+    def f(K, plant, w):
         res = fastsim.simulate_lti(plant, K, w, input_delay=DELAY, u_max=U_MAX, dtype=dtype,
                                    n_threads=n_threads)
         return metrics.summary(res)["rms_body_acc"]
 
-    t = _time(f, plant, jnp.asarray(K_BENCH, dtype), jnp.asarray(w, dtype))
+    return f
+
+
+def _kernel_plant(ms):
+    return discretize(presets.build("halfcar_liu2020", ms=jnp.asarray(ms)), DT)
+
+
+def bench_kernel(batch, steps, dtype, n_threads=None):
+    """The kernel on the same workload; the plant is discretised outside the timing (the jax
+    path does it inside, a negligible part of its time)."""
+    ms, w = _workload(batch, steps)
+    t = _time(jax.jit(_kernel_fn(dtype, n_threads)), jnp.asarray(K_BENCH, dtype),
+              _kernel_plant(ms), jnp.asarray(w, dtype))
     return batch * steps / t
 
 
 def bench_kernel_grad(batch, steps, dtype):
     """``value_and_grad`` in K through the kernel's adjoint, against its own forward."""
-    from jaxsusp import fastsim
-    from jaxsusp.discretize import discretize
-
     ms, w = _workload(batch, steps)
-    plant = discretize(presets.build("halfcar_liu2020", ms=jnp.asarray(ms)), DT)
-
-    def loss(K, plant, w):
-        res = fastsim.simulate_lti(plant, K, w, input_delay=DELAY, u_max=U_MAX, dtype=dtype)
-        return jnp.mean(metrics.summary(res)["rms_body_acc"])
-
-    args = (jnp.asarray(K_BENCH, dtype), plant, jnp.asarray(w, dtype))
+    loss = lambda *a: jnp.mean(_kernel_fn(dtype)(*a))  # noqa: E731
+    args = (jnp.asarray(K_BENCH, dtype), _kernel_plant(ms), jnp.asarray(w, dtype))
     t_f = _time(jax.jit(loss), *args)
     t_g = _time(jax.jit(jax.value_and_grad(loss)), *args)
     return dict(t_forward=t_f, t_grad=t_g, grad_over_forward=t_g / t_f)
@@ -210,8 +209,6 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
     batches = [64, 1024] if quick else [64, 256, 1024, 4096, 16384]
     base_steps = 200 if quick else 1000
     records = []
-    from jaxsusp import fastsim
-
     kernel = fastsim.available()
     print(f"jaxsusp bench: half car, per-sample matrices, 20 ms input delay, saturation, "
           f"class-B road; {steps} steps of 1 ms; {devices} JAX device(s) "
@@ -254,14 +251,8 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
     rms_sp = bench_scipy(8, 1000)[1]
     agree = float(max(np.max(np.abs(rms_jax / rms_np - 1)), np.max(np.abs(rms_jax / rms_sp - 1))))
     if kernel:
-        from jaxsusp import fastsim
-        from jaxsusp.discretize import discretize
-
-        res = fastsim.simulate_lti(discretize(presets.build("halfcar_liu2020",
-                                                            ms=jnp.asarray(ms)), DT),
-                                   jnp.asarray(K_BENCH), jnp.asarray(w), input_delay=DELAY,
-                                   u_max=U_MAX, dtype=jnp.float64)
-        rms_k = np.asarray(metrics.summary(res)["rms_body_acc"])
+        rms_k = np.asarray(_kernel_fn(jnp.float64)(jnp.asarray(K_BENCH), _kernel_plant(ms),
+                                                   jnp.asarray(w)))
         agree = max(agree, float(np.max(np.abs(rms_k / rms_np - 1))))
     else:
         print("(compiled kernel unavailable: no C++ compiler; its rows are skipped)")

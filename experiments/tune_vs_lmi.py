@@ -310,7 +310,7 @@ def _verify_nonfragile(sd, cfg, K, design) -> dict:
     out["delay_independent_stable"] = bool(np.isinf(out["delay_margin"]))
     Acl, Bcl, Ccl, Dcl = hinf.closed_loop(plant, Kf, outputs=["body_acc"])
     out["hinf_norm"] = float(an.hinf_norm(Acl, Bcl, Ccl, Dcl)) if stable else math.inf
-    is_lmi = np.allclose(np.asarray(design.gain, float), K, rtol=0, atol=0)
+    is_lmi = np.array_equal(np.asarray(design.gain, float), np.asarray(K, float))
     out["certified_gamma"] = float(design.certified["hinf_gamma"])
     out["certified_gamma_holds"] = True if is_lmi else None
     out["note"] = ("nominal ms = 320 kg, mu = 40 kg; ms_radius_* under the Bernoulli delay "

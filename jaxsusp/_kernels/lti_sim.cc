@@ -60,16 +60,18 @@ inline void load(const T* __restrict__ src, int rows, int cols, int64_t B, int64
     for (int l = 0; l < L; ++l) dst[i][l] = src[i * B + b0 + l];
 }
 
-// A block's matrices as lane vectors (NT, MT, QT, PT: compile-time sizes, 0 = runtime)
+// A block's sizes (NT, MT, QT, PT: compile-time sizes, 0 = runtime, up to NMAX .. PMAX;
+// array bounds NA .. PA) and its matrices as lane vectors
 template <typename T, int NT, int MT, int QT, int PT>
 struct BlockMatrices {
   using V = typename Lanes<T>::V;
   static constexpr int NA = NT ? NT : NMAX, MA = MT ? MT : MMAX, QA = QT ? QT : QMAX,
                        PA = PT ? PT : PMAX;
+  const int n, m, q, p;
   V phi[NA * NA], gu[NA * MA], gw[NA * QA], c[PA * NA], du[PA * MA], dw[PA * QA], k[MA * NA];
-  BlockMatrices(const Problem<T>& P, int64_t b0) {
-    const int n = NT ? NT : static_cast<int>(P.n), m = MT ? MT : static_cast<int>(P.m),
-              q = QT ? QT : static_cast<int>(P.q), p = PT ? PT : static_cast<int>(P.p);
+  BlockMatrices(const Problem<T>& P, int64_t b0)
+      : n(NT ? NT : static_cast<int>(P.n)), m(MT ? MT : static_cast<int>(P.m)),
+        q(QT ? QT : static_cast<int>(P.q)), p(PT ? PT : static_cast<int>(P.p)) {
     load(P.Phi, n, n, P.B, b0, phi);
     load(P.Gu, n, m, P.B, b0, gu);
     load(P.Gw, n, q, P.B, b0, gw);
@@ -87,13 +89,13 @@ void run_block(const Problem<T>& P, int64_t b0,
                typename Lanes<T>::V* xs = nullptr) {  // xs: states x_0 .. x_{T-1} (adjoint)
   using V = typename Lanes<T>::V;
   using M = typename Lanes<T>::M;
-  constexpr int L = Lanes<T>::L;
-  constexpr int NA = NT ? NT : NMAX, MA = MT ? MT : MMAX, QA = QT ? QT : QMAX,
-                PA = PT ? PT : PMAX;
-  const int n = NT ? NT : static_cast<int>(P.n), m = MT ? MT : static_cast<int>(P.m),
-            q = QT ? QT : static_cast<int>(P.q), p = PT ? PT : static_cast<int>(P.p);
+  using BM = BlockMatrices<T, NT, MT, QT, PT>;
+  constexpr int L = Lanes<T>::L, NA = BM::NA, MA = BM::MA, QA = BM::QA, PA = BM::PA;
+  const BM mats(P, b0);
+  // compile-time sizes stay constants in the loops (the members are runtime values)
+  const int n = NT ? NT : mats.n, m = MT ? MT : mats.m, q = QT ? QT : mats.q,
+            p = PT ? PT : mats.p;
   const int64_t B = P.B, cap = P.d + 1;
-  BlockMatrices<T, NT, MT, QT, PT> mats(P, b0);
   auto &phi = mats.phi, &gu = mats.gu, &gw = mats.gw, &c = mats.c, &du = mats.du,
        &dw = mats.dw, &k = mats.k;
   V bnd[PA];
@@ -179,15 +181,15 @@ void run_block(const Problem<T>& P, int64_t b0,
 template <typename T, int NT, int MT, int QT, int PT>
 void adjoint_block(const Problem<T>& P, int64_t b0) {
   using V = typename Lanes<T>::V;
-  constexpr int L = Lanes<T>::L;
-  constexpr int NA = NT ? NT : NMAX, MA = MT ? MT : MMAX, QA = QT ? QT : QMAX,
-                PA = PT ? PT : PMAX;
-  const int n = NT ? NT : static_cast<int>(P.n), m = MT ? MT : static_cast<int>(P.m),
-            q = QT ? QT : static_cast<int>(P.q), p = PT ? PT : static_cast<int>(P.p);
+  using BM = BlockMatrices<T, NT, MT, QT, PT>;
+  constexpr int L = Lanes<T>::L, NA = BM::NA, MA = BM::MA, QA = BM::QA, PA = BM::PA;
+  const BM mats(P, b0);
+  // compile-time sizes stay constants in the loops (the members are runtime values)
+  const int n = NT ? NT : mats.n, m = MT ? MT : mats.m, q = QT ? QT : mats.q,
+            p = PT ? PT : mats.p;
   const int64_t B = P.B, cap = P.d + 1, d = P.d, steps = P.steps;
   std::vector<V> xs(steps * n);
   run_block<T, NT, MT, QT, PT>(P, b0, xs.data());
-  BlockMatrices<T, NT, MT, QT, PT> mats(P, b0);
   auto &phi = mats.phi, &gu = mats.gu, &gw = mats.gw, &c = mats.c, &du = mats.du,
        &dw = mats.dw, &k = mats.k;
   V g[PA];
