@@ -1,14 +1,20 @@
 """Command line: ``python -m experiments`` (also installed as ``jaxsusp``).
 
     jaxsusp list
-    jaxsusp run NAME... [--quick] [--out DIR] [--seed N] [--set key=value ...]
+    jaxsusp run NAME... [--quick] [--out DIR] [--seed N] [--set key=value ...] [--debug]
     jaxsusp run SEED_EXPERIMENT... --tune  (tune_vs_lmi restricted to those seeds)
     jaxsusp run all [--quick] ...          (every experiment, then results/summary.md)
     jaxsusp bench [--quick] [--json FILE]
+    jaxsusp sweep STUDY.toml [--out DIR] [--quick] [--debug]   (docs/study.md)
+
+Settings given with --set are typed and range-checked against each experiment's
+configuration (experiments/config.py); a bad one, or an --out that cannot be written, stops
+the run before anything is computed with one "jaxsusp: error:" line and exit status 2.
 """
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import importlib
 import importlib.util
@@ -17,11 +23,11 @@ import time
 import traceback
 from pathlib import Path
 
-from experiments import common, schema, summary
+from experiments import common, config, schema, summary
 
 # experiment id -> module under experiments/, in the order `run all` runs them. Each module
 # provides NAME, PAPER, default_config(quick) -> dict, n_units(cfg) -> int (progress steps),
-# run(cfg, out_dir, progress=callable) -> results dict (RESULTS.md), and
+# run(cfg, out_dir, progress=callable) -> results dict (docs/results.md), and
 # summary_rows(results) -> list of flat dicts for the summary table. A module that is not
 # written yet is left out of `list` and `all`.
 _REGISTRY = {
@@ -37,11 +43,73 @@ EXPERIMENTS = {k: v for k, v in _REGISTRY.items()
                if importlib.util.find_spec(v) is not None}
 
 
+class CliError(SystemExit):
+    """A bad input, reported as one line on stderr with exit status 2 (``str()`` is the
+    message, so callers can match it)."""
+
+    def __init__(self, message: str):
+        super().__init__(2)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def _one_line(e: BaseException) -> str:
+    msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+    return " | ".join(ln.strip() for ln in str(msg).splitlines() if ln.strip()) or type(e).__name__
+
+
+def _fail(message: str, debug: bool = False):
+    if debug:
+        traceback.print_exc()
+    print(f"jaxsusp: error: {message}", file=sys.stderr)
+    raise CliError(message)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its usage errors on one line like every other CLI error."""
+
+    def error(self, message):
+        _fail(f"{message} (see {self.prog} --help)")
+
+
 def _module(name: str):
     try:
         return importlib.import_module(EXPERIMENTS[name])
     except KeyError:
-        raise SystemExit(f"unknown experiment {name!r}; valid: {', '.join(EXPERIMENTS)}") from None
+        near = difflib.get_close_matches(name, list(EXPERIMENTS), n=1)
+        hint = f"; did you mean {near[0]!r}?" if near else ""
+        raise config.ConfigError(f"unknown experiment {name!r}{hint} valid: "
+                                 f"{', '.join(EXPERIMENTS)}") from None
+
+
+def prepare(names: list[str], *, quick: bool, seed: int, sets: dict) -> list[tuple]:
+    """``(name, module, cfg)`` for each experiment, every override coerced and checked
+    (per key, then the module's ``validate_config``), before anything is computed. Any
+    problem raises :class:`~experiments.config.ConfigError` naming the experiment and key."""
+    config.refuse_runner_keys(sets)
+    mods = [_module(n) for n in names]
+    out, used, valid = [], set(), set()
+    for name, mod in zip(names, mods):
+        try:
+            defaults = mod.default_config(quick)
+            cfg, u = config.apply(defaults, sets, declared=config.declared(mod),
+                                  strict=len(mods) == 1)
+            cfg["quick"], cfg["seed"] = quick, seed
+            hook = getattr(mod, "validate_config", None)
+            if hook is not None:
+                hook(cfg)
+        except (ValueError, KeyError, TypeError) as e:
+            raise config.ConfigError(f"{name}: {_one_line(e)}") from e
+        used |= u
+        valid |= set(config.flat(defaults)) - set(config.RUNNER_KEYS)
+        out.append((name, mod, cfg))
+    unused = [k for k in sets if k not in used]
+    if unused:
+        e = config.unknown_key(unused[0], valid)
+        raise config.ConfigError(f"{e} (no experiment of {', '.join(names)} has it)")
+    return out
 
 
 def format_table(rows: list[dict]) -> str:
@@ -58,19 +126,13 @@ def format_table(rows: list[dict]) -> str:
 def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
                     sets: dict, collect: dict | None = None) -> list[dict]:
     """Run ``names`` in order, write each ``results.json``; return the summary rows (and put
-    each results dict into ``collect[name]`` when given)."""
+    each results dict into ``collect[name]`` when given). Settings and ``out`` are checked
+    first (:func:`prepare`, :func:`common.check_out_dir`), raising ``ConfigError``."""
     from tqdm.auto import tqdm
 
-    mods = [_module(n) for n in names]
-    cfgs, used = [], set()
-    for mod in mods:
-        cfg, u = common.apply_overrides(mod.default_config(quick), sets, strict=len(mods) == 1)
-        used |= u
-        cfg["quick"], cfg["seed"] = quick, seed
-        cfgs.append(cfg)
-    unused = set(sets) - used
-    if unused:
-        raise SystemExit(f"--set key(s) {sorted(unused)} match no setting of {names}")
+    prepared = prepare(names, quick=quick, seed=seed, sets=sets)
+    common.check_out_dir(out, names)
+    mods, cfgs = [m for _, m, _ in prepared], [c for _, _, c in prepared]
     rows, timings, failed = [], {}, []
     total = sum(mod.n_units(cfg) for mod, cfg in zip(mods, cfgs))
     overall = tqdm(total=total, desc="all" if len(mods) > 1 else names[0], unit="step",
@@ -101,7 +163,7 @@ def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
         timings[name] = res["wall_seconds"]
         problems = schema.validate(res, out / name)
         if problems:  # warn, never abort a finished run: the file records what is wrong
-            print(f"WARNING: {name} results.json breaks RESULTS.md:\n  "
+            print(f"WARNING: {name} results.json breaks the schema (docs/results.md):\n  "
                   + "\n  ".join(problems), file=sys.stderr)
             res["schema_problems"] = problems
         common.write_json_atomic(out / name / "results.json", res)
@@ -116,10 +178,43 @@ def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
     return rows
 
 
+def _sweep(args, debug: bool) -> int:
+    """``jaxsusp sweep``: the whole study file is checked (and ``--out``) before anything is
+    computed; a bad key ends in one ``jaxsusp: error:`` line and exit status 2."""
+    from experiments import sweep
+
+    t0 = time.perf_counter()
+    quick = args.quick or common.quick_from_env()
+    try:
+        study = sweep.load(args.study, quick=quick)
+        out = Path(args.out) if args.out else sweep.default_out(args.study)
+        common.check_out_dir(out)
+    except config.ConfigError as e:
+        _fail(_one_line(e), debug)
+    try:
+        sweep.run(study, out)
+    except config.ConfigError as e:
+        _fail(_one_line(e), debug)
+    except ValueError as e:  # the library's own check (or an infeasible LMI) names it
+        _fail(f"sweep {Path(args.study).name}: {_one_line(e)}"
+              + ("" if debug else " (--debug: traceback)"), debug)
+    print((out / "summary.md").read_text(), end="")
+    print(f"\nwrote {out}/ in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="jaxsusp", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    """Bad input (arguments, settings, ``--out``, or a single experiment's ``ValueError``)
+    ends in one ``jaxsusp: error:`` line on stderr and exit status 2 (:class:`CliError`);
+    ``--debug`` adds the traceback."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    ap = _Parser(prog="jaxsusp", description=__doc__,
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = ap.add_subparsers(dest="cmd", required=True)
+    # SUPPRESS: a subcommand's unset --debug must not hide `jaxsusp --debug run ...`
+    dbg = dict(action="store_true", default=argparse.SUPPRESS, help="show tracebacks of errors")
     sub.add_parser("list", help="list the experiments")
     for cmd in ("run", "all"):
         p = sub.add_parser(cmd, help="run experiments" if cmd == "run" else "run everything")
@@ -130,14 +225,24 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--out", default="results", help="output folder (default results/)")
         p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                       help="override a setting, e.g. plant.ms=600 or road.speed=20")
+                       help="override a setting, e.g. plant.ms=600 or road.speed=20 (typed "
+                            "and range-checked; seed and quick: use --seed / --quick)")
+        p.add_argument("--debug", **dbg)
         if cmd == "run":
             p.add_argument("--tune", action="store_true",
                            help="refine the named seed experiments' LMI designs by gradient "
                                 "descent instead (runs tune_vs_lmi with seeds=NAMES)")
+    sw = sub.add_parser("sweep", help="a Monte-Carlo study from one TOML file (docs/study.md)")
+    sw.add_argument("study", help="the study file, e.g. examples/own_quarter_car.toml")
+    sw.add_argument("--out", default=None,
+                    help="output folder (default results/sweep_<study file stem>/)")
+    sw.add_argument("--quick", action="store_true",
+                    help=f"few samples, short horizon (also {common.QUICK_ENV}=1)")
+    sw.add_argument("--debug", **dbg)
     b = sub.add_parser("bench", help="simulator throughput benchmark")
     b.add_argument("--quick", action="store_true")
     b.add_argument("--json", default=None, help="write the records to this file")
+    b.add_argument("--debug", **dbg)
     args = ap.parse_args(argv)
 
     if args.cmd == "list":
@@ -145,6 +250,8 @@ def main(argv: list[str] | None = None) -> int:
             mod = _module(name)
             print(f"{name:28s} {mod.PAPER}")
         return 0
+    if args.cmd == "sweep":
+        return _sweep(args, debug)
     if args.cmd == "bench":
         from experiments import bench
 
@@ -154,20 +261,36 @@ def main(argv: list[str] | None = None) -> int:
     names = list(EXPERIMENTS) if args.cmd == "all" or args.names == ["all"] else args.names
     quick = args.quick or common.quick_from_env()
     out = Path(args.out)
-    sets = common.parse_sets(args.set)
-    if getattr(args, "tune", False):
-        from experiments import tune_vs_lmi
+    try:
+        sets = config.parse_sets(args.set)
+        if getattr(args, "tune", False):
+            from experiments import tune_vs_lmi
 
-        bad = [n for n in names if n not in tune_vs_lmi.SEEDS]
-        if bad:
-            raise SystemExit(f"--tune: no LMI design to refine for {bad}; valid: "
-                             f"{', '.join(tune_vs_lmi.SEEDS)}")
-        sets = {**sets, "seeds": list(names)}
-        names = [tune_vs_lmi.NAME]
+            bad = [n for n in names if n not in tune_vs_lmi.SEEDS]
+            if bad:
+                raise config.ConfigError(f"--tune: no LMI design to refine for {bad}; valid: "
+                                         f"{', '.join(tune_vs_lmi.SEEDS)}")
+            if "seeds" in sets:
+                raise config.ConfigError("--set seeds: --tune sets seeds from the names; "
+                                         "give the seed experiments as names instead")
+            sets = {**sets, "seeds": list(names)}
+            names = [tune_vs_lmi.NAME]
+    except config.ConfigError as e:
+        _fail(_one_line(e), debug)
     t0 = time.perf_counter()
     results: dict = {}
-    rows = run_experiments(names, quick=quick, out=out, seed=args.seed, sets=sets,
-                           collect=results)
+    try:
+        rows = run_experiments(names, quick=quick, out=out, seed=args.seed, sets=sets,
+                               collect=results)
+    except config.ConfigError as e:
+        _fail(_one_line(e), debug)
+    except ValueError as e:
+        if len(names) > 1:  # run_experiments reports each experiment's own failure
+            raise
+        # the library checks its inputs with a ValueError naming the parameter; a TypeError
+        # this deep is more likely a bug, so it keeps its traceback
+        _fail(f"{names[0]}: {_one_line(e)}" + ("" if debug else " (--debug: traceback)"),
+              debug)
     if len(names) == 1:
         print(format_table(rows))
     else:

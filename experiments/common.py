@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.config import Text
 from jaxsusp.atomic import write_atomic
 
 QUICK_ENV = "JAXSUSP_QUICK"
@@ -97,11 +98,45 @@ def apply_overrides(cfg: dict, overrides: dict[str, Any], *, strict: bool = True
         for p in path:
             node = node[p]
         old = node[last]
+        if isinstance(value, Text):  # typed on the command line, not yet parsed
+            value = parse_value(str(value))
         if isinstance(old, float) and isinstance(value, int):
             value = float(value)
         node[last] = value
         used.add(key)
     return cfg, used
+
+
+def check_out_dir(out: str | Path, subdirs=()) -> Path:
+    """Make sure results can be written under ``out`` (and ``out/<subdir>``) before anything
+    is computed: an existing file, a path under a file, a read-only mount or a full disk
+    raise :class:`~experiments.config.ConfigError`. Creates ``out`` if needed."""
+    import tempfile
+
+    from experiments.config import ConfigError
+
+    out = Path(out)
+    for p in (out, *(out / s for s in subdirs)):
+        if p.exists() and not p.is_dir():
+            raise ConfigError(f"--out {out}: {p} exists and is not a directory")
+    anc = out
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if anc.exists() and not anc.is_dir():
+        raise ConfigError(f"--out {out}: {anc} is a file, so no directory can be made under it")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        # permission bits do not stop root and say nothing of a full disk: write for real
+        fd, probe = tempfile.mkstemp(dir=out, prefix=".jaxsusp-write-test-")
+        try:
+            os.write(fd, b"\0" * 4096)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as e:
+        raise ConfigError(f"--out {out}: not writable ({e.strerror or e})") from None
+    return out
 
 
 # --------------------------------------------------------------------------------------

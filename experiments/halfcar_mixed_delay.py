@@ -1,6 +1,6 @@
 """Seed 000: robust mixed H2/H-inf state feedback for the half car with input delay.
 
-Liu, Pang & Yao, Processes 8(3) 359 (2020); spec ``spec/000_halfcar_mixed_delay.md``.
+Liu, Pang & Yao, Processes 8(3) 359 (2020); paper vs ours in docs/reproduction.md.
 
 What runs (``default_config``; ``--set plant.kr=16000`` gives variant P2):
 
@@ -27,18 +27,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import common
+from experiments import common, config
 from jaxsusp import controllers, metrics, plants, presets, roads
 from jaxsusp.simulate import simulate
 from synthesis import analysis as an
 from synthesis import delay_mixed as dm
 
 NAME = "halfcar_mixed_delay"
-PAPER = ("Liu, Pang, Yao (Processes 2020, 8(3), 359, doi 10.3390/pr8030359), "
-         "seeds/000_03aecfe45a3badde.txt")
+PAPER = ("Liu, Pang, Yao, \"Robust mixed H2/H-inf state feedback controller development for "
+         "uncertain automobile suspensions with input delay\", Processes 8(3), 359, 2020, "
+         "doi 10.3390/pr8030359")
 OUTPUTS = ("body_acc", "pitch_acc", "defl_front", "defl_rear", "tyre_load_front",
            "tyre_load_rear")
-# spec §8, printed |K| x 1e4 (signs lost in the scrape)
+# the paper's printed |K| x 1e4 (the signs are lost in the published text)
 PAPER_ABS_K = (np.array([[0.1385, 0.3031, 0.1015, 0.0146, 0.0363, 0.1378, 0.0039, 0.0684],
                          [0.4037, 0.9008, 0.0782, 0.0240, 0.1712, 1.2296, 0.0093, 0.0907]])
                * 1e4)
@@ -77,6 +78,35 @@ def default_config(quick: bool) -> dict:
     }
 
 
+CONFIG_SPEC = {
+    "design.min_gamma_methods": config.S(what="minimum-gamma method", choices=("ccl", "eta"),
+                                         nonempty=True),
+    "design.tau_search_gamma_factor": config.S("[0, 100]", "", "factor (0: the paper's gamma)"),
+    "design.min_gamma_factor": config.S("(0, 1)", "", "factor"),
+    "design.eta_lo": config.S("(0, 1e3]", "", "eta bound"),
+    "design.eta_hi": config.S("(0, 1e3]", "", "eta bound"),
+}
+
+
+def validate_config(cfg: dict) -> None:
+    """Events inside their records: the bump (front and rear wheel), every simulated delay,
+    the random-road delay range."""
+    p, b = cfg["plant"], cfg["bump"]
+    config.check_steps(cfg, "sim.dt", "bump.horizon")
+    config.check_steps(cfg, "sim.dt", "road.horizon")
+    config.check_before(cfg, "bump.start", "bump.horizon")
+    rear = b["start"] + (p["a"] + p["b"]) / b["speed"]
+    if rear >= b["horizon"]:
+        raise config.ConfigError(
+            f"bump.speed = {b['speed']:g} m/s: the rear wheel meets the bump at {rear:g} s, "
+            f"after bump.horizon = {b['horizon']:g} s; allowed bump.speed > "
+            f"{(p['a'] + p['b']) / (b['horizon'] - b['start']):g} m/s")
+    config.check_before(cfg, "bump.delays", "bump.horizon")
+    config.check_before(cfg, "road.tau_max", "road.horizon")
+    config.check_before(cfg, "design.tau_bar", "bump.horizon")
+    config.check_order(cfg, "design.eta_lo", "design.eta_hi")
+
+
 def n_units(cfg) -> int:
     d = cfg["design"]
     return 2 + len(d["min_gamma_methods"]) + int(bool(d["tau_search"])) + 4
@@ -87,7 +117,7 @@ def n_units(cfg) -> int:
 
 
 def _design_entry(name, res, d, cfg, *, search=None):
-    """RESULTS.md ``designs[]`` entry of a certified SynthesisResult (plus verification)."""
+    """``designs[]`` entry (docs/results.md) of a certified SynthesisResult (plus verification)."""
     des = res.design
     cfgv = cfg["verify"]
     tau_bar = des.certified["tau_bar"]
@@ -100,7 +130,7 @@ def _design_entry(name, res, d, cfg, *, search=None):
     ver = dm.verify(cfg["plant"], des.gain, tau_bar=tau_bar,
                     gamma=des.certified["hinf_gamma"], gamma2=des.certified["gamma2"],
                     masses=d.masses, n_tau=cfgv["n_tau"], n_omega=cfgv["n_omega"])
-    # RESULTS.md name: the largest delayed-loop norm over the (ms, tau) grid
+    # results.json name: the largest delayed-loop norm over the (ms, tau) grid
     ver["hinf_norm"] = ver["delayed_hinf_norm"]
     ver["hinf_grid_note"] = ("[ms kg, tau s, ||T_z1w||_inf by frequency sweep] for ms in the "
                              "three masses x tau in linspace(0, tau_bar, n_tau)")
@@ -299,7 +329,8 @@ def _crossing(taus, r):
 def _road_inputs(cfg):
     rc, dt = cfg["road"], cfg["sim"]["dt"]
     n_tau, n_mass = int(rc["n_tau"]), int(rc["n_mass"])
-    taus = np.linspace(0.0, rc["tau_max"], n_tau)
+    # on the step grid: the delays reported are the delays simulated
+    taus = np.round(np.linspace(0.0, rc["tau_max"], n_tau) / dt) * dt
     ms_lo, _, ms_hi = _masses(cfg)
     rng = np.random.default_rng(int(cfg.get("seed", 0)))
     ms = rng.uniform(ms_lo, ms_hi, n_mass)
@@ -408,7 +439,7 @@ def _road(cfg, gains):
             "u_max": sc["u_max"], "n_samples": int(2 * half), "sim_seconds": secs,
             "batch": "[u_max saturated | linear] x tau grid x sampled ms, one simulate call; "
                      "ratios J_i(tau)/J_i^o against the passive car on the same road and mass",
-            # RESULTS.md metrics are scalars; the per-output / per-tau curves go to "sweep"
+            # results.json metrics are scalars; the per-output / per-tau curves go to "sweep"
             "metrics": {"passive": {f"rms_{o}": float(np.mean(J0[o])) for o in OUTPUTS},
                         name: {k: v for k, v in summ.items() if not isinstance(v, (dict, list))}},
             "sweep": {name: {k: v for k, v in summ.items() if isinstance(v, (dict, list))}}})
@@ -580,7 +611,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     timing["bump"] = [time.perf_counter() - t0, time.process_time() - c0]
     progress(1)
     # road sweep: every design (the main one first) and, as a reference only, the paper's
-    # printed |K| read as all entries negative (spec §9.3)
+    # printed |K| read as all entries negative (docs/reproduction.md)
     gains = {main["name"]: main["gain"], **{e["name"]: e["gain"] for e in entries},
              "printed_K_all_negative": -PAPER_ABS_K}
     t0, c0 = time.perf_counter(), time.process_time()

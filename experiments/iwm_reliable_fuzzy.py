@@ -1,7 +1,7 @@
 """Seed 002: reliable T-S fuzzy H-inf control of an in-wheel-motor quarter car.
 
-Shao, Naghdy & Du, Mechanical Systems and Signal Processing (2016); spec
-``spec/002_iwm_reliable_fuzzy.md``; LMIs in :mod:`synthesis.hinf`.
+Shao, Naghdy & Du, Mechanical Systems and Signal Processing (2016); paper vs ours in
+docs/reproduction.md; LMIs in :mod:`synthesis.hinf`.
 
 What runs (``default_config``):
 
@@ -55,18 +55,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import common
+from experiments import common, config
 from jaxsusp import controllers, metrics, presets, roads
 from jaxsusp.simulate import simulate
 from synthesis import analysis as an
 from synthesis import hinf
 
 NAME = "iwm_reliable_fuzzy"
-PAPER = "Shao, Naghdy, Du (MSSP 2016), seeds/002_586f9a76cdbd988a.txt"
+PAPER = ("Shao, Naghdy, Du, \"Reliable fuzzy H-inf control for active suspension of in-wheel "
+         "motor driven electric vehicles with dynamic damping\", Mechanical Systems and Signal "
+         "Processing, 2016")
 PRESET = "iwm_shao2016"
 G = 9.81
 
-# the paper's printed gains (spec/002), u = K x, SI
+# the paper's printed gains, u = K x, SI
 PAPER_KC = 1e4 * np.array([[-1.649, 0.092, -2.448, -0.052, 0.329, 0.113]])
 PAPER_KF = 1e4 * np.array([[-1.294, 0.237, -2.236, -0.038, -0.230, 0.111]])
 PAPER_KRF = 1e4 * np.array([[-0.386, 0.994, -2.094, -0.041, -1.540, 0.130]])
@@ -141,6 +143,28 @@ def default_config(quick: bool) -> dict:
     }
 
 
+CONFIG_SPEC = {
+    "design.no_tyre.peak_outputs": config.S(
+        what="damper-motor quarter-car output", nonempty=True,
+        choices=("body_acc", "defl", "motor_force", "tyre_load", "force", "motor_acc")),
+    "scope.rho": config.S("(0, 1e9]", "", "LMI bound"),
+    "fig9.n_check": config.S("[1, 1e4]", "", "count"),
+}
+
+
+def validate_config(cfg: dict) -> None:
+    """Cross-key ranges: the fuzzy rules only cover ``ms_range`` (the library refuses masses
+    outside it, but only after the LMI solves), and every event must fall inside its record."""
+    config.check_within(cfg, "plant.ms", "ms_range", unit="kg")
+    config.check_within(cfg, "bump.masses", "ms_range", unit="kg")
+    config.check_within(cfg, "random_road.ms", "ms_range", unit="kg")
+    for h in ("bump.horizon", "random_road.horizon", "mc.horizon"):
+        config.check_steps(cfg, "sim.dt", h)
+    config.check_before(cfg, "bump.start", "bump.horizon")
+    config.check_before(cfg, "mc.bump_start", "mc.horizon")
+    config.check_order(cfg, "fig9.omega_min", "fig9.omega_max")
+
+
 def n_units(cfg) -> int:
     return 8
 
@@ -192,7 +216,7 @@ def _designs(cfg):
     rules = _plant(cfg, np.asarray(rng))
     nom = hinf.mass_memberships(cfg["plant"]["ms"], rng)
     t, ds = {}, []
-    # spec/002 constraint set (all four peak rows), then the paper's apparent set
+    # full constraint set (all four peak rows), then the paper's apparent set
     for suffix, rho, peaks in (("", float(dc["rho"]), None),
                                (NT, float(dc["no_tyre"]["rho"]),
                                 list(dc["no_tyre"]["peak_outputs"]))):
@@ -305,7 +329,7 @@ def _design_entry(cfg, c: Controller, ver: dict) -> dict:
     if c.design is None:
         e = {"name": c.name, "structure": "state_feedback", "gain": c.fixed.tolist(),
              "rule_gains": None, "certified": {}, "solver": None,
-             "source": "printed in the paper (spec/002)"}
+             "source": "printed in the paper"}
         if c.name == "paper_Krf":
             e["effective_gains"] = {f"loss_{l}pct": (c.fixed * (1 - l / 100)).tolist()
                                     for l in FAULT_LOSS}
@@ -764,7 +788,7 @@ def _fig_fig9(cfg, f9, fname):
 
     fig, axs = plt.subplots(1, 3, figsize=(17, 4.8), sharey=True)
     ms = np.asarray(f9["ms"])
-    titles = ("ours, spec/002 constraints (rho = %g)" % cfg["design"]["rho"],
+    titles = ("ours, all four peak constraints (rho = %g)" % cfg["design"]["rho"],
               "ours, no tyre-load row (rho = %g)" % cfg["design"]["no_tyre"]["rho"],
               "paper's printed gains")
     for ax, pair, title in zip(axs, FIG9_PAIRS, titles):

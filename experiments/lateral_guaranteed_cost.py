@@ -1,6 +1,6 @@
 """Seed 004: robust guaranteed-cost state-delayed lateral control (RGCSC vs RGCC).
 
-What runs (spec/004):
+What runs (see docs/reproduction.md for paper vs ours):
 
 1. **Designs** at 30 and 100 km/h, ``Q = I``, ``R`` in ``design.R_values`` (1 and 1000):
    Theorem 2 (RGCSC) and the delay-free RGCC (:mod:`synthesis.guaranteed_cost`), each
@@ -31,15 +31,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import common
+from experiments import common, config
 from jaxsusp import controllers, delays, lateral, plants, roads
 from jaxsusp.simulate import simulate
 from synthesis import analysis
 from synthesis import guaranteed_cost as gc
 
 NAME = "lateral_guaranteed_cost"
-PAPER = ("Jin, Yin, Bian, Li (ACC 2015), robust guaranteed-cost state-delayed AFS control, "
-         "seeds/004_d0d9ef85419ea9aa.txt")
+PAPER = ("Jin, Yin, Bian, Li, \"Robust guaranteed cost state-delayed vehicle lateral stability "
+         "control with applications to in-wheel-motor-driven electric vehicles\", "
+         "American Control Conference (ACC), 2015")
 DEG = 180.0 / math.pi
 KMH = 3.6
 
@@ -57,7 +58,7 @@ def label(name: str) -> str:
     return f"{parts[0].upper()} (R = {parts[-1][1:]})"
 
 
-# spec/004 Table 1 (m used as the total mass, ambiguity 11)
+# Jin et al. Table 1 (m read as the total mass; our reading, see docs/reproduction.md)
 VEHICLE = dict(m=1000.0, Iz=781.6, lf=1.1, lr=1.3, Cf=25325.0, Cr=27280.0)
 
 
@@ -87,6 +88,52 @@ def default_config(quick: bool) -> dict:
                   [[1.0, 1.0], [100.0, 1.0], [1.0, 100.0], [0.01, 1.0], [1.0, 0.01]],
                   "min_yaw_gain": 0.05},
     }
+
+
+CONFIG_SPEC = {
+    "vehicle.mu": config.S("(0, 2]", "", "tyre-road friction coefficient"),
+    "vehicle.h": config.S("(0, 5]", "m", "centre-of-gravity height"),
+    "vehicle.T_act": config.S("[0, 10]", "s", "actuator time constant (0: none)"),
+    "vehicle.k_speed": config.S("[0, 1e3]", "1/s", "speed-controller gain"),
+    "design.speeds_kmh": config.S("(0, 360]", "km/h", "design speed", nonempty=True),
+    "design.R_values": config.S("(0, 1e9]", "", "control weight", nonempty=True),
+    "design.Q_diag": config.S("(0, 1e9]", "", "state weight", length=2),
+    "design.phi0": config.S("[-10, 10]", "", "delay-term coefficient", length=2),
+    "manoeuvre.steering_ratio": config.S("(0, 100]", "", "steering ratio"),
+    "manoeuvre.step_ramp": config.S("(0, 3600]", "s", "ramp duration"),
+    "manoeuvre.slc_period": config.S("(0, 3600]", "s", "lane-change period"),
+    "manoeuvre.late_window": config.pair("[0, 3600]", "s", "time window"),
+    "manoeuvre.tail_window": config.pair("[0, 3600]", "s", "time window"),
+    "tier2.tyres": config.S(what="tyre model", choices=lateral.TYRES, nonempty=True),
+    "mc.tyre": config.S(what="tyre model", choices=lateral.TYRES),
+    "mc.mu": config.pair("(0, 2]", "", "friction coefficient range"),
+    "mc.delay": config.S("[0, 10]", "s", "delay range", length=2),
+    "mc.tail_rms_deg_s": config.S("(0, 1e3]", "deg/s", "tail RMS yaw-rate bound"),
+    "mc.beta_max_deg": config.S("(0, 90]", "deg", "side-slip bound"),
+    "sweep.R_values": config.S("(0, 1e9]", "", "control weight", nonempty=True),
+    "sweep.Q_diags": config.S("(0, 1e9]", "", "state weights", nonempty=True),
+    "sweep.min_yaw_gain": config.S("[0, 1e3]", "", "yaw-rate gain"),
+}
+
+
+def validate_config(cfg: dict) -> None:
+    """Manoeuvres, windows and delays inside the record."""
+    config.check_steps(cfg, "sim.dt", "sim.horizon")
+    config.check_steps(cfg, "sim.cost_dt", "sim.cost_horizon")
+    for key in ("manoeuvre.step_start", "manoeuvre.slc_start", "tier2.transport_delays",
+                "mc.delay", "design.tau"):
+        config.check_before(cfg, key, "sim.horizon")
+    lo, hi = cfg["mc"]["delay"]
+    if lo > hi:
+        raise config.ConfigError(f"mc.delay = [{lo:g}, {hi:g}] s must be [lo, hi] with lo <= hi")
+    for key in ("late_window", "tail_window"):
+        win, h = cfg["manoeuvre"][key], cfg["sim"]["horizon"]
+        if win[1] > h:
+            raise config.ConfigError(f"manoeuvre.{key} = {win} s must end within "
+                                     f"sim.horizon = {h:g} s: allowed [0, {h:g}] s")
+    if any(len(q) != 2 for q in cfg["sweep"]["Q_diags"]):
+        raise config.ConfigError(f"sweep.Q_diags = {cfg['sweep']['Q_diags']} must be a list "
+                                 f"of [q_beta, q_r] pairs")
 
 
 def n_units(cfg) -> int:
@@ -304,7 +351,7 @@ def _window_metrics(t, z, names, window, tail=(8.0, 10.0)):
         "tail_rms_yaw_rate_error_deg_s": np.sqrt(np.mean(e[..., tl] ** 2, -1)) * DEG,
         "peak_side_slip_deg": np.max(np.abs(z[..., i["side_slip"]]), -1) * DEG,
         "peak_steer_afs_deg": np.max(np.abs(z[..., i["steer_afs"]]), -1) * DEG,
-        # the same in SI under RESULTS.md's names (rad/s, rad), for outside tools
+        # the same in SI under the results.json metric names (rad/s, rad), for outside tools
         "rms_yaw_rate_error": np.sqrt(np.mean(e**2, -1)),
         "peak_yaw_rate_error": np.max(np.abs(e), -1),
         "peak_side_slip": np.max(np.abs(z[..., i["side_slip"]]), -1),
@@ -332,7 +379,7 @@ def _nl_runner(cfg, tyre):
         res = simulate(plant, ctrl, w, x0=lateral.initial_state(params["vx"],
                                                                   params["vx"].shape),
                        input_delay=delays.PerSample(tau, max_seconds=max_delay),
-                       save_every=se, divergence_bound=1e3)
+                       delay_rounding="nearest", save_every=se, divergence_bound=1e3)
         return res.z, res.diverged
 
     return run

@@ -1,7 +1,7 @@
 """Passive response of every preset to its paper's road (or steering) input.
 
 One entry per preset under ``cases``, each shaped like a single experiment's results
-(``RESULTS.md``): the plant, the one design ``passive``, and one scenario with its fully
+(schema in ``docs/results.md``): the plant, the one design ``passive``, and one scenario with its fully
 described disturbance and the RMS / peak metrics.
 """
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import common
+from experiments import common, config
 from jaxsusp import controllers, metrics, presets, roads
 from jaxsusp.simulate import simulate
 
@@ -39,6 +39,31 @@ def default_config(quick: bool) -> dict:
         "plant": {k: None for k in params},  # None: the preset's own value
         "road": {"speed": None},  # m/s; None: the paper's speed
     }
+
+
+# plant.* are None (the preset's own value); their ranges come from config.BY_NAME
+CONFIG_SPEC = {}
+
+
+def validate_config(cfg: dict) -> None:
+    """A bump at or after the shortest record, or a step too coarse for it, would leave the
+    bump metrics 0 (or meaningless) for every preset."""
+    bump_h = min(HORIZON[kind] for kind, _ in CASES.values() if kind == "bump")
+    config.check_before(cfg, "sim.bump_start", bump_h)
+    config.check_steps(cfg, "sim.dt", min(HORIZON.values()))
+    speed = cfg["road"]["speed"]
+    if speed is not None:  # the half car's rear wheel meets the bump (a + b) / v later
+        for name, (kind, _) in CASES.items():
+            params = {**presets.PRESETS[name].params,
+                      **{k: v for k, v in cfg["plant"].items() if v is not None}}
+            if kind == "bump" and "a" in presets.PRESETS[name].params:
+                rear = cfg["sim"]["bump_start"] + (params["a"] + params["b"]) / speed
+                if rear >= HORIZON[kind]:
+                    v_min = (params["a"] + params["b"]) / (HORIZON[kind] - cfg["sim"]["bump_start"])
+                    raise config.ConfigError(
+                        f"road.speed = {speed:g} m/s: the {name} rear wheel meets the bump at "
+                        f"{rear:g} s, after the {HORIZON[kind]:g} s record; allowed "
+                        f"road.speed > {v_min:g} m/s")
 
 
 def _disturbance(kind, ref, plant_params, cfg, t):

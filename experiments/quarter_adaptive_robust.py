@@ -1,8 +1,8 @@
 """Seed 003: model-reaching adaptive (Zuo) and adaptive-robust (Burkan) control of a quarter car.
 
-Burkan, Ozguney, Ozbek, JVE 19(8) 2017; spec: ``shared/spec/003_quarter_adaptive_robust.md``.
+Burkan, Ozguney, Ozbek, JVE 19(8) 2017; the laws as rebuilt in :mod:`jaxsusp.controllers` (see docs/reproduction.md).
 
-What runs (every number lands in ``results.json``, ``RESULTS.md`` schema):
+What runs (every number lands in ``results.json``, schema in ``docs/results.md``):
 
 1. **Nominal scenario**: Table 1 plant (ms = 253 kg) driven by the calibrated road
    ``0.05 sin(2 pi 1.4 t)`` m for 10 s; the laws use the Table 2 nominal ``a0`` (ms = 303 kg).
@@ -36,13 +36,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import common
+from experiments import common, config
 from jaxsusp import controllers, discretize, metrics, plants, presets, roads
 from jaxsusp.simulate import simulate
 
 NAME = "quarter_adaptive_robust"
-PAPER = ("Burkan, Ozguney, Ozbek (JVE 19(8), 2017, doi 10.21595/jve.2017.18429), "
-         "seeds/003_37cf4014766be37e.txt")
+PAPER = ("Burkan, Ozguney, Ozbek, \"Model reaching adaptive-robust control law for vibration "
+         "isolation systems with parametric uncertainty\", Journal of Vibroengineering 19(8), "
+         "2017, doi 10.21595/jve.2017.18429")
 
 TRUE = dict(presets.PRESETS["quarter_burkan2017"].params)
 NOMINAL = dict(presets.PRESETS["quarter_burkan2017_nominal"].params)
@@ -82,6 +83,37 @@ def default_config(quick: bool) -> dict:
                   "amplitude": 1e-3, "ramp": 2.0},
         "hinf": {"enabled": True, "rho": 1.0, "u_max": 2000.0},
     }
+
+
+CONFIG_SPEC = {
+    "sim.divergence_bound": config.S("(0, 1e6]", "m or m/s", "divergence bound"),
+    "gains.K_D": config.S("(0, 1e7]", "N s/m", "feedback gain"),
+    "gains.Gamma": config.S("(0, 1e9]", "", "adaptation gain"),
+    "gains.C_t": config.S("(0, 1e4]", "1/s", "gain"),
+    "gains.K_t": config.S("(0, 1e6]", "1/s^2", "gain"),
+    "gains.alpha": config.S("[-1e6, 0)", "", "gain (alpha < 0)"),
+    "gains.beta": config.S("(0, 1e6]", "", "gain"),
+    "gains.gamma": config.S("(0, 1e6]", "", "gain"),
+    "gains.robust": config.S(what="robust term", choices=("saturated", "smooth")),
+    "sweep.f_max": config.S("(0, 1e4]", "Hz", "frequency"),
+    "hinf.rho": config.S("(0, 1e6]", "", "LMI bound"),
+}
+
+
+def validate_config(cfg: dict) -> None:
+    """Steps and windows inside their records."""
+    sc = cfg["sim"]
+    config.check_steps(cfg, "sim.dt", "sim.horizon")
+    config.check_steps(cfg, "mc.dt", "mc.horizon")
+    config.check_order(cfg, "sim.dt", "sim.save_dt", strict=False)
+    config.check_steps(cfg, "sim.save_dt", "sim.horizon")
+    config.check_steps(cfg, "sim.dt", "convergence.horizon")
+    config.check_order(cfg, "sweep.f_min", "sweep.f_max")
+    config.check_before(cfg, "sweep.ramp", "sim.horizon")
+    ratio = sc["save_dt"] / sc["dt"]
+    if abs(ratio - round(ratio)) > 1e-9 * ratio:
+        raise config.ConfigError(f"sim.save_dt = {sc['save_dt']:g} s must be a whole number "
+                                 f"of sim.dt = {sc['dt']:g} s")
 
 
 def n_units(cfg) -> int:
@@ -540,7 +572,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     xt = np.asarray(xt)
     targeted = {"peak_sprung_disp": float(np.max(np.abs(xt))),
                 "model": f"x'' + {g['C_t']} x' + {g['K_t']} (x - x_r) = 0, base = road x_r "
-                         "(spec/003 [A]), first-order hold of the sampled road"}
+                         "(assumed), first-order hold of the sampled road"}
     # corner: what happened before the divergence flag froze the sample
     for name, r in sims.items():
         m = corner_m[name]
@@ -699,8 +731,10 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
         r = simulate(pb, ctrl, wm, dt=dtm, divergence_bound=bound)
         sm = {k: np.asarray(v) for k, v in metrics.summary(r).items()}
         div = sm["diverged"]
-        ok = ~div
-        st = {"fraction_diverged": float(div.mean()), "n_diverged": int(div.sum())}
+        # slow growth inside the horizon counts too (the growth-rate test): never averaged
+        ok = ~sm["unstable"]
+        st = {"fraction_diverged": float(div.mean()), "n_diverged": int(div.sum()),
+              "fraction_unstable": float(1.0 - ok.mean()), "n_unstable": int((~ok).sum())}
         if name in laws:
             st["diverged_given_linear_unstable"] = (float(div[lin_unstable].mean())
                                                     if lin_unstable.any() else None)
@@ -735,6 +769,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                    "ks": {"uniform": list(BOX["ks"])}, "cs": {"uniform": list(BOX["cs"])}},
                   _sine_desc(cfg),
                   {name: {"fraction_diverged": st["fraction_diverged"],
+                          "fraction_unstable": st["fraction_unstable"],
                           **{f"{k}_{q}": (st[k][q] if st[k] else None)
                              for k in ("peak_force", "peak_defl", "rms_body_acc")
                              for q in ("median", "p95", "max")}}
@@ -844,6 +879,6 @@ def summary_rows(res: dict) -> list[dict]:
                          "diverged": m.get("diverged")})
     for d, st in res.get("montecarlo", {}).get("designs", {}).items():
         rows.append({"experiment": NAME, "case": "montecarlo", "design": d,
-                     "scenario": "box", "metric": "fraction_diverged",
-                     "value": st["fraction_diverged"]})
+                     "scenario": "box", "metric": "fraction_unstable",
+                     "value": st["fraction_unstable"]})
     return rows

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import common
+from experiments import common, config
 from jaxsusp import controllers, delays, metrics, presets, roads
 from jaxsusp.simulate import simulate
 from synthesis import analysis
@@ -44,12 +44,14 @@ from synthesis import nonfragile as nf
 NAME = "quarter_it2_nonfragile"
 DESIGN_CACHE = Path(__file__).resolve().parent / "data" / "seed001_designs.json"
 CACHE_FORMAT = "quarter_it2_nonfragile.design_cache/1"
-PAPER = "Non-fragile IT-2 fuzzy output feedback with network delay, seeds/001_0486c35b4b89ece0.txt"
+PAPER = ("\"Non-fragile robust output feedback control of uncertain active suspension systems "
+         "with stochastic network-induced delay\" (IT-2 T-S fuzzy quarter car, Bernoulli "
+         "network delay)")
 PRESET = "quarter_it2_nonfragile"
 ROWS = list(nf.Y_ROWS)
 # names of the quarter car's states (plants.quarter_car), for results.json's `measured`
 STATE_NAMES = ("defl", "body_vel", "tyre_defl", "wheel_vel")
-PAPER_GAINS = {  # spec/001 "Reported numbers" (Case 1)
+PAPER_GAINS = {  # gains printed in the paper (Case 1)
     "paper_K": ("output_feedback", 1e4 * np.array([[-1.2089, -4.1497, -0.0079]])),
     "paper_K1": ("output_feedback", 2500 * np.array([[5.2122, -0.6415, -0.2503]])),
     "paper_K2": ("state_feedback", 1e4 * np.array([[1.7417, 0.5445, 0.0399, -0.0314]])),
@@ -101,6 +103,32 @@ def default_config(quick: bool) -> dict:
         # Table 7 rig with the eq.-36 sine road (roads.PAPER_SINES), Table 8 gains and K3
         "rig": {"horizon": 3.0},
     }
+
+
+CONFIG_SPEC = {
+    "delay.beta": config.S("[0, 1]", "", "probability of the short delay"),
+    "delay.betas": config.S("[0, 1]", "", "probability of the short delay", nonempty=True),
+    "design.he": config.S("[0, 1)", "", "relative gain uncertainty"),
+    "design.du_max": config.S("(0, 1e6]", "N", "control increment bound"),
+    "design_source": config.S(what="design source", choices=("cache", "solve", "none")),
+    "design_cache": config.S(what="path of the design cache"),
+    "delay_sweep_s": config.S("[0, 10]", "s", "delay", nonempty=True),
+}
+
+
+def validate_config(cfg: dict) -> None:
+    """Delays and the bump inside the record: a delay >= the horizon never lets the control
+    act, so every design would read as passive."""
+    config.check_steps(cfg, "sim.dt", "sim.horizon")
+    config.check_steps(cfg, "sim.dt", "rig.horizon")
+    config.check_before(cfg, "sim.bump_start", "sim.horizon")
+    config.check_order(cfg, "delay.phi_l", "delay.phi_u", strict=False)
+    for key in ("delay.phi_u", "design.tau", "freq.delay", "delay_sweep_s"):
+        config.check_before(cfg, key, "sim.horizon")
+    if cfg["design_source"] == "cache" and not Path(cfg["design_cache"]).is_file():
+        raise config.ConfigError(f"design_cache = {cfg['design_cache']!r} is not a file "
+                                 f"(design_source = 'cache'); give the cache's path or "
+                                 f"design_source=solve")
 
 
 def n_units(cfg) -> int:
@@ -232,7 +260,8 @@ def _bump(cfg):
 def _mc_summary(plant, ctrl, w, key, *, dt, proc):
     # one compilation per plant batch, controller structure and batch size: the 35 Monte-
     # Carlo calls of a run re-trace otherwise (about 0.6 s each)
-    return metrics.summary(simulate(plant, ctrl, w, dt=dt, input_delay=proc, key=key))
+    return metrics.summary(simulate(plant, ctrl, w, dt=dt, input_delay=proc, key=key,
+                                    delay_rounding="nearest"))
 
 
 def _mc_metrics(plant, ctrl, w, cfg, key, beta, batch):
@@ -345,6 +374,7 @@ def _bump_case_figures(plant0, designs, w, cfg, proc, out_dir) -> list[dict]:
         for name, (structure, K) in show.items():
             r = simulate(plant0, _controller(structure, (1.0 + he) * np.asarray(K)),
                          jnp.asarray(w), dt=cfg["sim"]["dt"], input_delay=proc,
+                         delay_rounding="nearest",
                          key=jax.random.PRNGKey(7), save_every=1)
             traces[case, name] = (np.asarray(r.t), np.asarray(r.z))
     for fig_no, o, yl in (("Fig. 7", "body_acc", "body acc. [m/s$^2$]"),
@@ -529,7 +559,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                      "horizon": cfg["sim"]["horizon"], "plant_params": p0, "delay": delay_desc,
                      "gain_factor": 1.0 + he, "u_max": None, "actuator_effectiveness": 1.0,
                      "metrics": mets})
-    # --- deterministic worst delay phi_u (spec item (b)), our designs, Case 1
+    # --- deterministic worst delay phi_u (the paper's delay upper bound), our designs, Case 1
     if ours:
         mets = {"passive": pm}
         for name in ours:
@@ -616,7 +646,8 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     show.update({k: v for k, v in designs.items() if k in ("paper_K1", "ours_of", "ours_sf")})  # stable ones; K, K2 diverge
     for i, (name, (structure, K)) in enumerate(show.items()):
         r = simulate(plant0, _controller(structure, K), jnp.asarray(w), dt=cfg["sim"]["dt"],
-                     input_delay=proc, key=jax.random.PRNGKey(7), save_every=1)
+                     input_delay=proc, key=jax.random.PRNGKey(7), save_every=1,
+                     delay_rounding="nearest")
         z = np.asarray(r.z)
         ax[0].plot(np.asarray(r.t), z[:, 0], label=name, color=f"C{i}")
         ax[1].plot(np.asarray(r.t), z[:, 3], label=name, color=f"C{i}")
@@ -635,6 +666,7 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                                                 **RIG_GAINS}.items()):
         r = simulate(presets.build(RIG_PRESET), _controller(structure, K),
                      jnp.asarray(rig_sig["w"]), dt=cfg["sim"]["dt"], input_delay=proc,
+                     delay_rounding="nearest",
                      key=jax.random.PRNGKey(7), save_every=1)
         ax.plot(np.asarray(r.t), np.asarray(r.z)[:, 0], label=name, color=f"C{i}", lw=0.8)
     ax.set_xlabel("time [s]")

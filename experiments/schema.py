@@ -1,8 +1,9 @@
-"""Check a results dict against ``/work/shared/RESULTS.md`` before it is written.
+"""Check a results dict against the results.json schema documented in ``docs/results.md``
+before it is written.
 
 Outside tools re-read every ``results.json`` to re-verify gains, certified bounds and metrics,
 so a missing or ambiguous field is a bug. :func:`validate` returns human-readable problems
-(empty list = valid). It is strict on what RESULTS.md requires and lenient on extra keys.
+(empty list = valid). It is strict on what that schema requires and lenient on extra keys.
 
 Multi-case experiments (a ``cases`` list, e.g. ``passive``, ``tune_vs_lmi``) have each case
 checked like a single experiment; the wrapper then only needs the top-level keys.
@@ -19,7 +20,7 @@ TOP_KEYS = ("experiment", "paper", "quick", "seed", "versions", "plant", "design
             "scenarios", "reported", "figures")
 DESIGN_KEYS = ("name", "structure", "gain", "rule_gains", "certified", "verified")
 SCENARIO_KEYS = ("name", "disturbance", "dt", "horizon", "plant_params", "delay")
-# (states, inputs) of each plant constructor, in SPEC.md's orderings; used when the results
+# (states, inputs) of each plant constructor, in :mod:`jaxsusp.plants`' orderings; used when the results
 # do not list ``plant.state_names`` themselves
 PLANT_SIZES = {"quarter_car": (4, 1), "half_car": (8, 2), "damper_motor_quarter_car": (6, 1),
                "bicycle_lateral": (2, 1)}
@@ -76,7 +77,7 @@ def _is_fault_design(d: dict) -> bool:
             or any("fault" in k or "effectiveness" in k for k in cert))
 
 
-# operating points that RESULTS.md puts in `certified` without their being bounds
+# operating points that the schema puts in `certified` without their being bounds
 _NOT_BOUNDS = ("vx",)
 
 
@@ -330,7 +331,7 @@ def _validate_one(res: dict, out_dir, prefix: str) -> list[str]:
 
 
 def validate(res: dict, out_dir: str | Path | None = None) -> list[str]:
-    """Problems of ``res`` against RESULTS.md (empty list = valid).
+    """Problems of ``res`` against the schema of ``docs/results.md`` (empty list = valid).
 
     ``out_dir``: the folder ``results.json`` is (to be) written in; when given, every name in
     ``figures`` must be a file there. ``res`` is checked as it will be written

@@ -1,6 +1,6 @@
 """``results/summary.md``: one report over every experiment's ``results.json``.
 
-Everything here is read back from the results files (RESULTS.md schema), so the summary can
+Everything here is read back from the results files (schema in docs/results.md), so the summary can
 never disagree with them. Sections: designs (certified bound, verified bound, the paper's
 number), hard constraints (worst peak ratio over every scenario a design ran), the
 experiments' own key metrics, and a figure index.

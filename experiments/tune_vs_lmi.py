@@ -26,7 +26,7 @@ For each seed with an LMI state-feedback design (``cfg["seeds"]``, experiment id
    bump, checked against central differences.
 
 ``results.json``: ``cases`` holds one entry per seed shaped like a single experiment's
-results (RESULTS.md).
+results (schema in ``docs/results.md``).
 """
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import common
+from experiments import common, config
 from jaxsusp import controllers as ctl
 from jaxsusp import metrics, presets, roads, tune
 from jaxsusp import montecarlo as mc
@@ -53,7 +53,7 @@ PAPER = ("gradient refinement (optax, augmented Lagrangian) of the LMI designs o
 SEEDS = {
     "iwm_reliable_fuzzy": {
         "seed_id": "002", "preset": "iwm_shao2016", "lmi": "conventional_hinf",
-        "paper": "Shao, Naghdy, Du (MSSP 2016), seeds/002",
+        "paper": "Shao, Naghdy, Du (MSSP 2016), seed 002",
         "ms": [238.0, 442.0], "delay": [0.0, 0.005],
         "bump": {"height": [0.03, 0.06], "length": 2.0, "speed": [5.0, 8.0]},
         "roads": [["B", [10.0, 25.0]], ["C", [5.0, 10.0]]],
@@ -63,7 +63,7 @@ SEEDS = {
     },
     "halfcar_mixed_delay": {
         "seed_id": "000", "preset": "halfcar_liu2020", "lmi": "rsfc_ccl",
-        "paper": "Liu, Pang, Yao (Processes 2020), seeds/000",
+        "paper": "Liu, Pang, Yao (Processes 2020), seed 000",
         "ms": [500 / 1.1, 500 / 0.9], "delay": [0.0, 0.02],
         "bump": {"height": [0.03, 0.06], "length": 5.0, "speed": [8.0, 12.0]},
         "roads": [["B", [10.0, 20.0]], ["C", [5.0, 10.0]]],
@@ -78,7 +78,7 @@ SEEDS = {
     # Fig. 8, also the u_max of quarter_adaptive_robust's H-inf design)
     "quarter_adaptive_robust": {
         "seed_id": "003", "preset": "quarter_burkan2017", "lmi": "hinf",
-        "paper": "Burkan, Ozguney, Ozbek (JVE 2017), seeds/003",
+        "paper": "Burkan, Ozguney, Ozbek (JVE 2017), seed 003",
         "box": {k: list(v) for k, v in presets.RANGES["quarter_burkan2017"].items()},
         "delay": None, "u_max": 2000.0,
         # the paper's road 0.05 sin(2 pi 1.4 t) (roads.PAPER_SINES); held-out samples draw
@@ -98,7 +98,8 @@ SEEDS = {
 # covers) and one Bernoulli two-interval delay history per sample (beta = 0.8, 35/95 ms).
 SEEDS["quarter_it2_nonfragile"] = {
     "seed_id": "001", "preset": "quarter_it2_nonfragile", "lmi": "ours_of",
-    "paper": "IT-2 fuzzy non-fragile output feedback, network delay, seeds/001",
+    "paper": "Non-fragile robust output feedback control of uncertain active suspension "
+             "systems with stochastic network-induced delay (IT-2 fuzzy), seed 001",
     "structure": "output_feedback", "rows": [0, 1, 3],
     "measured": [1, 4, 5],  # output names of the rows' states: defl, body_vel, wheel_vel
     # the certified gain is small (|K| ~ 100): steps relative to it need a larger rate to
@@ -123,7 +124,7 @@ SEEDS["quarter_it2_nonfragile"] = {
 # (no values in the paper: the usual active-front-steering authority and a linear-tyre range).
 SEEDS["lateral_guaranteed_cost"] = {
     "seed_id": "004", "preset": None, "lmi": "rgcsc_100kmh_R1000",
-    "paper": "Jin, Yin, Bian, Li (ACC 2015), seeds/004",
+    "paper": "Jin, Yin, Bian, Li (ACC 2015), seed 004",
     "metric": "yaw_rate_error", "structure": "output_feedback", "rows": [0, 1], "n_states": 3,
     "measured": [0, 1], "speed_kmh": 100.0, "R": 1000.0,
     "sampling": {"ne": [-1.0, 1.0], "input_delay": [0.0, 0.06], "sw_deg": [20.0, 40.0],
@@ -183,6 +184,27 @@ def default_config(quick: bool) -> dict:
         "sensitivity": {"seed": "iwm_reliable_fuzzy", "n_points": 3 if quick else 9,
                         "horizon": 1.0 if quick else 3.0, "fd_h_tau": 1e-4, "fd_h_ms": 0.5},
     }
+
+
+def _seeds(v):
+    out = resolve_seeds(v)
+    if not out:
+        raise ValueError("no seed given")
+    return out
+
+
+CONFIG_SPEC = {
+    "seeds": config.S(what=f"seed experiment names or ids, from {sorted(SEEDS)}", check=_seeds),
+    "sensitivity.seed": config.S(what="seed experiment", choices=tuple(SEEDS)),
+    "design.halfcar_gamma": config.S("(0, 1e6]", "", "H-infinity level"),
+    "opt.lr": config.S("(0, 10]", "", "learning rate"),  # BY_NAME's lr is an axle distance
+}
+
+
+def validate_config(cfg: dict) -> None:
+    """Every record long enough for the step."""
+    for h in ("train.horizon", "test.horizon", "sensitivity.horizon"):
+        config.check_steps(cfg, "sim.dt", h)
 
 
 def n_units(cfg) -> int:
@@ -651,7 +673,7 @@ def _test_metrics(controller, batch, names, constraints, cfg, metric="body_acc")
             out[f"rms_{o}_max"] = float(x.max()) if x.size else math.nan
     rat = {o: m[f"peak_{o}_ratio"] for o in constraints}
     cs = mc.constraint_stats(rat, div)
-    for o, v in cs["per_constraint"].items():  # worst over the batch, flat (RESULTS.md)
+    for o, v in cs["per_constraint"].items():  # worst over the batch, flat (docs/results.md)
         out[f"peak_{o}_ratio_max"] = v["worst_ratio"]
     out["fraction_violating_any"] = 1.0 - cs["fraction_satisfied"]
     out["worst_ratio"] = cs["worst_ratio"]
@@ -884,7 +906,7 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
                                                            "scales": scales},
                                 "constraints": sd["constraints"], "margin": obj.margin,
                                 "settings": dict(oc)}}
-    if sd["preset"] is None:  # the speed the gain is for (RESULTS.md: lateral designs)
+    if sd["preset"] is None:  # the speed the gain is for (docs/results.md: lateral designs)
         ref_entry["certified"] = {"vx": sd["speed_kmh"] / 3.6}
     out["designs"] = [{"name": "passive", "structure": "passive", "gain": None,
                        "rule_gains": None, "certified": {}, "verified": {}, "solver": None},

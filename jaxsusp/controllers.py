@@ -24,6 +24,66 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxsusp._checks import check_range, is_concrete
+
+
+def _given(v) -> bool:
+    """Whether a field holds a user's concrete value worth validating.
+
+    JAX rebuilds pytrees with placeholders (``None``, ``object()``, integer ``in_axes``
+    specs, tracers, shape structs); those must pass through the constructor untouched.
+    """
+    return isinstance(v, (np.ndarray, jax.Array, list, tuple, float, np.floating)) and \
+        is_concrete(v)
+
+
+def _check_gain_array(name: str, value, min_ndim: int, what: str) -> None:
+    """Rank and finiteness of a concrete gain (units: N or rad per state unit)."""
+    if not _given(value):
+        return
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a real array {what}, got {type(value).__name__}") \
+            from None
+    if a.ndim < min_ndim:
+        raise ValueError(f"{name} must be {what} (at least {min_ndim}-D), got shape {a.shape}")
+    if a.size == 0:
+        raise ValueError(f"{name} must not be empty, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        i = np.unravel_index(int(np.argmax(~np.isfinite(a))), a.shape)
+        raise ValueError(f"{name} has a non-finite entry {float(a[i])!r} at index "
+                         f"{tuple(int(j) for j in i)}; every gain must be finite (SI units)")
+
+
+def _check_rows(rows, width=None) -> None:
+    """Measured rows: non-negative distinct Python ints, one per column of the gain."""
+    if rows is None:
+        return
+    if isinstance(rows, (int, np.integer)) or not isinstance(rows, (tuple, list)):
+        raise TypeError(f"rows must be a tuple of state indices (ints >= 0), got {rows!r}")
+    for r in rows:
+        if isinstance(r, (bool, np.bool_)) or not isinstance(r, (int, np.integer)):
+            raise TypeError(f"rows must hold ints (state indices), got {r!r} in {rows!r}")
+        if r < 0:
+            # a negative index would silently wrap to a state counted from the end
+            raise ValueError(f"rows = {tuple(rows)} holds {r} < 0; state indices must be >= 0")
+    if not rows:
+        raise ValueError("rows must name at least one measured state")
+    if len(set(int(r) for r in rows)) != len(rows):
+        raise ValueError(f"rows = {tuple(rows)} repeats a state index; name each state once")
+    if width is not None and width != len(rows):
+        raise ValueError(f"the gain has {width} columns but rows = {tuple(rows)} names "
+                         f"{len(rows)} measured states; they must agree")
+
+
+def _check_rows_fit(rows, y) -> None:
+    """Row indices against the measured state (static shapes: valid under ``jit``)."""
+    if rows is not None and max(rows) >= y.shape[0]:
+        # out-of-range gathers are clamped by XLA: a wrong state, not an error, otherwise
+        raise ValueError(f"rows = {tuple(rows)} reaches state {max(rows)} but the plant "
+                         f"has {y.shape[0]} states (indices 0..{y.shape[0] - 1})")
+
 
 def _pytree(cls):
     fields = [f.name for f in dataclasses.fields(cls)]
@@ -110,6 +170,10 @@ class Passive:
     def step(self, state, y, t):
         return state, jnp.zeros((self.n_inputs, y.shape[-1]), y.dtype)
 
+    def state_gain(self, n_states: int):
+        """The loop is linear: ``u = 0 x``, ``(m, n)``."""
+        return jnp.zeros((self.n_inputs, n_states))
+
 
 @_pytree
 @dataclasses.dataclass(frozen=True)
@@ -119,11 +183,18 @@ class StateFeedback:
     K: jax.Array
     event_ndims: ClassVar[dict] = {"K": 2}
 
+    def __post_init__(self):
+        _check_gain_array("K", self.K, 2, "an (m, n) gain matrix or S + (m, n)")
+
     def init(self, n_batch):
         return ()
 
     def step(self, state, y, t):
         return state, matvec(self.K, y)
+
+    def state_gain(self, n_states: int):
+        """Equivalent gain on the full state, ``S + (m, n)`` (used to decide stability)."""
+        return jnp.asarray(self.K)
 
 
 @_pytree
@@ -135,11 +206,23 @@ class OutputFeedback:
     rows: tuple[int, ...] = static()
     event_ndims: ClassVar[dict] = {"K": 2}
 
+    def __post_init__(self):
+        _check_gain_array("K", self.K, 2, "an (m, len(rows)) gain matrix or S + (m, len(rows))")
+        # the column count is only known before batch_last moves the batch axes to the end
+        width = np.shape(self.K)[-1] if _given(self.K) and np.ndim(self.K) == 2 else None
+        _check_rows(self.rows, width)
+
     def init(self, n_batch):
         return ()
 
     def step(self, state, y, t):
+        _check_rows_fit(self.rows, y)
         return state, matvec(self.K, y[jnp.asarray(self.rows)])
+
+    def state_gain(self, n_states: int):
+        """Equivalent gain on the full state, ``S + (m, n)``: ``K`` in the measured columns."""
+        K = jnp.asarray(self.K)
+        return _scatter_columns(K, self.rows, n_states)
 
 
 @_pytree
@@ -164,10 +247,31 @@ class FuzzyStateFeedback:
     rows: tuple[int, ...] | None = static(None)
     event_ndims: ClassVar[dict] = {"rule_gains": 3, "premise": 0}
 
+    def __post_init__(self):
+        _check_gain_array("rule_gains", self.rule_gains, 3,
+                          "an (r, m, n) stack of rule gains or S + (r, m, n)")
+        width = (np.shape(self.rule_gains)[-1]
+                 if _given(self.rule_gains) and np.ndim(self.rule_gains) == 3 else None)
+        _check_rows(self.rows, None if self.rows is None else width)
+        if self.grades is not None and not callable(self.grades):
+            raise TypeError(f"grades must be a callable premise -> (r,) + premise.shape "
+                            f"membership grades, got {type(self.grades).__name__}")
+        if self.premise_from_state is not None and not callable(self.premise_from_state):
+            raise TypeError("premise_from_state must be a callable (y, t) -> (B,), got "
+                            f"{type(self.premise_from_state).__name__}")
+        if _given(self.premise):
+            check_range("premise", self.premise)
+
     def init(self, n_batch):
         return ()
 
     def step(self, state, y, t):
+        if self.grades is None:
+            raise ValueError("FuzzyStateFeedback needs grades (e.g. linear_grades(lo, hi))")
+        if self.premise is None and self.premise_from_state is None:
+            raise ValueError("FuzzyStateFeedback needs a premise (a plant parameter per "
+                             "sample) or premise_from_state (a measured premise)")
+        _check_rows_fit(self.rows, y)
         if self.premise_from_state is not None:
             xi = self.premise_from_state(y, t)
         else:
@@ -180,6 +284,21 @@ class FuzzyStateFeedback:
         else:
             uj = jnp.sum(Kj * yy[None, None], axis=2)
         return state, jnp.sum(g[:, None, :] * uj, axis=0)
+
+    def state_gain(self, n_states: int):
+        """Blended gain ``sum_j g_j K_j`` on the full state, ``S + (m, n)``, when the premise
+        is a plant parameter (the loop is then linear); ``None`` for a measured premise."""
+        if self.premise_from_state is not None:
+            return None
+        g = jnp.moveaxis(jnp.asarray(self.grades(jnp.asarray(self.premise))), 0, -1)
+        K = jnp.sum(g[..., :, None, None] * jnp.asarray(self.rule_gains), axis=-3)
+        return K if self.rows is None else _scatter_columns(K, self.rows, n_states)
+
+
+def _scatter_columns(K, rows, n_states):
+    """``S + (m, len(rows))`` -> ``S + (m, n_states)`` with zeros in the unmeasured columns."""
+    full = jnp.zeros(K.shape[:-1] + (n_states,), K.dtype)
+    return full.at[..., jnp.asarray(rows)].set(K)
 
 
 def linear_grades(lo, hi):
@@ -245,13 +364,11 @@ class Actuator:
 def actuator(u_max=math.inf, effectiveness=1.0) -> Actuator:
     """Validated :class:`Actuator`: ``u_max > 0`` (may be ``inf``), ``effectiveness`` in
     ``[0, 1]``, neither NaN."""
+    check_range("u_max", u_max, lo=0.0, unit="N or rad", allow_inf=True,
+                why="inf: no saturation")
+    check_range("effectiveness", effectiveness, lo=0.0, lo_open=False, hi=1.0, unit="-",
+                why="1 is a healthy actuator, 0.1 a 90 % loss")
     um, eff = jnp.asarray(u_max, dtype=float), jnp.asarray(effectiveness, dtype=float)
-    if not isinstance(um, jax.core.Tracer) and (jnp.any(jnp.isnan(um)) or jnp.any(um <= 0)):
-        raise ValueError(f"u_max must be > 0 (N or rad, inf allowed), got {u_max!r}")
-    if not isinstance(eff, jax.core.Tracer) and (
-        jnp.any(jnp.isnan(eff)) or jnp.any(eff < 0) or jnp.any(eff > 1)
-    ):
-        raise ValueError(f"effectiveness must be in [0, 1], got {effectiveness!r}")
     return Actuator(um, eff)
 
 
@@ -261,8 +378,9 @@ def actuator(u_max=math.inf, effectiveness=1.0) -> Actuator:
 # Quarter car, state x = [x2 - x1, x2', x1 - x_r, x1'] (``plants.quarter_car``; x2 the sprung
 # and x1 the unsprung absolute displacement). The laws use only what a suspension can
 # measure: the gap x2 - x1 = x[0], the body's absolute velocity x2' = x[1] (geophone) and the
-# relative velocity x2' - x1' = x[1] - x[3]. The isolator's "base" x0 of spec/003 is the
-# wheel x1, so the target is skyhook damping to the inertial frame plus a spring to the wheel.
+# relative velocity x2' - x1' = x[1] - x[3]. The isolator's "base" x0 of the paper's target
+# model is the wheel x1 (our reading, see docs/reproduction.md), so the target is skyhook
+# damping to the inertial frame plus a spring to the wheel.
 
 
 def robust_bound(a_lo, a_hi, a0):
@@ -355,7 +473,7 @@ def _filter_step(C_t, K_t, zeta, rel, dt):
 class SkyhookTarget:
     """Target dynamics of the model-reaching laws, ``x'' + C_t x' + K_t (x - x0) = 0``.
 
-    Unit target mass (spec/003, Eqs. 2-3): ``C_t`` [1/s] is the skyhook damping and ``K_t``
+    Unit target mass (Burkan et al., Eqs. 2-3): ``C_t`` [1/s] is the skyhook damping and ``K_t``
     [1/s^2] the stiffness to the base ``x0`` per unit mass. The laws drive the sprung mass
     onto this model (``s = 0``); :meth:`response` computes the "targeted dynamics" curves.
 
@@ -408,7 +526,7 @@ class SkyhookTarget:
 @_pytree
 @dataclasses.dataclass(frozen=True)
 class ModelReachingAdaptive:
-    """Zuo-Slotine-Nayfeh model-reaching adaptive law (spec/003 section 2, Burkan Eqs. 1-16).
+    """Zuo-Slotine-Nayfeh model-reaching adaptive law (Burkan et al., Eqs. 1-16).
 
     Per step (``y`` the plant state ``(4, B)``, measured rows only)::
 
@@ -446,7 +564,7 @@ class ModelReachingAdaptive:
     @classmethod
     def burkan2017(cls, dt, *, a0=(1345.0, 16434.0, 303.0), K_D=5000.0, Gamma=1.0,
                    C_t=1.67, K_t=1.44):
-        """Seed 003's gains (Eq. 40, spec/003 row 7) and Table 2 nominal ``a0``.
+        """Seed 003's gains (Burkan et al., Eq. 40) and Table 2 nominal ``a0``.
 
         ``Gamma``: scalar, ``(3,)`` diagonal or ``(3, 3)`` symmetric positive definite.
         Raises ``ValueError`` naming the parameter when a gain is out of range.
@@ -488,7 +606,7 @@ class ModelReachingAdaptive:
 @_pytree
 @dataclasses.dataclass(frozen=True)
 class AdaptiveRobust:
-    """Burkan's adaptive-robust law (spec/003 section 3, Eqs. 17-36).
+    """Burkan's adaptive-robust law (Burkan et al., Eqs. 17-36).
 
     ``u = Y (a0 + da1 + da2 + da3) - K_D s`` with ``s``, ``Y`` as in
     :class:`ModelReachingAdaptive`, ``a0`` fixed, and with ``w = Y^T s`` ``(3, B)``:
@@ -535,7 +653,7 @@ class AdaptiveRobust:
         """Seed 003's gains (Eq. 40); ``rho`` from Table 3 via :func:`robust_bound` if None.
 
         Ranges (``ValueError`` naming the parameter otherwise): ``K_D, C_t, K_t, rho, eps,
-        eta > 0``; ``alpha < 0 < beta, gamma`` (spec/003 section 3: ``Phi`` is real only for
+        eta > 0``; ``alpha < 0 < beta, gamma`` (``Phi`` is real only for
         ``alpha < 0 < gamma``); ``robust`` in ``{"saturated", "smooth"}``.
         """
         dt = _check_dt(dt)

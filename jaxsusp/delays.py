@@ -98,13 +98,17 @@ def capacity_for(max_delay_steps: float, *, fractional: bool) -> int:
     return int(math.floor(max_delay_steps + 1e-9)) + (2 if fractional else 1)
 
 
-def check_capacity(max_delay_steps: float, capacity: int, *, fractional: bool) -> None:
+def check_capacity(max_delay_steps: float, capacity: int, *, fractional: bool,
+                   name: str = "delay") -> None:
     """Raise before tracing when a delay does not fit the buffer, with the numbers in it."""
+    if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1:
+        raise ValueError(f"delay_capacity must be a positive int (slots), got {capacity!r}")
     need = capacity_for(max_delay_steps, fractional=fractional)
     if need > capacity:
         raise ValueError(
-            f"delay of {max_delay_steps:g} steps needs a ring buffer of {need} slots "
-            f"({'fractional' if fractional else 'integer'} read), but capacity is {capacity}"
+            f"{name} of {max_delay_steps:g} steps needs a ring buffer of {need} slots "
+            f"({'fractional' if fractional else 'integer'} read), but delay_capacity is "
+            f"{capacity}"
         )
 
 
@@ -125,7 +129,26 @@ def _check_seconds(name: str, x) -> None:
         return
     v = np.asarray(x, dtype=float)
     if not np.all(np.isfinite(v)) or np.any(v < 0):
-        raise ValueError(f"{name} must be finite and >= 0 seconds, got {x!r}")
+        bad = v[~(np.isfinite(v) & (v >= 0))].reshape(-1)[0]
+        raise ValueError(f"{name} must be finite and >= 0 seconds, got {float(bad):g} s")
+
+
+def _array(x):
+    """NumPy for concrete values, the JAX array otherwise."""
+    return jnp.asarray(x) if isinstance(x, jax.core.Tracer) else np.asarray(x, dtype=float)
+
+
+def _check_bound(seconds, max_seconds) -> None:
+    """``max_seconds`` sizes the buffer: finite, >= 0 and not below a concrete delay."""
+    if max_seconds is None:
+        return
+    if isinstance(max_seconds, bool) or not np.isfinite(float(max_seconds)) \
+            or float(max_seconds) < 0:
+        raise ValueError(f"max_seconds must be finite and >= 0 s, got {max_seconds!r}")
+    m = None if callable(seconds) else _concrete_max(seconds)
+    if m is not None and m > float(max_seconds):
+        raise ValueError(f"the delay reaches {m:g} s, above max_seconds = {max_seconds:g} s "
+                         "(the bound that sizes the ring buffer)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +161,7 @@ class Fixed:
 
     def __post_init__(self):
         _check_seconds("seconds", self.seconds)
+        _check_bound(self.seconds, self.max_seconds)
 
     def max_delay(self) -> float:
         if self.max_seconds is not None:
@@ -148,7 +172,8 @@ class Fixed:
         return m
 
     def offsets(self, dt, n_steps, batch_shape, key=None):
-        return jnp.asarray(self.seconds) / dt, False
+        # concrete seconds stay NumPy, so the simulator can check them even inside jit
+        return _array(self.seconds) / dt, False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,7 +181,9 @@ class PerSample(Fixed):
     """Time-invariant delay per sample: ``seconds`` of shape ``batch_shape`` [s]."""
 
     def offsets(self, dt, n_steps, batch_shape, key=None):
-        return jnp.broadcast_to(jnp.asarray(self.seconds) / dt, batch_shape), False
+        s = _array(self.seconds)
+        bc = np.broadcast_to if isinstance(s, np.ndarray) else jnp.broadcast_to
+        return bc(s / dt, batch_shape), False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,10 +195,18 @@ class TimeVarying:
     seconds: jax.Array | Callable | None = None
     max_seconds: float | None = None
 
+    def __post_init__(self):
+        if self.seconds is None:
+            raise ValueError("TimeVarying needs seconds: an (n_steps,) or (n_steps,) + "
+                             "batch_shape array [s], or a function of t [s]")
+        if not callable(self.seconds):
+            _check_seconds("seconds", self.seconds)
+        _check_bound(self.seconds, self.max_seconds)
+
     def _values(self, dt, n_steps):
         if callable(self.seconds):
-            return jnp.asarray(self.seconds(jnp.arange(n_steps) * dt))
-        return jnp.asarray(self.seconds)
+            return _array(self.seconds(np.arange(n_steps) * dt))
+        return _array(self.seconds)
 
     def max_delay(self) -> float:
         if self.max_seconds is not None:
@@ -186,10 +221,14 @@ class TimeVarying:
 
     def offsets(self, dt, n_steps, batch_shape, key=None):
         v = self._values(dt, n_steps)
-        if v.shape[0] != n_steps:
-            raise ValueError(f"delay history has {v.shape[0]} steps, simulation has {n_steps}")
+        if v.ndim == 0 or v.shape[0] != n_steps:
+            raise ValueError(f"the delay history (seconds) has shape {v.shape}; it needs "
+                             f"{n_steps} steps on its first axis, one per simulation step")
+        _check_seconds("seconds", v)
+        _check_bound(v, self.max_delay())
         v = v.reshape(v.shape + (1,) * (1 + len(batch_shape) - v.ndim))
-        return jnp.broadcast_to(v / dt, (n_steps,) + tuple(batch_shape)), True
+        bc = np.broadcast_to if isinstance(v, np.ndarray) else jnp.broadcast_to
+        return bc(v / dt, (n_steps,) + tuple(batch_shape)), True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -288,14 +327,26 @@ class MarkovChain:
 DelayProcess = Fixed | PerSample | TimeVarying | BernoulliTwoInterval | MarkovChain
 
 
-def as_process(delay) -> DelayProcess | None:
-    """``None`` or 0 -> no delay; a float -> :class:`Fixed`; an array -> :class:`PerSample`;
-    a process is returned unchanged."""
+def as_process(delay, *, name: str = "delay") -> DelayProcess | None:
+    """``None`` -> no delay; a number [s] (Python, NumPy or JAX scalar) -> :class:`Fixed`;
+    an array of shape ``batch_shape`` [s] -> :class:`PerSample`; a process is returned
+    unchanged. Anything else (a bool, a string, a complex number) raises ``TypeError``
+    naming ``name``."""
     if delay is None:
         return None
     if isinstance(delay, (Fixed, TimeVarying, BernoulliTwoInterval, MarkovChain)):
         return delay
-    arr = jnp.asarray(delay)
+    if isinstance(delay, (bool, np.bool_, str, bytes)):
+        raise TypeError(f"{name} must be seconds (a number or an array) or a delay process, "
+                        f"got {delay!r}")
+    try:
+        arr = jnp.asarray(delay)
+    except TypeError:
+        raise TypeError(f"{name} must be seconds (a number or an array) or a delay process, "
+                        f"got {type(delay).__name__}") from None
+    if not (jnp.issubdtype(arr.dtype, jnp.floating) or jnp.issubdtype(arr.dtype, jnp.integer)):
+        raise TypeError(f"{name} must be real seconds, got dtype {arr.dtype}")
+    _check_seconds(name, delay)
     if arr.ndim == 0:
         return Fixed(delay)
     return PerSample(delay)

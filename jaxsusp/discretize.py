@@ -10,7 +10,9 @@ from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from jaxsusp._checks import check_range, check_step, is_concrete
 from jaxsusp.controllers import matvec
 from jaxsusp.plants import LinearPlant
 
@@ -42,6 +44,15 @@ def _batched_expm(M):
     return E
 
 
+def _check_AB(A, B):
+    """Shapes are static, so they are checked even under ``jit``."""
+    if jnp.ndim(A) < 2 or jnp.shape(A)[-1] != jnp.shape(A)[-2]:
+        raise ValueError(f"A must be square, shape S + (n, n), got shape {jnp.shape(A)}")
+    if jnp.ndim(B) < 2 or jnp.shape(B)[-2] != jnp.shape(A)[-1]:
+        raise ValueError(f"B must have shape S + (n, m) with n = {jnp.shape(A)[-1]} rows "
+                         f"(the states of A), got shape {jnp.shape(B)}")
+
+
 def zoh(A, B, dt):
     """Zero-order-hold discretisation via ``expm`` of the augmented matrix.
 
@@ -54,6 +65,8 @@ def zoh(A, B, dt):
     Returns:
         ``(Phi, Gamma)`` of shapes ``S + (n, n)``, ``S + (n, m)``.
     """
+    _check_AB(A, B)
+    check_range("dt", dt, lo=0.0, unit="s")
     n, m = A.shape[-1], B.shape[-1]
     S = jnp.broadcast_shapes(A.shape[:-2], B.shape[:-2])
     A = jnp.broadcast_to(A, S + A.shape[-2:])
@@ -77,6 +90,8 @@ def foh(A, B, dt):
     Returns:
         ``(Phi, Gamma0, Gamma1)`` of shapes ``S + (n, n)``, ``S + (n, q)``, ``S + (n, q)``.
     """
+    _check_AB(A, B)
+    check_range("dt", dt, lo=0.0, unit="s")
     n, q = A.shape[-1], B.shape[-1]
     S = jnp.broadcast_shapes(A.shape[:-2], B.shape[:-2])
     A = jnp.broadcast_to(A, S + A.shape[-2:])
@@ -117,6 +132,7 @@ class DiscretePlant:
     Gamma_d: jax.Array | None = None
     dt: float = 1e-3
     output_names: tuple[str, ...] = ()
+    bounded: tuple[bool, ...] | None = None
     event_ndims: ClassVar[dict] = {"Phi": 2, "Gamma_u": 2, "Gamma_w": 2, "C_z": 2, "D_zu": 2,
                                    "D_zw": 2, "bounds": 1, "Gamma_w1": 2, "Gamma_d": 2}
 
@@ -138,7 +154,7 @@ jax.tree_util.register_dataclass(
     DiscretePlant,
     data_fields=["Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw", "bounds", "Gamma_w1",
                  "Gamma_d"],
-    meta_fields=["dt", "output_names"],
+    meta_fields=["dt", "output_names", "bounded"],
 )
 
 
@@ -149,11 +165,23 @@ def discretize(plant: LinearPlant, dt: float, *, disturbance_hold: str = "zoh") 
     is held (``disturbance_hold="zoh"``) or interpolated linearly between samples (``"foh"``).
     A state delay ``A_d x(t - tau)`` (``plant.A_d``) is discretised by holding the delayed
     state over the step, ``Gamma_d = int_0^dt e^{A s} ds A_d``.
+
+    ``dt`` is a concrete positive finite scalar [s] (numpy / 0-d JAX scalars accepted; it
+    becomes the static ``DiscretePlant.dt``). Raises ``ValueError`` for a bad ``dt``, an
+    unknown ``disturbance_hold`` or non-finite plant matrices, ``TypeError`` for a bool
+    ``dt`` or a ``plant`` that is not a :class:`~jaxsusp.plants.LinearPlant`.
     """
-    if not (isinstance(dt, (int, float)) and dt > 0):
-        raise ValueError(f"dt must be a positive float in seconds, got {dt!r}")
+    if not all(hasattr(plant, k) for k in ("A", "B_u", "B_w", "A_d", "C_z", "n_inputs")):
+        raise TypeError(f"plant must be a jaxsusp.plants.LinearPlant (from a constructor in "
+                        f"jaxsusp.plants or jaxsusp.presets.build), got {type(plant).__name__}")
+    dt = check_step("dt", dt)
     if disturbance_hold not in ("zoh", "foh"):
         raise ValueError(f"disturbance_hold must be 'zoh' or 'foh', got {disturbance_hold!r}")
+    for name in ("A", "B_u", "B_w", "A_d"):
+        M = getattr(plant, name)
+        if M is not None and is_concrete(M) and not np.all(np.isfinite(np.asarray(M))):
+            raise ValueError(f"plant.{name} has NaN or inf entries; build the plant from finite "
+                             "parameters")
     m = plant.n_inputs
     B = jnp.concatenate([plant.B_u, plant.B_w] + ([plant.A_d] if plant.A_d is not None else []),
                         axis=-1)
@@ -166,4 +194,4 @@ def discretize(plant: LinearPlant, dt: float, *, disturbance_hold: str = "zoh") 
         _, G0, G1 = foh(plant.A, plant.B_w, dt)
         Gamma_w, Gamma_w1 = G0 - G1, G1
     return DiscretePlant(Phi, Gamma_u, Gamma_w, plant.C_z, plant.D_zu, plant.D_zw, plant.bounds,
-                         Gamma_w1, Gamma_d, float(dt), plant.output_names)
+                         Gamma_w1, Gamma_d, dt, plant.output_names, plant.bounded)

@@ -41,7 +41,9 @@ import numpy as np
 
 from jaxsusp.discretize import DiscretePlant, discretize
 from jaxsusp.plants import LinearPlant
-from jaxsusp.simulate import SimResult
+from jaxsusp import stability
+from jaxsusp._checks import check_range
+from jaxsusp.simulate import SimResult, bounded_outputs
 
 __all__ = ["available", "simulate_lti", "KernelUnavailable"]
 
@@ -180,7 +182,8 @@ def _batch_last(a, n_event):
 
 def simulate_lti(plant, K, w, *, dt: float | None = None, input_delay: float = 0.0,
                  u_max: float = math.inf, divergence_bound: float = 1e3, dtype=jnp.float32,
-                 n_threads: int | None = None) -> SimResult:
+                 n_threads: int | None = None, stability_test: str = "auto",
+                 delay_rounding: str = "exact") -> SimResult:
     """Batched closed loop ``u = K x`` through the compiled kernel (CPU).
 
     Same loop, order and metrics as :func:`jaxsusp.simulate.simulate` with
@@ -194,11 +197,16 @@ def simulate_lti(plant, K, w, *, dt: float | None = None, input_delay: float = 0
         K: ``(m, n)`` shared or ``(B, m, n)`` per-sample gain [SI].
         w: ``(T, q)`` disturbance shared by all samples or ``(B, T, q)`` per sample [SI].
         dt: sampling period [s] (required with a continuous plant).
-        input_delay: fixed delay of the command [s], rounded to whole steps, ``>= 0``.
+        input_delay: fixed delay of the command [s], ``>= 0`` and below the horizon, a
+            whole number of steps unless ``delay_rounding="nearest"``.
         u_max: symmetric saturation of every input [N or rad], ``> 0`` (``inf``: none).
         divergence_bound: ``|x_i|`` above it marks the sample diverged (state units).
         dtype: ``float32`` or ``float64``.
         n_threads: CPU threads (default: ``os.cpu_count()``).
+        stability_test: ``"auto"``: ``unstable`` from the spectral radius of each sample's
+            sampled loop with its delay (:mod:`jaxsusp.stability`, where the eigenvalue work
+            fits a few seconds); ``"trajectory"``: divergence only.
+        delay_rounding: ``"exact"`` (default) or ``"nearest"``, as in ``simulate``.
 
     Returns:
         :class:`~jaxsusp.simulate.SimResult` with ``sum_sq``, ``peak``, ``n_violations``,
@@ -223,8 +231,21 @@ def simulate_lti(plant, K, w, *, dt: float | None = None, input_delay: float = 0
     if plant.Gamma_w1 is not None or plant.Gamma_d is not None:
         raise ValueError("simulate_lti supports zero-order hold of w and no state delay")
     dt = float(plant.dt)
-    if not (math.isfinite(input_delay) and input_delay >= 0):
-        raise ValueError(f"input_delay must be a finite number >= 0 s, got {input_delay!r}")
+    if np.ndim(input_delay) != 0 or isinstance(input_delay, jax.core.Tracer):
+        raise ValueError("input_delay must be one concrete delay [s] shared by the batch; "
+                         f"got {type(input_delay).__name__} of shape {np.shape(input_delay)} "
+                         "(per-sample or traced delays: use jaxsusp.simulate.simulate)")
+    check_range("input_delay", input_delay, lo=0.0, lo_open=False, unit="s")
+    input_delay = float(input_delay)
+    if delay_rounding not in ("exact", "nearest"):
+        raise ValueError(f"delay_rounding must be 'exact' or 'nearest', got {delay_rounding!r}")
+    if stability_test not in ("auto", "trajectory"):
+        raise ValueError(f"stability_test must be 'auto' or 'trajectory', got "
+                         f"{stability_test!r}")
+    steps = input_delay / dt
+    if delay_rounding == "exact" and abs(steps - round(steps)) > 1e-6:
+        raise ValueError(f"input_delay = {input_delay:g} s is {steps:.6g} steps of dt = {dt:g} s, "
+                         "not a whole number: pass delay_rounding='nearest' to round it")
     if not (u_max > 0) or math.isnan(u_max):
         raise ValueError(f"u_max must be > 0 (inf allowed), got {u_max!r}")
     if not (divergence_bound > 0):
@@ -252,6 +273,9 @@ def simulate_lti(plant, K, w, *, dt: float | None = None, input_delay: float = 0
     else:
         raise ValueError(f"w must be (T, {q}) or ({B}, T, {q}), got {w.shape}")
     T = w_k.shape[0]
+    if T < 1 or round(steps) >= T:
+        raise ValueError(f"input_delay = {input_delay:g} s must be below the horizon of "
+                         f"{T * dt:g} s ({T} steps of w)")
     # pad the batch to whole kernel blocks with copies of the last sample (sliced off below)
     Bp = -(-B // _LANES) * _LANES
     pad = lambda a: a if Bp == B else jnp.concatenate(  # noqa: E731
@@ -265,6 +289,17 @@ def simulate_lti(plant, K, w, *, dt: float | None = None, input_delay: float = 0
                int(n_threads or os.cpu_count() or 1))
     ss, pk, nv, dv, da = _core(statics, args[6], *args[:6], w_k, bl)
     back = lambda a: jnp.moveaxis(a[..., :B], -1, 0)  # noqa: E731
+    diverged = dv[:B].astype(bool)
+    d = statics[1]
+    radius = None if stability_test != "auto" else stability.loop_radius(
+        plant, K, None, d if d else None, None, (B,), max_steps_in=d)
+    if radius is not None:
+        test = "spectral"
+        unstable = diverged | (radius > 1.0 + stability.RADIUS_TOL)
+    else:
+        radius, test, unstable = jnp.full((B,), jnp.nan), "trajectory", diverged
     return SimResult(sum_sq=back(ss), peak=back(pk), n_violations=back(nv),
-                     bounds=bounds, diverged=dv[:B].astype(bool), diverged_at=da[:B],
-                     n_steps=int(T), dt=dt, output_names=tuple(plant.output_names))
+                     bounds=bounds, diverged=diverged, diverged_at=da[:B], unstable=unstable,
+                     spectral_radius=radius, n_steps=int(T), dt=dt,
+                     output_names=tuple(plant.output_names), bounded=bounded_outputs(plant),
+                     stability_test=test)

@@ -9,7 +9,8 @@ weights of the premises. Rule order (``r = 4``) is the order of :func:`rule_vert
     rule 0: (ms_min, mu_min)   rule 1: (ms_min, mu_max)
     rule 2: (ms_max, mu_min)   rule 3: (ms_max, mu_max)
 
-Memberships (spec/001, Table 2 garbled: "linear lower/upper with a configurable band").
+Memberships (reconstructed: the paper's Table 2 is not legible in our copy; we use "linear
+lower/upper with a configurable band", see docs/reproduction.md).
 With the normalised premise ``s = (xi - xi_min) / (xi_max - xi_min)`` in ``[0, 1]``
 (``s = 1`` at the *small* mass) and a band ``b`` in ``[0, 1)``, the set "xi is large" has::
 

@@ -1,6 +1,6 @@
 """Nonlinear single-track (bicycle) vehicle for validating the lateral controllers of seed 004.
 
-The stand-in for the paper's CarSim vehicle (spec/004 section 6, tier 2): three rigid-body
+The stand-in for the paper's CarSim vehicle (tier 2 in docs/reproduction.md): three rigid-body
 degrees of freedom (``Vx``, ``Vy``, ``r``), nonlinear tyres (Dugoff, or the Pacejka magic
 formula), quasi-static longitudinal load transfer, a speed controller, and a first-order AFS
 actuator. The AFS *transport* delay is not in this module: it is the simulator's
@@ -8,7 +8,7 @@ actuator. The AFS *transport* delay is not in this module: it is the simulator's
 ``tau`` later), so one :func:`jaxsusp.simulate.simulate` call runs a batch over cornering
 stiffness, friction, speed and delay.
 
-Equations (spec/004 Eq. 1, written with ``Vy = Vx tan(beta)``)::
+Equations (Jin et al., Eq. 1, written with ``Vy = Vx tan(beta)``)::
 
     m (Vx' - Vy r) = Fxr + Fxf cos df - Fyf sin df
     m (Vy' + Vx r) = Fyr + Fyf cos df + Fxf sin df
@@ -42,7 +42,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxsusp._checks import check_range, check_step
 from jaxsusp.controllers import matvec
+from jaxsusp.plants import LIMITS
 
 G = 9.81  # m/s^2
 
@@ -53,7 +55,7 @@ OUTPUT_NAMES = ("side_slip", "yaw_rate", "lat_acc", "speed", "steer_afs", "steer
 
 TYRES = ("dugoff", "pacejka")
 
-# spec/004 section 4 (Table 1) and section 6 assumptions
+# Jin et al. Table 1, plus assumed values the paper does not print (docs/reproduction.md)
 PAPER = dict(m=1000.0, Iz=781.6, lf=1.1, lr=1.3, Cf=25325.0, Cr=27280.0, h=0.5, T_act=0.05,
              mu=1.0)
 
@@ -103,7 +105,8 @@ def magic_formula(alpha, Fz, C_alpha, mu, Fz0, C=1.3, E=-1.0):
     ``Fy = -D sin(C atan(B a - E (B a - atan(B a))))`` with ``D = mu Fz`` and
     ``B = C_alpha / (C mu Fz0)``, so that ``dFy/dalpha(0) = -C_alpha Fz / Fz0`` (the given
     stiffness at the nominal load ``Fz0``, for any ``mu``) and the peak is ``mu Fz``.
-    spec/004: ``C = 1.3``, ``E = -1``, which puts the peak near 14 deg for these soft tyres.
+    Assumed (docs/reproduction.md): ``C = 1.3``, ``E = -1``, which puts the peak near 14 deg
+    for these soft tyres.
 
     Args: ``alpha`` [rad], ``Fz`` [N], ``C_alpha`` [N/rad], ``mu`` [-], ``Fz0`` nominal load
     [N], ``C``, ``E`` shape and curvature factors [-].
@@ -244,31 +247,34 @@ def single_track(*, m=PAPER["m"], Iz=PAPER["Iz"], lf=PAPER["lf"], lr=PAPER["lr"]
                  Cf=PAPER["Cf"], Cr=PAPER["Cr"], h=PAPER["h"], mu=PAPER["mu"], vx=100 / 3.6,
                  T_act=PAPER["T_act"], k_speed=2.0, tyre="dugoff", mf_C=1.3, mf_E=-1.0,
                  dt=1e-3, n_substeps=1) -> SingleTrack:
-    """Validated :class:`SingleTrack` (defaults: seed 004 Table 1 and spec section 6).
+    """Validated :class:`SingleTrack` (defaults: seed 004 Table 1 and assumed values, see
+    docs/reproduction.md).
 
     Every parameter may be an array; they broadcast to the batch shape ``S``. Raises
     ``ValueError`` naming the parameter for a non-positive mass, inertia, length, stiffness,
     friction (``mu <= 0``) or speed, a negative ``h``, ``T_act`` or ``k_speed``, an unknown
-    ``tyre``, ``dt <= 0`` or ``n_substeps < 1``.
+    ``tyre``, ``dt <= 0`` or ``n_substeps < 1``, and for magnitudes beyond
+    :data:`jaxsusp.plants.LIMITS` (``mu <= 3``); ``TypeError`` for a bool.
     """
-    pos = dict(m=m, Iz=Iz, lf=lf, lr=lr, Cf=Cf, Cr=Cr, mu=mu, vx=vx)
-    nonneg = dict(h=h, T_act=T_act, k_speed=k_speed)
-    for name, v in {**pos, **nonneg}.items():
-        if isinstance(v, jax.core.Tracer):
-            continue
-        a = np.asarray(v, dtype=float)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"{name} must be finite, got {v!r}")
-        if name in pos and not np.all(a > 0):
-            raise ValueError(f"{name} must be > 0 (SI units), got {v!r}")
-        if name in nonneg and not np.all(a >= 0):
-            raise ValueError(f"{name} must be >= 0 (SI units), got {v!r}")
+    for name, v, kind in (("m", m, "mass"), ("Iz", Iz, "inertia"), ("lf", lf, "length"),
+                          ("lr", lr, "length"), ("Cf", Cf, "cornering"),
+                          ("Cr", Cr, "cornering"), ("vx", vx, "speed")):
+        hi, unit = LIMITS[kind]
+        check_range(name, v, lo=0.0, hi=hi, unit=unit)
+    check_range("mu", mu, lo=0.0, hi=3.0, unit="-", why="tyre-road friction coefficient")
+    check_range("h", h, lo=0.0, lo_open=False, hi=LIMITS["length"][0], unit="m")
+    check_range("T_act", T_act, lo=0.0, lo_open=False, hi=10.0, unit="s")
+    check_range("k_speed", k_speed, lo=0.0, lo_open=False, unit="1/s")
+    check_range("mf_C", mf_C, lo=0.0, unit="-")
+    check_range("mf_E", mf_E, hi=1.0, unit="-")
     if tyre not in TYRES:
         raise ValueError(f"tyre must be one of {TYRES}, got {tyre!r}")
-    if not (isinstance(dt, (int, float)) and dt > 0):
-        raise ValueError(f"dt must be a positive float in seconds, got {dt!r}")
-    if not (isinstance(n_substeps, int) and n_substeps >= 1):
-        raise ValueError(f"n_substeps must be an int >= 1, got {n_substeps!r}")
+    dt = check_step("dt", dt, hi=1.0)
+    if isinstance(n_substeps, (bool, np.bool_)) or not isinstance(n_substeps, (int, np.integer)):
+        raise TypeError(f"n_substeps must be an int in [1, 1000], got {n_substeps!r}")
+    if not 1 <= n_substeps <= 1000:
+        raise ValueError(f"n_substeps = {n_substeps} is out of range; it must be an int in "
+                         "[1, 1000]")
     f = lambda v: jnp.asarray(v, dtype=jnp.result_type(float))  # noqa: E731
     return SingleTrack(f(m), f(Iz), f(lf), f(lr), f(h), f(Cf), f(Cr), f(mu), f(vx), f(T_act),
                        f(k_speed), jnp.full((len(OUTPUT_NAMES),), jnp.inf), tyre=tyre,
@@ -284,7 +290,7 @@ def initial_state(vx, batch_shape=()):
 
 
 # --------------------------------------------------------------------------------------
-# yaw-rate tracking controller (spec/004 section 4)
+# yaw-rate tracking controller (Jin et al.)
 
 
 @_pytree
@@ -293,7 +299,7 @@ class YawTracking:
     """``u = K (x - x_ref)``, ``x = [beta, r]``, ``x_ref = [0, r_ref(t)]`` (AFS correction).
 
     The driver's own angle reaches the wheels through the plant's disturbance input
-    (``delta_f = delta_drv + u``), so this is the spec's ``delta_f = delta_drv + K (x - x_ref)``.
+    (``delta_f = delta_drv + u``), so this is the paper's ``delta_f = delta_drv + K (x - x_ref)``.
 
     Fields: ``K`` ``(1, 2)`` or ``S + (1, 2)`` [rad per rad, rad per rad/s]; ``r_ref``
     ``(n_steps,)`` or ``S + (n_steps,)`` the sampled reference [rad/s] (step ``k`` reads
@@ -331,10 +337,14 @@ def yaw_tracking(K, r_ref, *, dt=1e-3, state="beta_r") -> YawTracking:
     if state not in ("beta_r", "single_track"):
         raise ValueError(f"state must be 'beta_r' or 'single_track', got {state!r}")
     r_ref = jnp.asarray(r_ref, dtype=jnp.result_type(float))
+    if r_ref.ndim < 1 or r_ref.shape[-1] < 1:
+        raise ValueError(f"r_ref must be a sampled reference of shape (n_steps,) or "
+                         f"S + (n_steps,) [rad/s], got shape {r_ref.shape}")
     for name, a in (("K", K), ("r_ref", r_ref)):
         if not isinstance(a, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(a))):
             raise ValueError(f"{name} must be finite")
-    return YawTracking(K, r_ref, dt=float(dt), state=state)
+    dt = check_step("dt", dt, hi=1.0)
+    return YawTracking(K, r_ref, dt=dt, state=state)
 
 
 __all__ = ["OUTPUT_NAMES", "TYRES", "PAPER", "dugoff", "dugoff_tan", "magic_formula",

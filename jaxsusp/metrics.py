@@ -1,6 +1,6 @@
 """Metrics of simulated and linear closed loops.
 
-Naming (``RESULTS.md``): ``rms_<output>``, ``peak_<output>``, and for outputs with a finite
+Naming: ``rms_<output>``, ``peak_<output>``, and for outputs with a finite
 bound ``rms_<output>_ratio``, ``peak_<output>_ratio`` (signal over bound). A diverged sample
 gets ``inf`` for every metric, so it can never pass for a finite RMS; ``diverged`` says which.
 """
@@ -17,28 +17,48 @@ def summary(res, *, outputs: tuple[str, ...] | None = None) -> dict[str, jax.Arr
     """Per-sample metrics of a :class:`~jaxsusp.simulate.SimResult`.
 
     Returns a dict of arrays of the batch shape ``S``: ``rms_<name>`` = sqrt(mean over the
-    ``n_steps`` samples of z^2), ``peak_<name>``, the ``_ratio`` forms for bounded outputs,
-    ``violations_<name>`` (steps over the bound), and ``diverged`` (bool).
+    ``n_steps`` samples of z^2), ``peak_<name>``, and for outputs with a finite bound the
+    ``_ratio`` forms and ``violations_<name>`` (steps over the bound); ``diverged`` and
+    ``unstable`` (bool; ``unstable`` includes ``diverged``). An unstable sample's metrics are
+    ``inf``. The keys depend only on static information (``res.bounded``), so they are the
+    same eagerly and under ``jit``.
+
+    Raises:
+        KeyError: an entry of ``outputs`` is not an output of the result.
     """
     names = res.output_names
+    if outputs is not None:
+        unknown = [o for o in outputs if o not in names]
+        if unknown:
+            raise KeyError(f"outputs {unknown} are not outputs of this result; valid: {names}")
+    unstable = res.diverged if res.unstable is None else res.unstable
     rms = jnp.sqrt(res.sum_sq / res.n_steps)
-    inf = jnp.inf
-    div = res.diverged[..., None]
-    rms = jnp.where(div, inf, rms)
-    peak = jnp.where(div, inf, res.peak)
-    out = {"diverged": res.diverged}
-    bounds = np.asarray(res.bounds) if not isinstance(res.bounds, jax.core.Tracer) else None
+    bad = unstable[..., None]
+    rms = jnp.where(bad, jnp.inf, rms)
+    peak = jnp.where(bad, jnp.inf, res.peak)
+    out = {"diverged": res.diverged, "unstable": unstable}
+    bounded = _bounded(res)
     for i, name in enumerate(names):
         if outputs is not None and name not in outputs:
             continue
         out[f"rms_{name}"] = rms[..., i]
         out[f"peak_{name}"] = peak[..., i]
-        finite = bounds is None or np.all(np.isfinite(bounds[..., i]))
-        if finite:
+        if bounded[i]:
             out[f"rms_{name}_ratio"] = rms[..., i] / res.bounds[..., i]
             out[f"peak_{name}_ratio"] = peak[..., i] / res.bounds[..., i]
             out[f"violations_{name}"] = res.n_violations[..., i]
     return out
+
+
+def _bounded(res) -> tuple[bool, ...]:
+    if res.bounded is not None:
+        return res.bounded
+    if isinstance(res.bounds, jax.core.Tracer):
+        raise ValueError("which outputs are bounded is unknown: the result's bounds are traced "
+                         "and it carries no static `bounded`; build the plant outside jit or "
+                         "call summary outside it")
+    b = np.asarray(res.bounds)
+    return tuple(bool(np.all(np.isfinite(b[..., i]))) for i in range(b.shape[-1]))
 
 
 def rms(z, axis=-2):

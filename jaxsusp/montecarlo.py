@@ -14,12 +14,14 @@ Three small pieces, each with one job:
 2. **Running** — :func:`run` evaluates a user function ``fn(params_chunk, key) -> metrics``
    over ``N`` samples in chunks of ``chunk_size`` (the last chunk padded, so there is one
    compilation), optionally writing each finished chunk to disk atomically and resuming an
-   interrupted sweep. :func:`sample_keys` gives per-sample keys from the *global* sample
-   index, so results do not depend on the chunk size (nor, later, on the device count).
-3. **Statistics** — :func:`summarize` (mean, std, quantiles, worst case over the
-   non-diverged samples; failure rate) and :func:`constraint_stats` (fraction of samples
-   meeting every hard constraint, worst ratio). Non-finite values are never averaged:
-   they are excluded and counted.
+   interrupted sweep (only when parameters, key, chunking and :func:`fn_fingerprint` of
+   ``fn`` all match the checkpoint). :func:`sample_keys` gives per-sample keys from the
+   *global* sample index, so results do not depend on the chunk size (nor, later, on the
+   device count).
+3. **Statistics** — :func:`summarize` (mean, std, quantiles, worst case over the samples
+   that neither diverged nor went unstable; failure rate) and :func:`constraint_stats`
+   (fraction of samples meeting every hard constraint, worst ratio). Failed samples and
+   non-finite values are never averaged: they are excluded and counted.
 
 Example (quarter car, masses and a bump height sampled)::
 
@@ -34,18 +36,23 @@ Example (quarter car, masses and a bump height sampled)::
         return metrics.summary(res)       # dict of (c,) arrays
 
     out = run(fn, params, chunk_size=1024, key=jax.random.key(1), checkpoint_dir="ckpt/")
-    stats = summarize(out)                # uses out["diverged"]
+    stats = summarize(out)                # uses out["diverged"] (and out["unstable"])
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
+import inspect
 import itertools
 import json
 import math
 import os
+import re
 import time
+import types
 import warnings
+import zipfile
 import zlib
 from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple
@@ -54,14 +61,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsusp.atomic import write_atomic
+from jaxsusp.atomic import remove_stale_temps, write_atomic
 
 Array = Any
 
 __all__ = [
     "Distribution", "Uniform", "Normal", "TruncatedNormal", "LatinHypercube", "Grid", "Fixed",
     "sample", "latin_hypercube", "grid_shape", "as_key", "sample_keys", "batch_sharding",
-    "run", "Progress", "CheckpointMismatchError", "fingerprint", "summarize",
+    "run", "Progress", "CheckpointMismatchError", "CheckpointWarning", "fingerprint",
+    "fn_fingerprint", "summarize",
     "constraint_stats", "peak_ratios",
 ]
 
@@ -70,22 +78,41 @@ __all__ = [
 # keys
 
 
-def as_key(key) -> jax.Array:
-    """A typed ``jax.random`` key (shape ``()``) from an int seed, a typed key, or legacy
-    ``jax.random.PRNGKey`` data (``uint32`` of shape ``(2,)``). The same seed in any of these
-    forms gives the same key."""
+_SEED_MIN, _SEED_MAX = -2 ** 63, 2 ** 63 - 1  # what jax.random.key accepts (int64)
+
+
+def as_key(key, *, name: str = "key") -> jax.Array:
+    """A typed ``jax.random`` key (shape ``()``) from an int seed in
+    ``[-2**63, 2**63 - 1]``, a typed key, or legacy ``jax.random.PRNGKey`` data (``uint32`` of
+    shape ``(2,)``). The same seed in any of these forms gives the same key.
+
+    Raises:
+        ValueError naming ``name`` (the caller's parameter) and the value for anything else:
+        a bool, a float, an out-of-range int, a key array of several keys, other arrays.
+    """
+    if isinstance(key, (bool, np.bool_)):
+        # True would otherwise pass as the seed 1
+        raise ValueError(f"{name} must be an int seed, a jax.random.key(...) or legacy PRNGKey "
+                         f"data, got the bool {key!r}")
     if isinstance(key, (int, np.integer)):
+        if not _SEED_MIN <= int(key) <= _SEED_MAX:
+            raise ValueError(f"{name}={int(key)} is out of range: an int seed must lie in "
+                             f"[-2**63, 2**63 - 1]")
         return jax.random.key(int(key))
     kdtype = getattr(key, "dtype", None)
     if kdtype is not None and jnp.issubdtype(kdtype, jax.dtypes.prng_key):
         if key.shape != ():
-            raise ValueError(f"expected a single key (shape ()), got a key array of shape "
+            raise ValueError(f"{name} must be a single key (shape ()), got a key array of shape "
                              f"{key.shape}")
         return key
-    arr = jnp.asarray(key)
-    if arr.dtype != jnp.uint32 or arr.shape != (2,):
-        raise ValueError("key must be an int seed, a jax.random.key(...) or legacy PRNGKey data "
-                         f"of shape (2,) uint32, got {arr.dtype} {arr.shape}")
+    try:
+        arr = jnp.asarray(key)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.dtype != jnp.uint32 or arr.shape != (2,):
+        got = f"{arr.dtype} array of shape {arr.shape}" if arr is not None else repr(key)
+        raise ValueError(f"{name} must be an int seed, a jax.random.key(...) or legacy PRNGKey "
+                         f"data of shape (2,) uint32, got {got}")
     return jax.random.wrap_key_data(arr)
 
 
@@ -111,8 +138,21 @@ def sample_keys(key, start, count: int) -> jax.Array:
         typed key array of shape ``(count,)``. Sample ``i`` gets the same key whatever chunk
         (or device) it is computed in, so a ``fn`` that draws its randomness from these keys
         gives results independent of the chunk size.
+
+    Raises:
+        ValueError for a bad ``key`` (see :func:`as_key`), a ``count`` that is not an int
+        >= 0, or a concrete ``start`` with ``[start, start + count)`` outside ``[0, 2**32)``
+        (the indices are uint32: they would wrap round and repeat keys).
     """
     key = as_key(key)
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 0:
+        raise ValueError(f"count must be a non-negative int, got {count!r}")
+    if isinstance(start, bool):
+        raise ValueError(f"start must be an int sample index, got {start!r}")
+    # a concrete start is checked: uint32 indices past 2**32 would wrap round and repeat keys
+    if isinstance(start, (int, np.integer)) and not 0 <= int(start) <= 2 ** 32 - int(count):
+        raise ValueError(f"start={int(start)} with count={int(count)} leaves the sample index "
+                         f"range [0, 2**32)")
     idx = jnp.asarray(start, jnp.uint32) + jnp.arange(int(count), dtype=jnp.uint32)
     return jax.vmap(lambda i: jax.random.fold_in(key, i))(idx)
 
@@ -121,11 +161,28 @@ def sample_keys(key, start, count: int) -> jax.Array:
 # distributions
 
 
+def _number(name: str, field: str, v) -> float:
+    """``float(v)`` for a real scalar, else ValueError naming the parameter and field."""
+    # strings and bools convert with float() but are never meant as a distribution's number
+    if isinstance(v, (str, bytes, bool, np.bool_)) or np.ndim(v) != 0:
+        raise ValueError(f"parameter {name!r}: {field} must be a real number, got {v!r}")
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"parameter {name!r}: {field} must be a real number, got {v!r}") from None
+
+
 def _finite(name: str, field: str, v) -> float:
-    v = float(v)
+    v = _number(name, field, v)
     if not math.isfinite(v):
         raise ValueError(f"parameter {name!r}: {field} must be finite, got {v!r}")
     return v
+
+
+def _check_interval(name: str, kind: str, lo, hi) -> None:
+    lo, hi = _finite(name, "lo", lo), _finite(name, "hi", hi)
+    if not lo < hi:
+        raise ValueError(f"parameter {name!r}: {kind} needs lo < hi, got lo={lo!r}, hi={hi!r}")
 
 
 class Distribution:
@@ -147,9 +204,7 @@ class Uniform(Distribution):
     hi: float
 
     def check(self, name):
-        lo, hi = _finite(name, "lo", self.lo), _finite(name, "hi", self.hi)
-        if not lo < hi:
-            raise ValueError(f"parameter {name!r}: Uniform needs lo < hi, got lo={lo!r}, hi={hi!r}")
+        _check_interval(name, "Uniform", self.lo, self.hi)
 
     def draw(self, key, n, dtype):
         return jax.random.uniform(key, (n,), dtype, self.lo, self.hi)
@@ -217,7 +272,7 @@ class LatinHypercube(Distribution):
     hi: float
 
     def check(self, name):
-        Uniform(self.lo, self.hi).check(name)
+        _check_interval(name, "LatinHypercube", self.lo, self.hi)
 
     def draw(self, key, n, dtype):
         kp, ku = jax.random.split(key)
@@ -270,11 +325,12 @@ class Fixed(Distribution):
     value: float
 
     def check(self, name):
-        if np.isnan(np.asarray(self.value, float)).any():
-            raise ValueError(f"parameter {name!r}: Fixed value is NaN")
         if np.ndim(self.value) != 0:
             raise ValueError(f"parameter {name!r}: Fixed value must be a scalar, got shape "
                              f"{np.shape(self.value)}")
+        if not isinstance(self.value, (bool, np.bool_)) and math.isnan(
+                _number(name, "Fixed value", self.value)):
+            raise ValueError(f"parameter {name!r}: Fixed value is NaN")
 
     def draw(self, key, n, dtype):
         v = np.asarray(self.value)
@@ -332,14 +388,20 @@ def sample(key, spec: Mapping[str, Any], n: int, *, dtype=None) -> dict[str, jax
 
     Raises:
         ValueError naming the parameter for an invalid distribution (``lo >= hi``,
-        ``std <= 0``, non-finite numbers, empty grid ...), or for ``n`` not a positive multiple
-        of the grid size; TypeError for an entry that is not a distribution.
+        ``std <= 0``, non-finite numbers, empty grid ...), for ``n`` not a positive multiple
+        of the grid size, a non-floating ``dtype`` or an invalid ``key``; TypeError for an
+        entry that is not a distribution. All checks run before anything is drawn.
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n must be a positive int, got {n!r}")
     n = int(n)
     dists = _validated(spec)
-    dtype = jnp.dtype(dtype or jnp.result_type(float))
+    try:
+        dtype = jnp.dtype(dtype or jnp.result_type(float))
+    except TypeError:
+        raise ValueError(f"dtype must be a floating dtype, got {dtype!r}") from None
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"dtype must be a floating dtype (float32, float64), got {dtype}")
     key = as_key(key)
     grids = {k: d for k, d in dists.items() if isinstance(d, Grid)}
     g_total = math.prod(len(d.values) for d in grids.values())
@@ -377,6 +439,11 @@ class CheckpointMismatchError(ValueError):
     """A checkpoint directory holds another run (different fingerprint)."""
 
 
+class CheckpointWarning(UserWarning):
+    """A checkpoint file was unusable (corrupt, or another run's with
+    ``on_mismatch="recompute"``) and is being recomputed; the message names the path."""
+
+
 class Progress(NamedTuple):
     """What a ``progress`` callable receives after every chunk.
 
@@ -409,18 +476,182 @@ def _hash_arrays(params: Mapping[str, np.ndarray]) -> str:
 
 
 def fingerprint(params: Mapping[str, Any], *, chunk_size: int, key=None, keys: str = "sample",
-                tag: str | None = None) -> dict:
+                tag: str | None = None, fn_sha256: str | None = None) -> dict:
     """The identity of a run, as stored in a checkpoint manifest: ``n_samples``,
     ``chunk_size``, ``params_sha256`` (names, dtypes, shapes and bytes of every parameter
-    array), ``key_sha256`` (``None`` without a key), ``keys`` mode and the user ``tag``
-    (e.g. a hash of the experiment configuration, since ``fn`` itself cannot be hashed)."""
+    array), ``key_sha256`` (``None`` without a key), ``keys`` mode, the user ``tag`` and
+    ``fn_sha256``, the :func:`fn_fingerprint` of the function (``None`` if not given)."""
     p = {k: np.asarray(v) for k, v in params.items()}
     n = _n_samples(p)
     kh = None
     if key is not None:
         kh = hashlib.sha256(np.asarray(jax.random.key_data(as_key(key))).tobytes()).hexdigest()
     return {"n_samples": int(n), "chunk_size": int(chunk_size), "params_sha256": _hash_arrays(p),
-            "key_sha256": kh, "keys": keys, "tag": tag}
+            "key_sha256": kh, "keys": keys, "tag": tag, "fn_sha256": fn_sha256}
+
+
+_MAX_DEPTH = 8
+
+
+def _hash_code(code: types.CodeType, h) -> None:
+    h.update(code.co_code)
+    h.update(repr((code.co_names, code.co_varnames, code.co_freevars)).encode())
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            _hash_code(c, h)
+        else:
+            h.update(repr(c).encode())
+
+
+def _hash_py(obj, h, seen: dict, depth: int) -> None:
+    """Feed a value-level description of ``obj`` into ``h`` (see :func:`fn_fingerprint`)."""
+    def put(tag, data=""):
+        h.update(tag.encode() + b"\0")
+        h.update(data if isinstance(data, bytes) else str(data).encode())
+        h.update(b"\1")
+
+    if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes, np.generic)):
+        put(type(obj).__name__, repr(obj))
+        return
+    if isinstance(obj, (np.ndarray, jax.Array)):
+        try:
+            a = obj
+            if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+                put("key", str(jax.random.key_impl(a)))
+                a = jax.random.key_data(a)
+            a = np.ascontiguousarray(np.asarray(a))
+        except Exception:  # e.g. an array spread over several processes
+            put("array", f"{obj.dtype}{obj.shape}")
+            return
+        put("array", f"{a.dtype}{a.shape}")
+        h.update(a.tobytes())
+        return
+    if depth > _MAX_DEPTH or id(obj) in seen:
+        put("ref", type(obj).__qualname__)
+        return
+    # holding obj keeps its id from being reused by a temporary made later in the walk
+    seen[id(obj)] = obj
+    rec = lambda x: _hash_py(x, h, seen, depth + 1)  # noqa: E731
+    if isinstance(obj, functools.partial):
+        put("partial")
+        for x in (obj.func, obj.args, obj.keywords):
+            rec(x)
+    elif isinstance(obj, (list, tuple)):
+        put(type(obj).__name__, len(obj))
+        for x in obj:
+            rec(x)
+    elif isinstance(obj, dict):
+        put("dict", len(obj))
+        for k in sorted(obj, key=repr):
+            rec(k)
+            rec(obj[k])
+    elif isinstance(obj, (set, frozenset)):
+        put("set", len(obj))
+        for x in sorted(obj, key=repr):
+            rec(x)
+    elif isinstance(obj, types.ModuleType):
+        put("module", obj.__name__)
+    elif isinstance(obj, type):
+        put("class", f"{obj.__module__}.{obj.__qualname__}")
+    elif isinstance(obj, types.MethodType):
+        put("method")
+        rec(obj.__func__)
+        rec(obj.__self__)
+    elif isinstance(obj, types.FunctionType):
+        put("function", obj.__qualname__)
+        try:
+            put("source", inspect.getsource(obj))
+        except (OSError, TypeError):  # defined in exec'd code or an interactive session
+            _hash_code(obj.__code__, h)
+        rec(obj.__defaults__)
+        rec(obj.__kwdefaults__)
+        for cell in obj.__closure__ or ():
+            try:
+                rec(cell.cell_contents)
+            except ValueError:  # a cell not yet bound
+                put("empty cell")
+    elif getattr(obj, "__wrapped__", None) is not None:  # jax.jit and other wrappers
+        put("wrapper", type(obj).__qualname__)
+        rec(obj.__wrapped__)
+    else:
+        put("object", f"{type(obj).__module__}.{type(obj).__qualname__}")
+        call = getattr(type(obj), "__call__", None)
+        if isinstance(call, types.FunctionType):
+            rec(call)
+        if dataclasses.is_dataclass(obj):
+            rec({f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)})
+        elif hasattr(obj, "__dict__"):
+            rec(dict(vars(obj)))
+
+
+def _lowered_text(lowered) -> str:
+    try:
+        text = lowered.as_text(debug_info=False)
+    except TypeError:  # pragma: no cover - a jax without the keyword prints no locations
+        text = lowered.as_text()
+    # the module is named after the Python function: a renamed or wrapped fn that computes
+    # the same program is the same run
+    return re.sub(r"^module @[\w.$-]+", "module @fn", text, count=1, flags=re.M)
+
+
+def fn_fingerprint(fn: Callable, params_chunk: Mapping[str, Any], key_arg=None, *,
+                   jit: bool = True) -> str:
+    """A sha256 identifying what ``fn`` computes, for checkpoint manifests.
+
+    With ``jit=True``, or when ``fn`` is itself a ``jax.jit`` function, the hash is of the
+    StableHLO text of ``jax.jit(fn).lower(params_chunk, key_arg)`` (``fn.lower(...)`` for a
+    jitted ``fn`` with ``jit=False``), printed without debug
+    locations (no file paths or line numbers), so it is the same in every process running
+    the same code. It covers everything the traced program depends on: ``fn``'s code and
+    the code it calls (also in other modules), constants captured from closures, defaults
+    or module globals (embedded in full), the input shapes and dtypes, output names, and
+    the sharding. It also changes with the jax version or the backend when their lowering
+    differs. It does not cover Python side effects that do not reach the program.
+
+    Otherwise (``jit=False`` with a plain Python ``fn``, which :func:`run` never traces,
+    since such a function may be instrumented or not traceable) the hash is of ``fn``'s
+    source text (bytecode when the source is unavailable), its defaults, the contents of
+    its closure cells and of ``functools.partial`` arguments, recursively for functions,
+    jitted functions, bound methods and callable objects found there; numbers, strings,
+    arrays (by bytes) and lists/tuples/dicts/sets of these by value, modules and classes by
+    name, other objects by type and attributes. Module globals and the code of functions
+    reached only through globals are *not* covered: put anything that changes there into
+    ``run``'s ``tag``.
+
+    Args:
+        fn: the function given to :func:`run`.
+        params_chunk: one chunk of parameters, ``name -> (c, ...)`` arrays, as ``fn``
+            receives them (only shapes, dtypes and shardings matter).
+        key_arg: the ``key`` argument ``fn`` receives (``(c,)`` typed keys, one key or
+            ``None``).
+        jit: as in :func:`run`.
+
+    Returns:
+        ``"lowered:<sha256 hex>"`` or ``"source:<sha256 hex>"`` (the method is part of the
+        value, so a checkpoint made one way never matches the other).
+    """
+    return _fn_sha256(fn, params_chunk, key_arg, jit, None)
+
+
+def _fn_sha256(fn, params_chunk, key_arg, jit: bool, jitted) -> str:
+    """:func:`fn_fingerprint`, lowering through ``jitted`` (run's own ``jax.jit(fn)``, whose
+    trace the first chunk's call then reuses) when given."""
+    lower = None
+    if jit:
+        lower = (jitted or jax.jit(fn)).lower
+    elif callable(getattr(fn, "lower", None)):
+        lower = fn.lower
+    if lower is not None:
+        try:
+            text = _lowered_text(lower(params_chunk, key_arg))
+        except Exception:
+            if jit:  # the run itself would fail the same way: say so before any work
+                raise
+        else:
+            return "lowered:" + hashlib.sha256(text.encode()).hexdigest()
+    h = hashlib.sha256()
+    _hash_py(fn, h, {}, 0)
+    return "source:" + h.hexdigest()
 
 
 def _n_samples(params: Mapping[str, np.ndarray]) -> int:
@@ -429,11 +660,12 @@ def _n_samples(params: Mapping[str, np.ndarray]) -> int:
     ns = {k: (v.shape[0] if v.ndim else None) for k, v in params.items()}
     bad = [k for k, v in ns.items() if v is None]
     if bad:
-        raise ValueError(f"parameter(s) {bad} are scalars; every parameter needs a leading "
+        raise ValueError(f"params {bad} are scalars; every parameter needs a leading "
                          "sample axis (N, ...)")
     vals = set(ns.values())
     if len(vals) != 1:
-        raise ValueError(f"parameters disagree on the number of samples: {ns}")
+        raise ValueError(f"params disagree on the number of samples (leading axis "
+                         f"lengths {ns}); all must share one N")
     n = vals.pop()
     if n < 1:
         raise ValueError("params hold zero samples")
@@ -487,53 +719,154 @@ def _write_json_atomic(path: Path, obj) -> None:
 
 
 MANIFEST = "manifest.json"
-_FORMAT = "jaxsusp.montecarlo/1"
+# /2: the fingerprint gained fn_sha256
+_FORMAT = "jaxsusp.montecarlo/2"
 _META = ("__start__", "__count__", "__fingerprint__")
+_CHUNK_RE = re.compile(r"chunk_\d{6,}\.npz")
+_ON_MISMATCH = ("raise", "recompute")
 
 
-def _open_checkpoint(d: Path, fp: dict, n_chunks: int) -> str:
-    """Create or check the manifest; returns the fingerprint digest stored in chunk files."""
-    d.mkdir(parents=True, exist_ok=True)
+def _is_checkpoint_file(name: str) -> bool:
+    """A file name :func:`run` writes into a checkpoint directory."""
+    return name == MANIFEST or _CHUNK_RE.fullmatch(name) is not None
+
+
+def _check_checkpoint_dir(checkpoint_dir) -> Path | None:
+    """``Path(checkpoint_dir)``, created if missing, or ValueError / PermissionError naming
+    ``checkpoint_dir`` when it is not a usable, writable directory."""
+    if checkpoint_dir is None:
+        return None
+    if not isinstance(checkpoint_dir, (str, os.PathLike)) or os.fspath(checkpoint_dir) == "":
+        # "" would silently mean the current directory
+        raise ValueError(f"checkpoint_dir must be a non-empty path (str or os.PathLike) or None, "
+                         f"got {checkpoint_dir!r}")
+    d = Path(checkpoint_dir)
+    if d.exists() and not d.is_dir():
+        raise ValueError(f"checkpoint_dir={str(d)!r} exists and is not a directory")
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"checkpoint_dir={str(d)!r} cannot be created: {e}") from None
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise PermissionError(f"checkpoint_dir={str(d)!r} is not writable by this process")
+    return d
+
+
+def _wipe_checkpoint(d: Path) -> None:
+    for p in d.iterdir():
+        if _is_checkpoint_file(p.name) and p.is_file():
+            p.unlink(missing_ok=True)
+
+
+def _open_checkpoint(d: Path, fp: dict, n_chunks: int, on_mismatch: str = "raise") -> str:
+    """Create or check the manifest; returns the fingerprint digest stored in chunk files.
+
+    First removes the abandoned temp files of killed writes (see
+    :func:`jaxsusp.atomic.remove_stale_temps`; only those of checkpoint files)."""
+    remove_stale_temps(d, _is_checkpoint_file)
     digest = hashlib.sha256(json.dumps(fp, sort_keys=True).encode()).hexdigest()
     mpath = d / MANIFEST
+    problem = None
     if mpath.exists():
         try:
             old = json.loads(mpath.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise CheckpointMismatchError(f"{mpath} is not a readable manifest ({e}); use an "
-                                          "empty checkpoint_dir") from None
-        old_fp = old.get("fingerprint", {})
-        if old.get("format") != _FORMAT or old_fp != fp:
-            diff = sorted(k for k in set(fp) | set(old_fp) if fp.get(k) != old_fp.get(k))
-            lines = [f"  {k}: checkpoint {old_fp.get(k)!r}, this run {fp.get(k)!r}" for k in diff]
-            raise CheckpointMismatchError(
-                f"checkpoint {d} belongs to another run; differing fields:\n" + "\n".join(lines)
-                + "\nUse another checkpoint_dir (or delete this one) instead of mixing runs.")
+            if not isinstance(old, dict):
+                raise ValueError(f"a JSON {type(old).__name__}, not an object")
+        except (OSError, ValueError) as e:  # JSONDecodeError is a ValueError
+            problem = f"{mpath} is not a readable manifest ({e})"
+        else:
+            old_fp = old.get("fingerprint", {})
+            old_fp = old_fp if isinstance(old_fp, dict) else {}
+            if old.get("format") != _FORMAT or old_fp != fp:
+                diff = sorted(k for k in set(fp) | set(old_fp) if fp.get(k) != old_fp.get(k))
+                lines = [f"  {k}: checkpoint {old_fp.get(k)!r}, this run {fp.get(k)!r}"
+                         for k in diff]
+                if old.get("format") != _FORMAT:
+                    lines.insert(0, f"  format: checkpoint {old.get('format')!r}, this run "
+                                    f"{_FORMAT!r}")
+                problem = (f"checkpoint {d} belongs to another run; differing fields:\n"
+                           + "\n".join(lines))
+        if problem is None:
+            return digest
     else:
         stray = sorted(p.name for p in d.glob("chunk_*.npz"))
         if stray:
-            raise CheckpointMismatchError(f"{d} holds chunk files {stray[:3]}... but no manifest; "
-                                          "use an empty checkpoint_dir")
-        _write_json_atomic(mpath, {"format": _FORMAT, "fingerprint": fp, "n_chunks": n_chunks,
-                                   "digest": digest})
-    for tmp in d.glob(".chunk_*.tmp"):  # leftovers of a kill during a write
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
+            problem = f"{d} holds chunk files {stray[:3]}... but no manifest"
+    if problem is not None:
+        if on_mismatch == "raise":
+            raise CheckpointMismatchError(
+                problem + "\nUse another checkpoint_dir (or delete this one) instead of mixing "
+                "runs, or pass on_mismatch='recompute' to discard it.")
+        warnings.warn(f"{problem}\non_mismatch='recompute': removing {MANIFEST} and the "
+                      f"chunk_*.npz files of checkpoint {d} and starting afresh",
+                      CheckpointWarning, stacklevel=3)
+        _wipe_checkpoint(d)
+    _write_json_atomic(mpath, {"format": _FORMAT, "fingerprint": fp, "n_chunks": n_chunks,
+                               "digest": digest})
     return digest
 
 
-def _load_chunk(path: Path, digest: str, start: int, count: int) -> dict[str, np.ndarray] | None:
+# what reading a truncated or overwritten .npz raises
+_UNREADABLE = (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error)
+
+
+def _load_chunk(path: Path, digest: str, start: int, count: int,
+                on_mismatch: str = "raise") -> dict[str, np.ndarray] | None:
+    """The chunk's outputs, or ``None`` when it must be computed: missing, unreadable
+    (warned, then recomputed and overwritten by the caller), or another run's with
+    ``on_mismatch="recompute"`` (warned)."""
     if not path.exists():
         return None
-    with np.load(path, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
-    if (str(data.get("__fingerprint__", "")) != digest or int(data.get("__start__", -1)) != start
-            or int(data.get("__count__", -1)) != count):
-        raise CheckpointMismatchError(f"{path} does not belong to this run (fingerprint or "
-                                      "sample range differ); use another checkpoint_dir")
+    try:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise ValueError("not an .npz archive")
+        with z:
+            data = {k: z[k] for k in z.files}
+    except _UNREADABLE as e:
+        warnings.warn(f"checkpoint chunk {path} is unreadable ({type(e).__name__}: {e}); "
+                      "recomputing it", CheckpointWarning, stacklevel=3)
+        return None
+    try:
+        ok = (str(data.get("__fingerprint__", "")) == digest
+              and int(data.get("__start__", -1)) == start
+              and int(data.get("__count__", -1)) == count)
+    except (TypeError, ValueError):  # metadata of the wrong shape or type
+        ok = False
+    if not ok:
+        msg = f"{path} does not belong to this run (fingerprint or sample range differ)"
+        if on_mismatch == "raise":
+            raise CheckpointMismatchError(msg + "; use another checkpoint_dir")
+        warnings.warn(msg + "; on_mismatch='recompute': recomputing it", CheckpointWarning,
+                      stacklevel=3)
+        return None
     return {k: v for k, v in data.items() if k not in _META}
+
+
+def _host_params(params) -> dict[str, np.ndarray]:
+    """``params`` on the host, or an error naming the offending parameter."""
+    if not isinstance(params, Mapping):
+        raise TypeError(f"params must be a dict name -> (N, ...) array, got "
+                        f"{type(params).__name__}")
+    host = {}
+    for k, v in params.items():
+        if not isinstance(k, str):
+            raise TypeError(f"params names must be str, got {k!r}")
+        try:
+            a = np.asarray(v)
+        except Exception as e:
+            raise ValueError(f"params[{k!r}] is not convertible to an array: {e}") from None
+        if a.dtype.kind not in "biuf":
+            raise ValueError(f"params[{k!r}] must be numeric (bool, int or float), got dtype "
+                             f"{a.dtype}")
+        if a.dtype.kind == "f" and a.ndim:
+            rows = np.flatnonzero(np.isnan(a).any(axis=tuple(range(1, a.ndim))))
+            if rows.size:
+                # a NaN parameter only ever gives NaN metrics that would pass for failures
+                raise ValueError(f"params[{k!r}] holds NaN ({rows.size} samples, the first at "
+                                 f"index {int(rows[0])}); every parameter value must be a number")
+        host[k] = a
+    return host
 
 
 def run(
@@ -546,6 +879,7 @@ def run(
     progress: Callable[[Progress], Any] | bool | None = None,
     checkpoint_dir: str | os.PathLike | None = None,
     tag: str | None = None,
+    on_mismatch: str = "raise",
     jit: bool = True,
     sharding: jax.sharding.Sharding | None = None,
 ) -> dict[str, np.ndarray]:
@@ -568,16 +902,32 @@ def run(
             (results then depend on the chunking).
         progress: ``None``; ``True`` for a tqdm bar (chunks done, samples/s, ETA); or a
             callable receiving a :class:`Progress` after every chunk (computed or loaded).
-        checkpoint_dir: directory for a resumable sweep. Each finished chunk is written
-            atomically (temp file + ``os.replace``) as ``chunk_<index>.npz`` (6 digits);
-            ``manifest.json`` holds the :func:`fingerprint`. A rerun with the same fingerprint
-            loads finished chunks instead of computing them, so an interrupted sweep resumes
-            with identical final results; a different fingerprint raises
-            :class:`CheckpointMismatchError` (runs are never mixed).
-        tag: extra string in the fingerprint (e.g. a hash of the experiment config or of
-            ``fn``'s settings), so that changing it invalidates old checkpoints.
+        checkpoint_dir: directory for a resumable sweep (created if missing; must be a
+            writable directory). Each finished chunk is written atomically (temp file +
+            ``os.replace``, see :func:`jaxsusp.atomic.write_atomic`) as
+            ``chunk_<index>.npz`` (6 digits); ``manifest.json`` holds the :func:`fingerprint`
+            (parameters, chunk size, key, ``keys``, ``tag`` and the :func:`fn_fingerprint`
+            of ``fn`` for the first chunk's shapes). A rerun with the same fingerprint loads
+            finished chunks instead of computing them, so an interrupted sweep resumes with
+            identical final results; a different fingerprint raises
+            :class:`CheckpointMismatchError` listing the differing fields (runs are never
+            mixed). A chunk file that cannot be read (truncated, overwritten) is named in a
+            :class:`CheckpointWarning`, recomputed and rewritten. Opening the directory
+            deletes the temp files that writes killed before their rename left behind
+            (only those of checkpoint files whose writer no longer runs, see
+            :func:`jaxsusp.atomic.remove_stale_temps`); other files are never touched.
+        tag: extra string in the fingerprint (e.g. a hash of the experiment config), so that
+            changing it invalidates old checkpoints. Needed for what :func:`fn_fingerprint`
+            does not see (with ``jit=False``: module globals a plain Python ``fn`` reads).
+        on_mismatch: what a checkpoint of another run (or a chunk file of another run, or
+            chunk files without a manifest) does: ``"raise"`` (default)
+            :class:`CheckpointMismatchError`; ``"recompute"`` warns
+            (:class:`CheckpointWarning`, naming the directory), deletes that directory's
+            ``manifest.json`` and ``chunk_*.npz`` (a foreign chunk file: only that one) and
+            computes afresh. Not meant for several processes sharing one directory.
         jit: ``jax.jit`` ``fn`` (default). ``False`` calls ``fn`` as given (already jitted,
-            or instrumented).
+            or instrumented); then ``fn`` is not traced for its fingerprint unless it is a
+            ``jax.jit`` function (see :func:`fn_fingerprint`).
         sharding: optional :class:`jax.sharding.Sharding` of the sample axis (e.g.
             :func:`batch_sharding`) applied to each chunk's parameters and keys before the
             call; ``chunk_size`` must then be a multiple of the number of devices. With
@@ -588,15 +938,41 @@ def run(
 
     Returns:
         dict ``name -> (N, ...)`` NumPy arrays, samples in the order of ``params``.
+
+    Raises:
+        ValueError / TypeError naming the argument and its value, before anything is
+        computed or written, for: a non-callable ``fn``; ``params`` that are not a dict of
+        numeric arrays with one common leading length ``N >= 1``, or that hold NaN;
+        ``chunk_size`` not a positive int (bools rejected); an invalid ``key`` (see
+        :func:`as_key`), ``keys``, ``progress``, ``tag``, ``on_mismatch``, ``jit`` or
+        ``sharding``; ``chunk_size`` not a multiple of the sharding's devices; more than
+        ``2**32`` samples with per-sample keys; a ``checkpoint_dir`` that is a file, cannot
+        be created or is not writable (PermissionError). :class:`CheckpointMismatchError`
+        for a checkpoint of another run (see ``on_mismatch``).
     """
+    if not callable(fn):
+        raise TypeError(f"fn must be callable, got {fn!r}")
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
             or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
-    if keys not in ("sample", "chunk"):
+    if not isinstance(keys, str) or keys not in ("sample", "chunk"):
         raise ValueError(f"keys must be 'sample' or 'chunk', got {keys!r}")
-    host = {k: np.asarray(v) for k, v in params.items()}
+    if not isinstance(on_mismatch, str) or on_mismatch not in _ON_MISMATCH:
+        raise ValueError(f"on_mismatch must be one of {_ON_MISMATCH}, got {on_mismatch!r}")
+    if progress is not None and not isinstance(progress, bool) and not callable(progress):
+        raise TypeError(f"progress must be None, True or a callable, got {progress!r}")
+    if tag is not None and not isinstance(tag, str):
+        raise TypeError(f"tag must be a str or None, got {tag!r}")
+    if not isinstance(jit, (bool, np.bool_)):
+        raise TypeError(f"jit must be True or False, got {jit!r}")
+    if sharding is not None and not isinstance(sharding, jax.sharding.Sharding):
+        raise TypeError(f"sharding must be a jax.sharding.Sharding or None, got {sharding!r}")
+    host = _host_params(params)
     N = _n_samples(host)
-    fp = fingerprint(host, chunk_size=int(chunk_size), key=key, keys=keys, tag=tag)
+    rkey = None if key is None else as_key(key)
+    if rkey is not None and keys == "sample" and N > 2 ** 32:
+        raise ValueError(f"params hold N={N} samples, more than the 2**32 distinct per-sample "
+                         "keys; use keys='chunk' or split the sweep")
     c = min(int(chunk_size), N)
     n_chunks = -(-N // c)
     if sharding is not None:
@@ -604,19 +980,38 @@ def run(
         if c % n_dev:
             raise ValueError(f"chunk_size={c} must be a multiple of the {n_dev} devices of the "
                              "sharding")
-    rkey = None if key is None else as_key(key)
+    ckpt = _check_checkpoint_dir(checkpoint_dir)
     call = jax.jit(fn) if jit else fn
 
-    ckpt = None if checkpoint_dir is None else Path(checkpoint_dir)
-    digest = _open_checkpoint(ckpt, fp, n_chunks) if ckpt is not None else None
+    def chunk_args(i: int):
+        """``fn``'s arguments for chunk ``i``: parameters padded to ``c`` samples, keys."""
+        start = i * c
+        idx = np.minimum(np.arange(start, start + c), N - 1)
+        chunk = {k: v[idx] for k, v in host.items()}
+        if rkey is None:
+            k_arg = None
+        elif keys == "sample":
+            k_arg = sample_keys(rkey, start, c)
+        else:
+            k_arg = jax.random.fold_in(rkey, i)
+        if sharding is not None:
+            chunk = _put(chunk, sharding)
+            if keys == "sample" and k_arg is not None:
+                k_arg = _put(k_arg, sharding)
+        return chunk, k_arg
+
+    digest = None
+    if ckpt is not None:
+        fn_sha = _fn_sha256(fn, *chunk_args(0), bool(jit), call if jit else None)
+        fp = fingerprint(host, chunk_size=int(chunk_size), key=key, keys=keys, tag=tag,
+                         fn_sha256=fn_sha)
+        digest = _open_checkpoint(ckpt, fp, n_chunks, on_mismatch)
 
     bar = None
     if progress is True:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n_chunks, unit="chunk", desc="monte carlo")
-    elif progress is not None and progress is not False and not callable(progress):
-        raise TypeError(f"progress must be None, True or a callable, got {progress!r}")
 
     results: list[dict[str, np.ndarray]] = []
     t0 = time.perf_counter()
@@ -626,23 +1021,12 @@ def run(
         for i in range(n_chunks):
             start = i * c
             count = min(c, N - start)
-            out = None if ckpt is None else _load_chunk(_chunk_path(ckpt, i), digest, start, count)
+            out = None if ckpt is None else _load_chunk(_chunk_path(ckpt, i), digest, start,
+                                                        count, on_mismatch)
             computed = out is None
             if computed:
                 tc = time.perf_counter()
-                idx = np.minimum(np.arange(start, start + c), N - 1)
-                chunk = {k: v[idx] for k, v in host.items()}
-                if rkey is None:
-                    k_arg = None
-                elif keys == "sample":
-                    k_arg = sample_keys(rkey, start, c)
-                else:
-                    k_arg = jax.random.fold_in(rkey, i)
-                if sharding is not None:
-                    chunk = _put(chunk, sharding)
-                    if keys == "sample" and k_arg is not None:
-                        k_arg = _put(k_arg, sharding)
-                res = call(chunk, k_arg)
+                res = call(*chunk_args(i))
                 if not isinstance(res, Mapping):
                     raise TypeError(f"fn must return a dict of (c, ...) arrays, got "
                                     f"{type(res).__name__}")
@@ -712,7 +1096,7 @@ def _stats(a: np.ndarray, ok: np.ndarray, quantiles) -> dict:
             "min": np.nanmin(x, axis=0) if x.shape[0] else np.nan,
         }
     out["n_used"] = n_used
-    # finite-but-excluded never happens; report the non-diverged rows that were not finite
+    # the rows that did not fail but still hold inf/NaN: reported, as they hint at a bug
     out["n_nonfinite"] = (okb & ~np.isfinite(a)).sum(axis=0)
 
     def scal(v):
@@ -722,45 +1106,98 @@ def _stats(a: np.ndarray, ok: np.ndarray, quantiles) -> dict:
     return {k: scal(v) for k, v in out.items()}
 
 
+_FLAGS = ("diverged", "unstable")
+
+
+def _flag(name: str, v, n: int, what: str) -> np.ndarray:
+    """``v`` as an ``(n,)`` bool array, or ValueError naming ``name``."""
+    a = np.asarray(v)
+    if a.dtype != bool:
+        # a float flag (e.g. NaN, 0.5) cast to bool would silently mean "failed"
+        if a.dtype.kind not in "iuf" or not np.all((a == 0) | (a == 1)):
+            raise ValueError(f"{name} must be a bool array (or 0/1), got dtype {a.dtype} with "
+                             f"values {np.unique(a)[:5]!r}")
+    a = a.astype(bool).reshape(-1)
+    if a.shape[0] != n:
+        raise ValueError(f"{name} has {a.shape[0]} samples, {what} have {n}")
+    return a
+
+
+def _check_quantiles(quantiles) -> tuple:
+    try:
+        qs = tuple(quantiles)
+    except TypeError:
+        raise ValueError(f"quantiles must be a sequence of percentiles in [0, 100], got "
+                         f"{quantiles!r}") from None
+    for q in qs:
+        if isinstance(q, (bool, np.bool_)) or not isinstance(q, (int, float, np.integer,
+                                                                 np.floating)) \
+                or not 0 <= q <= 100:
+            raise ValueError(f"quantiles must be percentiles in [0, 100], got {q!r} in "
+                             f"{quantiles!r}")
+    return qs
+
+
+def _failure_counts(n: int, div: np.ndarray, unst: np.ndarray | None
+                    ) -> tuple[dict, np.ndarray]:
+    failed = div if unst is None else div | unst
+    nf = int(failed.sum())
+    return {"n": int(n), "n_diverged": int(div.sum()),
+            "n_unstable": None if unst is None else int(unst.sum()),
+            "n_failed": nf, "failure_rate": nf / n if n else math.nan}, failed
+
+
 def summarize(metrics: Mapping[str, Array], diverged: Array | None = None, *,
-              quantiles=(5, 50, 95)) -> dict:
-    """Statistics of a sweep over the non-diverged samples.
+              unstable: Array | None = None, quantiles=(5, 50, 95)) -> dict:
+    """Statistics of a sweep over the samples that neither diverged nor went unstable.
 
     Args:
         metrics: ``name -> (N,)`` (or ``(N, ...)``) arrays, e.g. :func:`run`'s output of
-            :func:`jaxsusp.metrics.summary`; an entry ``"diverged"`` is used as the flag when
-            ``diverged`` is not given, and is not summarised itself.
-        diverged: ``(N,)`` bool, True for samples that diverged (default: none).
-        quantiles: percentiles to report (keys ``p5``, ``p50``, ``p95`` by default).
+            :func:`jaxsusp.metrics.summary`; entries ``"diverged"`` and ``"unstable"`` are
+            used as the flags not given explicitly, and are not summarised themselves.
+        diverged: ``(N,)`` bool (or 0/1), True for samples whose state blew up (default:
+            ``metrics["diverged"]``, else none).
+        unstable: ``(N,)`` bool (or 0/1), True for samples flagged unstable (which includes
+            diverged ones; default: ``metrics["unstable"]``, else not known).
+        quantiles: percentiles in [0, 100] to report (keys ``p5``, ``p50``, ``p95`` by
+            default).
 
     Returns:
-        ``{"n": N, "n_diverged": int, "failure_rate": n_diverged / N, "metrics": {name:
-        {"mean", "std" (ddof=1), "p5", "p50", "p95", "max" (worst case), "min", "n_used",
-        "n_nonfinite"}}}``. Diverged samples are excluded and counted; a non-diverged sample
-        with a non-finite value is excluded from that metric and counted in ``n_nonfinite``.
-        With no usable sample a statistic is NaN (written as ``null`` by
-        ``experiments.common.write_json_atomic``).
+        ``{"n": N, "n_diverged": int, "n_unstable": int (None when no unstable flag was
+        available), "n_failed": samples diverged or unstable, "failure_rate": n_failed / N,
+        "metrics": {name: {"mean", "std" (ddof=1), "p5", "p50", "p95", "max" (worst case),
+        "min", "n_used", "n_nonfinite"}}}``. Failed samples are excluded from every
+        statistic and counted; a sample that did not fail but has a non-finite value is
+        excluded from that metric and counted in ``n_nonfinite``. With no usable sample a
+        statistic is NaN (written as ``null`` by ``experiments.common.write_json_atomic``).
+
+    Raises:
+        ValueError for metrics without a common leading sample axis, flags of the wrong
+        length or with values other than 0/1, quantiles outside [0, 100], or no samples.
     """
+    if not isinstance(metrics, Mapping):
+        raise TypeError(f"metrics must be a dict name -> (N, ...) array, got "
+                        f"{type(metrics).__name__}")
+    qs = _check_quantiles(quantiles)
     m = {k: np.asarray(v) for k, v in metrics.items()}
     if diverged is None:
         diverged = m.get("diverged")
+    if unstable is None:
+        unstable = m.get("unstable")
     sizes = {k: v.shape[0] if v.ndim else None for k, v in m.items()}
     if any(s is None for s in sizes.values()) or len(set(sizes.values())) > 1:
         raise ValueError(f"metrics must share a leading sample axis, got shapes "
                          f"{ {k: v.shape for k, v in m.items()} }")
-    N = next(iter(sizes.values())) if sizes else (0 if diverged is None else len(diverged))
-    div = np.zeros(N, bool) if diverged is None else np.asarray(diverged, bool).reshape(-1)
-    if div.shape[0] != N:
-        raise ValueError(f"diverged has {div.shape[0]} samples, metrics have {N}")
+    N = next(iter(sizes.values())) if sizes else (0 if diverged is None
+                                                  else np.asarray(diverged).size)
+    div = np.zeros(N, bool) if diverged is None else _flag("diverged", diverged, N, "metrics")
+    unst = None if unstable is None else _flag("unstable", unstable, N, "metrics")
     if N == 0:
         raise ValueError("no samples to summarise")
-    ok = ~div
-    nd = int(div.sum())
+    counts, failed = _failure_counts(N, div, unst)
     return {
-        "n": int(N),
-        "n_diverged": nd,
-        "failure_rate": nd / N if N else math.nan,
-        "metrics": {k: _stats(v, ok, quantiles) for k, v in m.items() if k != "diverged"},
+        **counts,
+        "metrics": {k: _stats(v, ~failed, qs) for k, v in m.items() if k not in _FLAGS},
     }
 
 
@@ -770,21 +1207,33 @@ def peak_ratios(metrics: Mapping[str, Array]) -> dict[str, Array]:
     return {k: v for k, v in metrics.items() if k.startswith("peak_") and k.endswith("_ratio")}
 
 
-def constraint_stats(ratios: Mapping[str, Array], diverged: Array | None = None) -> dict:
+def constraint_stats(ratios: Mapping[str, Array], diverged: Array | None = None, *,
+                     unstable: Array | None = None) -> dict:
     """How often the hard constraints hold.
 
     Args:
-        ratios: ``name -> (N,)`` peak ratios (signal over bound, see :func:`peak_ratios`).
-        diverged: ``(N,)`` bool (default: none diverged).
+        ratios: ``name -> (N,)`` peak ratios (signal over bound, see :func:`peak_ratios`);
+            entries ``"diverged"`` / ``"unstable"`` are taken as the flags not given
+            explicitly, not as ratios.
+        diverged: ``(N,)`` bool or 0/1 (default: ``ratios["diverged"]``, else none).
+        unstable: ``(N,)`` bool or 0/1, includes diverged (default: ``ratios["unstable"]``,
+            else not known).
 
     Returns:
-        ``{"n", "n_diverged", "fraction_satisfied": fraction of all N samples with every ratio
-        <= 1 (a diverged sample, or one with a NaN ratio, counts as violating),
-        "worst_ratio": max ratio over the non-diverged samples (NaN if none),
-        "worst_constraint": its name, "per_constraint": {name: {"fraction_satisfied",
+        ``{"n", "n_diverged", "n_unstable" (None when not known), "n_failed" (diverged or
+        unstable), "failure_rate": n_failed / N, "fraction_satisfied": fraction of all N
+        samples with every ratio <= 1 (a failed sample, or one with a NaN ratio, counts as
+        violating), "worst_ratio": max ratio over the samples that did not fail (NaN if
+        none), "worst_constraint": its name, "per_constraint": {name: {"fraction_satisfied",
         "worst_ratio"}}}``.
     """
-    r = {k: np.asarray(v, float).reshape(-1) for k, v in ratios.items()}
+    if not isinstance(ratios, Mapping):
+        raise TypeError(f"ratios must be a dict name -> (N,) array, got {type(ratios).__name__}")
+    if diverged is None:
+        diverged = ratios.get("diverged")
+    if unstable is None:
+        unstable = ratios.get("unstable")
+    r = {k: np.asarray(v, float).reshape(-1) for k, v in ratios.items() if k not in _FLAGS}
     if not r:
         raise ValueError("no ratios given")
     ns = {v.shape[0] for v in r.values()}
@@ -792,10 +1241,10 @@ def constraint_stats(ratios: Mapping[str, Array], diverged: Array | None = None)
         raise ValueError(f"ratios disagree on the number of samples: "
                          f"{ {k: v.shape for k, v in r.items()} }")
     N = ns.pop()
-    div = np.zeros(N, bool) if diverged is None else np.asarray(diverged, bool).reshape(-1)
-    if div.shape[0] != N:
-        raise ValueError(f"diverged has {div.shape[0]} samples, ratios have {N}")
-    ok = ~div
+    div = np.zeros(N, bool) if diverged is None else _flag("diverged", diverged, N, "ratios")
+    unst = None if unstable is None else _flag("unstable", unstable, N, "ratios")
+    counts, failed = _failure_counts(N, div, unst)
+    ok = ~failed
     per, all_ok, worst, worst_name = {}, ok.copy(), -math.inf, None
     for k, v in r.items():
         sat = ok & (v <= 1.0)  # NaN compares False: violating
@@ -806,8 +1255,7 @@ def constraint_stats(ratios: Mapping[str, Array], diverged: Array | None = None)
         if w == w and w > worst:
             worst, worst_name = w, k
     return {
-        "n": int(N),
-        "n_diverged": int(div.sum()),
+        **counts,
         "fraction_satisfied": float(all_ok.mean()) if N else math.nan,
         "worst_ratio": worst if worst_name is not None else math.nan,
         "worst_constraint": worst_name,

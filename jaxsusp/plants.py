@@ -7,12 +7,14 @@ needed to build thousands of plants, although constructors are also ``jit``-, ``
 ``grad``-compatible.
 
 Validation: called with concrete values (outside ``jit``), every constructor raises
-``ValueError`` naming the parameter when a mass, inertia, stiffness, length or speed is not
-positive and finite, or a damping is negative or not finite. Inside ``jit`` (traced values)
+``ValueError`` naming the parameter, its value, unit and allowed range when a mass,
+inertia, stiffness, length or speed is not positive and finite, a damping is negative or
+not finite, or a magnitude exceeds the plausible bound in :data:`LIMITS` (e.g. masses
+``<= 1e6 kg``, stiffnesses ``<= 1e9 N/m``); ``TypeError`` for a bool. Inside ``jit`` (traced values)
 the checks cannot run and are skipped; validate concrete parameters before tracing
 (for example by calling the constructor once outside ``jit``).
 
-Conventions (``SPEC.md``): the control law is ``u = K x``; suspension disturbances are road
+Conventions (summarised in ``docs/models.md``): the control law is ``u = K x``; suspension disturbances are road
 *velocities* ``w = z_r'``; performance outputs ``z = C_z x + D_zu u + D_zw w`` are physical
 signals (m/s^2, rad/s^2, m, N, rad, rad/s) whose hard-constraint bounds are in ``bounds``
 (``inf`` where an output is not constrained). Ratios are ``|z_i| / bounds_i``.
@@ -26,7 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-G = 9.81  # m/s^2, SPEC.md
+from jaxsusp._checks import check_range, is_concrete
+
+G = 9.81  # m/s^2, standard gravity
 
 Array = Any
 
@@ -61,6 +65,7 @@ class LinearPlant:
     disturbance_names: tuple[str, ...] = ()
     output_names: tuple[str, ...] = ()
     model: str = ""
+    bounded: tuple[bool, ...] | None = None
 
     @property
     def n_states(self) -> int:
@@ -93,7 +98,8 @@ class LinearPlant:
 jax.tree_util.register_dataclass(
     LinearPlant,
     data_fields=["A", "B_u", "B_w", "C_z", "D_zu", "D_zw", "bounds", "A_d"],
-    meta_fields=["state_names", "input_names", "disturbance_names", "output_names", "model"],
+    meta_fields=["state_names", "input_names", "disturbance_names", "output_names", "model",
+                 "bounded"],
 )
 
 
@@ -101,21 +107,38 @@ jax.tree_util.register_dataclass(
 # validation and matrix assembly helpers
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+_is_concrete = is_concrete
+
+# Plausible magnitudes (SI). Wide enough for a 1 kg test-rig wheel and a 40 t truck alike;
+# far outside them the matrices lose every significant digit (a 1e300 kg body gives
+# ks/ms ~ 1e-296) and a result would be silently meaningless.
+LIMITS = {
+    "mass": (1e6, "kg"),
+    "inertia": (1e8, "kg m^2"),
+    "stiffness": (1e9, "N/m"),
+    "damping": (1e8, "N s/m"),
+    "length": (100.0, "m"),
+    "cornering": (1e7, "N/rad"),
+    "speed": (150.0, "m/s"),
+    "deflection": (10.0, "m"),
+    "force": (1e8, "N"),
+}
+"""Upper bound and unit of each kind of physical parameter the constructors accept."""
 
 
-def _check(name: str, value, *, positive: bool = True) -> None:
-    """Raise ``ValueError`` naming ``name`` if a concrete ``value`` is out of range."""
-    if not _is_concrete(value):
-        return
-    v = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    if positive and not np.all(v > 0):
-        raise ValueError(f"{name} must be > 0 (SI units), got {value!r}")
-    if not positive and not np.all(v >= 0):
-        raise ValueError(f"{name} must be >= 0 (SI units), got {value!r}")
+def _check(name: str, value, kind: str, *, positive: bool = True, allow_inf: bool = False):
+    """Raise naming ``name``, its value, unit and range if a concrete ``value`` is a bool,
+    NaN/inf, ``<= 0`` (``< 0`` when not ``positive``) or above ``LIMITS[kind]``."""
+    hi, unit = LIMITS[kind]
+    check_range(name, value, lo=0.0, lo_open=positive, hi=hi, unit=unit,
+                allow_inf=allow_inf)
+
+
+def _check_force_bound(name, value):
+    """Actuator / force bounds: positive, ``inf`` meaning unconstrained."""
+    hi, unit = LIMITS["force"]
+    check_range(name, value, lo=0.0, hi=hi, unit=unit, allow_inf=True,
+                why="or inf for an unconstrained actuator")
 
 
 def _broadcast(**params):
@@ -131,6 +154,13 @@ def _mat(rows, shape):
         [jnp.stack([z + jnp.asarray(e, dtype=z.dtype) for e in row], axis=-1) for row in rows],
         axis=-2,
     )
+
+
+def _is_bounded(*bounds) -> tuple[bool, ...]:
+    """Static flags of the outputs with a finite bound, from the constructor's arguments (a
+    traced bound counts as finite), so that metric keys do not depend on tracing."""
+    return tuple(not (_is_concrete(b) and bool(np.all(np.isinf(np.asarray(b, float)))))
+                 for b in bounds)
 
 
 def _vec(entries, shape):
@@ -158,12 +188,14 @@ def quarter_car(ms, mu, ks, cs, kt, ct=0.0, *, z_max=0.1, u_max=jnp.inf) -> Line
     (bound z_max), ``tyre_load`` kt (zu - zr) [N] (bound: static load (ms + mu) g),
     ``force`` u [N] (bound u_max), ``body_vel`` zs' [m/s], ``wheel_vel`` zu' [m/s].
     """
-    for name, v in dict(ms=ms, mu=mu, ks=ks, kt=kt, z_max=z_max).items():
-        _check(name, v)
-    _check("cs", cs, positive=False)
-    _check("ct", ct, positive=False)
-    if _is_concrete(u_max) and not np.all(np.asarray(u_max, float) > 0):
-        raise ValueError(f"u_max must be > 0 (N) or inf, got {u_max!r}")
+    _check("ms", ms, "mass")
+    _check("mu", mu, "mass")
+    _check("ks", ks, "stiffness")
+    _check("kt", kt, "stiffness")
+    _check("z_max", z_max, "deflection")
+    _check("cs", cs, "damping", positive=False)
+    _check("ct", ct, "damping", positive=False)
+    _check_force_bound("u_max", u_max)
     p, S = _broadcast(ms=ms, mu=mu, ks=ks, cs=cs, kt=kt, ct=ct, z_max=z_max, u_max=u_max)
     ms, mu, ks, cs, kt, ct = (p[k] for k in ("ms", "mu", "ks", "cs", "kt", "ct"))
     A = _mat(
@@ -194,6 +226,7 @@ def quarter_car(ms, mu, ks, cs, kt, ct=0.0, *, z_max=0.1, u_max=jnp.inf) -> Line
     bounds = _vec([inf, p["z_max"], (ms + mu) * G, p["u_max"], inf, inf], S)
     return LinearPlant(
         A, B_u, B_w, C_z, D_zu, D_zw, bounds,
+        bounded=_is_bounded(inf, z_max, 1.0, u_max, inf, inf),
         state_names=("defl", "body_vel", "tyre_defl", "wheel_vel"),
         input_names=("force",),
         disturbance_names=("road_vel",),
@@ -204,6 +237,18 @@ def quarter_car(ms, mu, ks, cs, kt, ct=0.0, *, z_max=0.1, u_max=jnp.inf) -> Line
 
 # --------------------------------------------------------------------------------------
 # half car (seed 000)
+
+
+def _check_half_car(ms, Iy, muf, mur, a, b, kf, kr, cf, cr, ktf, ktr):
+    for name, v in dict(ms=ms, muf=muf, mur=mur).items():
+        _check(name, v, "mass")
+    _check("Iy", Iy, "inertia")
+    _check("a", a, "length")
+    _check("b", b, "length")
+    for name, v in dict(kf=kf, kr=kr, ktf=ktf, ktr=ktr).items():
+        _check(name, v, "stiffness")
+    _check("cf", cf, "damping", positive=False)
+    _check("cr", cr, "damping", positive=False)
 
 
 def half_car(
@@ -223,11 +268,9 @@ def half_car(
     [m] (bound z_max), ``tyre_load_front``, ``tyre_load_rear`` (k_t (z_u - z_r) [N], bounds the
     static tyre loads F_tf, F_tr), ``force_front``, ``force_rear`` [N] (bound u_max).
     """
-    for name, v in dict(ms=ms, Iy=Iy, muf=muf, mur=mur, a=a, b=b, kf=kf, kr=kr,
-                        ktf=ktf, ktr=ktr, z_max=z_max).items():
-        _check(name, v)
-    _check("cf", cf, positive=False)
-    _check("cr", cr, positive=False)
+    _check_half_car(ms, Iy, muf, mur, a, b, kf, kr, cf, cr, ktf, ktr)
+    _check("z_max", z_max, "deflection")
+    _check_force_bound("u_max", u_max)
     p, S = _broadcast(ms=ms, Iy=Iy, muf=muf, mur=mur, a=a, b=b, kf=kf, kr=kr, cf=cf, cr=cr,
                       ktf=ktf, ktr=ktr, z_max=z_max, u_max=u_max)
     ms, Iy, muf, mur, a, b = (p[k] for k in ("ms", "Iy", "muf", "mur", "a", "b"))
@@ -273,6 +316,7 @@ def half_car(
     bounds = _vec([inf, inf, p["z_max"], p["z_max"], F_tf, F_tr, p["u_max"], p["u_max"]], S)
     return LinearPlant(
         A, B_u, B_w, C_z, D_zu, D_zw, bounds,
+        bounded=_is_bounded(inf, inf, z_max, z_max, 1.0, 1.0, u_max, u_max),
         state_names=("defl_front", "defl_rear", "body_vel_front", "body_vel_rear",
                      "tyre_defl_front", "tyre_defl_rear", "wheel_vel_front", "wheel_vel_rear"),
         input_names=("force_front", "force_rear"),
@@ -290,8 +334,9 @@ def half_car_appendix(ms, Iy, muf, mur, a, b, kf, kr, cf, cr, ktf, ktr):
     ``S + (8, 2)``, ``S + (8, 8)`` with state ``x_a = [z_c, z_c', phi, phi', z_uf, z_ur, z_uf', z_ur']``
     and the change of coordinates ``x = T x_a - [0, 0, 0, 0, z_rf, z_rr, 0, 0]``.
     Provided as an independent derivation to check :func:`half_car` against
-    (``A = T A_a T^-1``, ``B_u = T B2_a``).
+    (``A = T A_a T^-1``, ``B_u = T B2_a``). Validates its parameters like :func:`half_car`.
     """
+    _check_half_car(ms, Iy, muf, mur, a, b, kf, kr, cf, cr, ktf, ktr)
     p, S = _broadcast(ms=ms, Iy=Iy, muf=muf, mur=mur, a=a, b=b, kf=kf, kr=kr, cf=cf, cr=cr,
                       ktf=ktf, ktr=ktr)
     ms, Iy, muf, mur, a, b = (p[k] for k in ("ms", "Iy", "muf", "mur", "a", "b"))
@@ -337,7 +382,15 @@ def half_car_uncertainty(ms, kf, kr, cf, cr, *, spread=0.1):
     ``H = (spread / ms) [0, 0, 1, 1, 0, 0, 0, 0]^T`` (shape ``S + (8, 1)``),
     ``E1 = [-kf, -kr, -cf, -cr, 0, 0, cf, cr]`` (``S + (1, 8)``), ``E2 = [1, 1]`` (``S + (1, 2)``):
     a change of ``1/ms`` by ``+-spread`` (relative), i.e. ``ms`` in ``ms / (1 +- spread)``.
+    ``spread`` must lie in ``[0, 1)`` (at 1 the lighter body would have zero mass).
     """
+    _check("ms", ms, "mass")
+    for name, v in dict(kf=kf, kr=kr).items():
+        _check(name, v, "stiffness")
+    for name, v in dict(cf=cf, cr=cr).items():
+        _check(name, v, "damping", positive=False)
+    check_range("spread", spread, lo=0.0, lo_open=False, hi=1.0, hi_open=True, unit="-",
+                why="a relative change of 1/ms")
     p, S = _broadcast(ms=ms, kf=kf, kr=kr, cf=cf, cr=cr, spread=spread)
     h = p["spread"] / p["ms"]
     H = _mat([[0], [0], [h], [h], [0], [0], [0], [0]], S)
@@ -363,16 +416,20 @@ def damper_motor_quarter_car(
 
     State ``x = [xs - xu, xs', xd - xu, xd', xu - xg, xu']``, input ``u = fa`` [N] (acting
     *down* on the body, ``ms xs'' = ... - fa``), disturbance ``w = xg'`` [m/s]. Outputs:
-    ``body_acc`` [m/s^2], ``defl`` [m] (bound z_max), ``motor_force`` (the spec's F_dynamic
+    ``body_acc`` [m/s^2], ``defl`` [m] (bound z_max), ``motor_force`` (the paper's F_dynamic
     row ``[ks, cs, kd, cd, 0, -(cs + cd)] x + fa`` [N], bound f_max), ``tyre_load``
     kt (xu - xg) [N] (bound (ms + mu + md) g), ``force`` fa [N] (bound u_max),
     ``motor_acc`` xd'' [m/s^2].
     """
-    for name, v in dict(ms=ms, mu=mu, md=md, ks=ks, kd=kd, kt=kt, z_max=z_max, f_max=f_max,
-                        u_max=u_max).items():
-        _check(name, v)
-    _check("cs", cs, positive=False)
-    _check("cd", cd, positive=False)
+    for name, v in dict(ms=ms, mu=mu, md=md).items():
+        _check(name, v, "mass")
+    for name, v in dict(ks=ks, kd=kd, kt=kt).items():
+        _check(name, v, "stiffness")
+    _check("z_max", z_max, "deflection")
+    _check("f_max", f_max, "force")
+    _check("u_max", u_max, "force")
+    _check("cs", cs, "damping", positive=False)
+    _check("cd", cd, "damping", positive=False)
     p, S = _broadcast(ms=ms, mu=mu, md=md, ks=ks, cs=cs, kd=kd, cd=cd, kt=kt, z_max=z_max,
                       f_max=f_max, u_max=u_max)
     ms, mu, md, ks, cs, kd, cd, kt = (p[k] for k in ("ms", "mu", "md", "ks", "cs", "kd", "cd", "kt"))
@@ -406,6 +463,7 @@ def damper_motor_quarter_car(
     bounds = _vec([inf, p["z_max"], p["f_max"], (ms + mu + md) * G, p["u_max"], inf], S)
     return LinearPlant(
         A, B_u, B_w, C_z, D_zu, D_zw, bounds,
+        bounded=_is_bounded(inf, z_max, f_max, 1.0, u_max, inf),
         state_names=("defl", "body_vel", "motor_defl", "motor_vel", "tyre_defl", "wheel_vel"),
         input_names=("force",),
         disturbance_names=("road_vel",),
@@ -459,17 +517,29 @@ def bicycle_lateral(m, Iz, lf, lr, Cf, Cr, vx, *, Cf_spread=0.2, Cr_spread=0.2,
     Args (SI units, broadcastable arrays of batch shape ``S``): m [kg], Iz [kg m^2], lf, lr
     [m], Cf, Cr cornering stiffness *per tyre* [N/rad] (the nominal Cfm, Crm), vx [m/s],
     Cf_spread, Cr_spread: relative half-width of the cornering-stiffness range (Cfn = spread Cf);
-    delay_sign: ``+1`` (spec's convention) or ``-1`` for the delayed slip term.
+    delay_sign: ``+1`` (the default, used in docs/reproduction.md) or ``-1`` for the delayed
+        slip term.
 
     Returns ``(plant, uncertainty)``: a :class:`LinearPlant` with ``A_d`` set and outputs
     ``side_slip`` beta [rad], ``yaw_rate`` r [rad/s], ``lat_acc`` vx (beta' + r) [m/s^2]
     (delay-free part; the delayed term is omitted from this output), and the
     :class:`LateralUncertainty` directions.
     """
-    for name, v in dict(m=m, Iz=Iz, lf=lf, lr=lr, Cf=Cf, Cr=Cr, vx=vx).items():
-        _check(name, v)
-    _check("Cf_spread", Cf_spread, positive=False)
-    _check("Cr_spread", Cr_spread, positive=False)
+    _check("m", m, "mass")
+    _check("Iz", Iz, "inertia")
+    _check("lf", lf, "length")
+    _check("lr", lr, "length")
+    _check("Cf", Cf, "cornering")
+    _check("Cr", Cr, "cornering")
+    _check("vx", vx, "speed")
+    for name, v in dict(Cf_spread=Cf_spread, Cr_spread=Cr_spread).items():
+        # at 1 the lower corner of the stiffness range is a tyre without grip
+        check_range(name, v, lo=0.0, lo_open=False, hi=1.0, hi_open=True, unit="-")
+    if _is_concrete(delay_sign):
+        check_range("delay_sign", delay_sign, unit="-")
+        if not np.all(np.abs(np.asarray(delay_sign, dtype=float)) == 1.0):
+            raise ValueError(f"delay_sign = {delay_sign!r} must be +1 or -1 (the sign of the "
+                             "delayed slip term)")
     p, S = _broadcast(m=m, Iz=Iz, lf=lf, lr=lr, Cf=Cf, Cr=Cr, vx=vx, sf=Cf_spread, sr=Cr_spread,
                       sign=delay_sign)
     m, Iz, lf, lr, Cf, Cr, vx = (p[k] for k in ("m", "Iz", "lf", "lr", "Cf", "Cr", "vx"))
@@ -481,7 +551,7 @@ def bicycle_lateral(m, Iz, lf, lr, Cf, Cr, vx, *, Cf_spread=0.2, Cr_spread=0.2,
                            vx[..., None, None] * (A[..., :1, :] + _mat([[0, 1]], S))], axis=-2)
     D_z = jnp.concatenate([jnp.zeros(S + (2, 1)), vx[..., None, None] * B[..., :1, :]], axis=-2)
     plant = LinearPlant(
-        A, B, B, C_z, D_z, D_z, _vec([jnp.inf] * 3, S), A_d=Ad,
+        A, B, B, C_z, D_z, D_z, _vec([jnp.inf] * 3, S), A_d=Ad, bounded=(False,) * 3,
         state_names=("side_slip", "yaw_rate"),
         input_names=("steer_afs",),
         disturbance_names=("steer_driver",),

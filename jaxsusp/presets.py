@@ -36,7 +36,7 @@ _HALF_CAR_P1 = dict(ms=500.0, Iy=1222.0, muf=36.0, mur=36.0, a=1.5, b=2.5, kf=16
                     u_max=1500.0)
 
 PRESETS: dict[str, Preset] = {
-    # seed 000: spec/000 section 4, baseline P1 (k_tr corrected to 160 kN/m) and variant P2
+    # seed 000: baseline P1 (k_tr corrected to 160 kN/m) and variant P2 (docs/reproduction.md)
     "halfcar_liu2020": _p("half_car", "seed 000 Table (P1: kr = 26 kN/m, ktr = 160 kN/m)",
                           **_HALF_CAR_P1),
     "halfcar_liu2020_kr16k": _p("half_car", "seed 000 variant P2 (kr = 16 kN/m)",

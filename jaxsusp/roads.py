@@ -1,7 +1,7 @@
 """Road and driver inputs of the five papers: bumps, sine roads, ISO 8608 random roads,
 half-car wheelbase lag, and the steering manoeuvres of seed 004.
 
-Conventions (``SPEC.md``):
+Conventions (also in ``docs/models.md``):
 
 - SI units throughout: time [s], displacement [m], velocity [m/s], speed [m/s], angles [rad]
   (degrees appear only in the docstrings' defaults, written as ``deg2rad(...)``).
@@ -19,7 +19,7 @@ Conventions (``SPEC.md``):
   ``ValueError`` naming the parameter when it is NaN/inf or out of range (negative speed, height,
   length, time step, unknown ISO class ...). Inside ``jit`` the checks are skipped.
 
-ISO 8608 random road (``SPEC.md``), per wheel track:
+ISO 8608 random road, per wheel track:
 
     z_r' = -2 pi n00 v z_r + 2 pi n0 sqrt(G_q(n0) v) omega(t),
 
@@ -39,7 +39,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-G = 9.81  # m/s^2, SPEC.md
+from jaxsusp._checks import check_range, check_step, is_concrete
+
+G = 9.81  # m/s^2, standard gravity
 
 Array = Any
 
@@ -96,52 +98,37 @@ PAPER_BUMPS = {
     # seed 002, eq. 54: a = 0.1 m, l = 2 m, V0 = 30 km/h
     "iwm_reliable_fuzzy": BumpParams(height=0.1, length=2.0, speed=30.0 / 3.6),
 }
-"""The papers' bumps by experiment id (``SPEC.md``), as :class:`BumpParams` (SI units)."""
+"""The papers' bumps by experiment id (values in ``docs/reproduction.md``), as :class:`BumpParams` (SI units)."""
 
 PAPER_SINES = {
     # seed 001, eq. 36 (test rig): A = 0.005 m, l = 5 m; the paper prints "v = 36 km/s",
-    # read as 36 km/h = 10 m/s (2 Hz); spec/001 omits the speed.
+    # read as 36 km/h = 10 m/s (2 Hz) (reconstructed, see docs/reproduction.md).
     "quarter_it2_rig": dict(amplitude=0.005, wavelength=5.0, speed=10.0),
-    # seed 003, Fig. 3 stand-in (spec/003 section on the road): 0.05 sin(2 pi 1.4 t), 0..10 s
+    # seed 003, Fig. 3 stand-in (reconstructed, see docs/reproduction.md):
+    # 0.05 sin(2 pi 1.4 t), 0..10 s
     "quarter_adaptive_robust": dict(amplitude=0.05, frequency=1.4),
 }
 """The papers' sine roads by experiment id, as keyword arguments of :func:`sine_road`."""
 
 STEERING_RATIO = 16.0
-"""Steering ratio ``i_s`` of seed 004 (spec/004 ambiguity 8, assumed)."""
+"""Steering ratio ``i_s`` of seed 004 (assumed, see docs/reproduction.md)."""
 
 
 # --------------------------------------------------------------------------------------
 # validation helpers
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+_is_concrete = is_concrete
 
 
-def _check(name: str, value, *, positive: bool = True, nonneg: bool = False) -> None:
-    """Raise ``ValueError`` naming ``name`` if a concrete ``value`` is NaN/inf or out of range.
-
-    ``positive``: require ``> 0``; ``nonneg``: require ``>= 0``; neither: only finiteness.
-    """
-    if value is None or not _is_concrete(value):
-        return
-    v = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} must be finite (not NaN/inf), got {_fmt(v, ~np.isfinite(v))}")
-    if nonneg:
-        if not np.all(v >= 0):
-            raise ValueError(f"{name} must be >= 0 (SI units), got {_fmt(v, ~(v >= 0))}")
-    elif positive and not np.all(v > 0):
-        raise ValueError(f"{name} must be > 0 (SI units), got {_fmt(v, ~(v > 0))}")
-
-
-def _fmt(v, bad):
-    """Short description of an offending value (the first bad element of a large array)."""
-    if v.size <= 6:
-        return repr(v.tolist() if v.ndim else float(v))
-    i = np.unravel_index(np.argmax(bad), v.shape)
-    return f"{float(v[i])!r} at index {tuple(int(j) for j in i)} of an array of shape {v.shape}"
+def _check(name: str, value, *, positive: bool = True, nonneg: bool = False, unit: str = "",
+           hi=None, why: str = "") -> None:
+    """Raise naming ``name``, its value, ``unit`` and the range if a concrete ``value`` is a
+    bool, NaN/inf or out of range. ``positive``: ``> 0``; ``nonneg``: ``>= 0``; neither:
+    any finite number. ``None`` passes (an optional argument left out)."""
+    lo = 0.0 if (positive or nonneg) else None
+    check_range(name, value, lo=lo, hi=hi, lo_open=not nonneg, unit=unit, optional=True,
+                why=why)
 
 
 def _float(x):
@@ -168,16 +155,42 @@ def time_grid(dt: float, horizon: float) -> Array:
 
     **Raises:**
 
-    `ValueError` naming `dt` or `horizon` if either is not positive and finite, or if
-    `horizon < dt / 2` (no step). Not usable on traced values (the length is static).
+    `ValueError` naming `dt` or `horizon` if either is not positive and finite, if
+    `horizon < dt` (not one whole step) or if the grid would exceed :data:`MAX_STEPS`
+    samples; `TypeError` for a bool or traced value. numpy / 0-d JAX scalars are accepted.
+    Not usable on traced values (the length is static).
     """
-    _check("dt", dt)
-    _check("horizon", horizon)
-    dt, horizon = float(dt), float(horizon)
+    dt = check_step("dt", dt)
+    horizon = check_step("horizon", horizon)
+    if horizon < dt * (1 - 1e-9):
+        raise ValueError(f"horizon = {horizon:g} s is shorter than one step dt = {dt:g} s; "
+                         "the horizon must be at least dt")
     n = int(np.floor(horizon / dt + 0.5))
-    if n < 1:
-        raise ValueError(f"horizon must be at least dt/2, got horizon={horizon!r}, dt={dt!r}")
+    if n > MAX_STEPS:
+        raise ValueError(f"horizon / dt = {horizon:g} s / {dt:g} s gives {n} steps, more than "
+                         f"MAX_STEPS = {MAX_STEPS}; use a larger dt or a shorter horizon")
     return jnp.arange(n, dtype=jnp.result_type(float)) * dt
+
+
+MAX_STEPS = 100_000_000
+"""Largest time grid :func:`time_grid` builds (0.8 GB of float64 samples)."""
+
+
+def _grid_of(t):
+    """``(first, last, finest spacing)`` of a concrete sample-time array, or ``None`` when
+    ``t`` is traced or holds fewer than two distinct times (no grid to compare with)."""
+    if not _is_concrete(t) or np.ndim(t) == 0:
+        return None
+    tt = np.unique(np.asarray(t, dtype=float))
+    if tt.size < 2:
+        return None
+    return float(tt[0]), float(tt[-1]), float(np.min(np.diff(tt)))
+
+
+def _check_times(t):
+    if _is_concrete(t) and np.size(t) == 0:
+        raise ValueError(f"t is an empty time grid (shape {np.shape(t)}); give at least one "
+                         "sample time in s (see time_grid)")
 
 
 # --------------------------------------------------------------------------------------
@@ -210,13 +223,40 @@ def bump(t, height, length, speed, start=0.0):
     **Raises:**
 
     `ValueError` naming the parameter (concrete values only) if `height`, `length` or `speed`
-    is not positive and finite, or `t` / `start` is not finite.
+    is not positive and finite, `t` / `start` is not finite, `t` is empty, or, when `t`
+    holds a grid of at least two times: the bump starts at or after its last sample or ends
+    before its first (it would never happen and every metric would read 0), or lasts
+    less than two grid steps (unresolved). `TypeError` for a bool.
     """
-    _check("t", t, positive=False)
-    _check("height", height)
-    _check("length", length)
-    _check("speed", speed)
-    _check("start", start, positive=False)
+    _check("t", t, positive=False, unit="s")
+    _check("height", height, unit="m")
+    _check("length", length, unit="m")
+    _check("speed", speed, unit="m/s")
+    _check("start", start, positive=False, unit="s")
+    _check_times(t)
+    grid = _grid_of(t)
+    if grid is not None and all(_is_concrete(x) for x in (length, speed, start)):
+        t_first, t_last, step = grid
+        dur = np.asarray(length, dtype=float) / np.asarray(speed, dtype=float)
+        t0 = np.asarray(start, dtype=float)
+        late = np.broadcast_to(t0 >= t_last, np.broadcast_shapes(t0.shape, dur.shape))
+        if np.any(late):
+            v = float(np.broadcast_to(t0, late.shape)[late][0])
+            raise ValueError(f"start = {v:g} s is at or after the end of the time grid "
+                             f"({t_last:g} s); a scenario event must lie inside the horizon "
+                             f"[{t_first:g}, {t_last:g}] s")
+        early = t0 + dur <= t_first
+        if np.any(early):
+            v = float(np.broadcast_to(t0, early.shape)[early][0])
+            raise ValueError(f"start = {v:g} s: the bump is over (start + length/speed <= "
+                             f"{t_first:g} s) before the time grid begins; a scenario event "
+                             f"must lie inside the horizon [{t_first:g}, {t_last:g}] s")
+        short = dur < 2 * step
+        if np.any(short):
+            v = float(np.broadcast_to(dur, short.shape)[short][0])
+            raise ValueError(f"bump duration length/speed = {v:g} s is shorter than two steps "
+                             f"of the time grid (2 x {step:g} s): the bump is not resolved; "
+                             "use a finer grid, a longer bump or a lower speed")
     return _bump_core(*(_float(x) for x in (t, height, length, speed, start)))
 
 
@@ -255,21 +295,33 @@ def sine_road(t, amplitude, wavelength=None, speed=None, frequency=None):
     **Raises:**
 
     `ValueError` if both or neither of `frequency` and (`wavelength`, `speed`) are given, or
-    (concrete values only) naming a parameter that is not positive and finite.
+    (concrete values only) naming a parameter that is not positive and finite, and naming
+    the frequency when `t` is a grid whose Nyquist frequency `1/(2 dt)` it reaches.
     """
     if frequency is not None:
         if wavelength is not None or speed is not None:
             raise ValueError("give either frequency or (wavelength, speed), not both")
-        _check("frequency", frequency)
+        _check("frequency", frequency, unit="Hz")
         f = _float(frequency)
     else:
         if wavelength is None or speed is None:
             raise ValueError("sine_road needs frequency, or both wavelength and speed")
-        _check("wavelength", wavelength)
-        _check("speed", speed)
+        _check("wavelength", wavelength, unit="m")
+        _check("speed", speed, unit="m/s")
         f = _float(speed) / _float(wavelength)
-    _check("t", t, positive=False)
-    _check("amplitude", amplitude)
+    _check("t", t, positive=False, unit="s")
+    _check("amplitude", amplitude, unit="m")
+    _check_times(t)
+    grid = _grid_of(t)
+    if grid is not None and _is_concrete(f):
+        nyq = 0.5 / grid[2]
+        fv = np.asarray(f, dtype=float)
+        if np.any(fv >= nyq):
+            what = "frequency" if frequency is not None else "frequency speed/wavelength"
+            raise ValueError(f"{what} = {float(fv[fv >= nyq][0] if fv.ndim else fv):g} Hz is at "
+                             f"or above the Nyquist frequency of the time grid "
+                             f"({nyq:g} Hz = 1/(2 dt)); the samples would alias to a slower "
+                             "wave: use a finer grid or a lower frequency")
     return _sine_core(_float(t), _float(amplitude), f)
 
 
@@ -343,7 +395,7 @@ def _resolve_gq(road_class, gq):
         return iso_gq(road_class)
     if road_class is not None:
         raise ValueError("give either road_class or gq, not both")
-    _check("gq", gq)
+    _check("gq", gq, unit="m^3")
     return _float(gq)
 
 
@@ -369,8 +421,8 @@ def iso_psd(f, speed, road_class=None, *, cutoff=True, gq=None):
     `G(f)` [m^2/Hz], shape `broadcast(f, speed, road_class)`. It integrates over
     `0 < f < inf` to :func:`iso_variance`.
     """
-    _check("f", f, nonneg=True)
-    _check("speed", speed)
+    _check("f", f, nonneg=True, unit="Hz")
+    _check("speed", speed, unit="m/s")
     gq = _resolve_gq(road_class, gq)
     f, v = _float(f), _float(speed)
     f0sq = (N00 * v) ** 2 if cutoff else 0.0
@@ -389,7 +441,7 @@ def iso_spatial_psd(n, road_class=None, *, gq=None):
 
     `G_d(n)` [m^3 = m^2 / (cycles/m)], shape `broadcast(n, road_class)`.
     """
-    _check("n", n)
+    _check("n", n, unit="cycles/m")
     gq = _resolve_gq(road_class, gq)
     return gq * (_float(n) / N0) ** -2
 
@@ -424,31 +476,56 @@ def iso_variance(road_class=None, *, gq=None, speed=None, dt=None, method="euler
         raise ValueError(f"method must be 'euler' or 'exact', got {method!r}")
     if speed is None:
         raise ValueError("speed is needed with dt")
-    _check("dt", dt)
-    _check("speed", speed)
+    _check("dt", dt, unit="s")
+    _check("speed", speed, unit="m/s")
     if method == "exact":
         return var + 0.0 * _float(speed)
+    _check_euler_stable(dt, speed)
     alpha = 2 * jnp.pi * N00 * _float(speed)
     return var / (1 - 0.5 * alpha * _float(dt))
 
 
 def _as_keys(key):
-    """Typed PRNG key array of batch shape K from a typed key array or legacy uint32 keys."""
+    """Typed PRNG key array of batch shape K from a typed key array, legacy uint32 keys or
+    an integer seed (``jax.random.key(seed)``)."""
     kdtype = getattr(key, "dtype", None)
     if kdtype is not None and jnp.issubdtype(kdtype, jax.dtypes.prng_key):
         return key
-    key = jnp.asarray(key)
+    if isinstance(key, (bool, np.bool_)):
+        raise TypeError(f"key must be a jax.random.key(...) or an int seed, not a bool ({key!r})")
+    if isinstance(key, (int, np.integer)) or (
+            kdtype is not None and jnp.ndim(key) == 0 and jnp.issubdtype(kdtype, jnp.integer)):
+        return jax.random.key(key)
+    try:
+        key = jnp.asarray(key)
+    except TypeError:
+        raise TypeError(f"key must be a jax.random.key(...) array, legacy jax.random.PRNGKey "
+                        f"data or an int seed, got {type(key).__name__} {key!r}") from None
     if key.dtype != jnp.uint32 or key.ndim < 1 or key.shape[-1] != 2:
-        raise ValueError("key must be a jax.random.key(...) array or legacy jax.random.PRNGKey "
-                         f"data of shape (..., 2) and dtype uint32, got {key.dtype} {key.shape}")
+        raise TypeError("key must be a jax.random.key(...) array, an int seed, or legacy "
+                        "jax.random.PRNGKey data of shape (..., 2) and dtype uint32, got "
+                        f"{key.dtype} array of shape {key.shape}")
     return jax.random.wrap_key_data(key)
+
+
+def _check_euler_stable(dt, speed):
+    """The Euler recursion ``z+ = (1 - alpha dt) z + ...`` diverges for ``alpha dt >= 2``."""
+    if not (_is_concrete(dt) and _is_concrete(speed)):
+        return
+    adt = 2 * np.pi * N00 * np.asarray(speed, dtype=float) * float(np.asarray(dt))
+    if np.any(adt >= 2.0):
+        v = float(np.max(np.asarray(speed, dtype=float)))
+        raise ValueError(f"dt = {float(np.asarray(dt)):g} s is too coarse for speed = {v:g} m/s "
+                         f"with method='euler': alpha dt = 2 pi n00 v dt = {float(np.max(adt)):g} "
+                         "must be < 2 (the recursion diverges otherwise); use a smaller dt or "
+                         "method='exact'")
 
 
 def iso_road(key, dt, n_steps, speed, road_class, n_wheels=1, *, gq=None, method="euler",
              init="zero", dtype=None):
     """ISO 8608 random road: filtered white noise, sampled at a fixed step.
 
-    Each wheel track is an independent realisation of (``SPEC.md``)
+    Each wheel track is an independent realisation of
 
         z_r' = -2 pi n00 v z_r + 2 pi n0 sqrt(G_q(n0) v) omega(t),
 
@@ -474,8 +551,9 @@ def iso_road(key, dt, n_steps, speed, road_class, n_wheels=1, *, gq=None, method
 
     **Arguments:**
 
-    - `key`: a `jax.random.key` array of batch shape `K` (shape `()` for one road), or legacy
-      `jax.random.PRNGKey` data of shape `K + (2,)`.
+    - `key`: a `jax.random.key` array of batch shape `K` (shape `()` for one road), legacy
+      `jax.random.PRNGKey` data of shape `K + (2,)`, or an int seed (same road as
+      `jax.random.key(seed)`).
     - `dt`: step [s], scalar `> 0`.
     - `n_steps`: number of steps, a static Python int `>= 1` (see :func:`time_grid`).
     - `speed`: vehicle speed `v` [m/s], `> 0`, any shape (batch).
@@ -507,20 +585,26 @@ def iso_road(key, dt, n_steps, speed, road_class, n_wheels=1, *, gq=None, method
     **Raises:**
 
     `ValueError` naming the parameter for a bad `dt`, `n_steps`, `speed`, `road_class`,
-    `gq`, `n_wheels`, `method` or `init` (concrete values only).
+    `gq`, `n_wheels`, `method` or `init` (concrete values only), or a `dt` so coarse that the
+    Euler recursion diverges (`2 pi n00 v dt >= 2`); `TypeError` for a `key` that is neither
+    a key nor an int seed.
     """
-    _check("dt", dt)
+    _check("dt", dt, unit="s")
     if jnp.ndim(dt) != 0:
         raise ValueError(f"dt must be a scalar, got shape {jnp.shape(dt)}")
-    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
-        raise ValueError(f"n_steps must be a Python int >= 1, got {n_steps!r}")
-    if isinstance(n_wheels, bool) or not isinstance(n_wheels, (int, np.integer)) or n_wheels < 1:
-        raise ValueError(f"n_wheels must be a Python int >= 1, got {n_wheels!r}")
+    for name, v, hi in (("n_steps", n_steps, MAX_STEPS), ("n_wheels", n_wheels, 1024)):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+            raise TypeError(f"{name} must be a Python int in [1, {hi}], got "
+                            f"{type(v).__name__} {v!r}")
+        if not 1 <= v <= hi:
+            raise ValueError(f"{name} = {v} is out of range; it must be an int in [1, {hi}]")
     if method not in ("euler", "exact"):
         raise ValueError(f"method must be 'euler' or 'exact', got {method!r}")
     if init not in ("zero", "stationary"):
         raise ValueError(f"init must be 'zero' or 'stationary', got {init!r}")
-    _check("speed", speed)
+    _check("speed", speed, unit="m/s")
+    if method == "euler":
+        _check_euler_stable(dt, speed)
     gq = _resolve_gq(road_class, gq)
     keys = _as_keys(key)
     dtype = jnp.result_type(float) if dtype is None else dtype
@@ -585,9 +669,9 @@ def wheelbase_delay(a, b, speed):
     **Arguments:** `a`, `b`: CG to front / rear axle [m] (`> 0`); `speed`: `v` [m/s] (`> 0`).
     Broadcast against each other.
     """
-    _check("a", a)
-    _check("b", b)
-    _check("speed", speed)
+    _check("a", a, unit="m")
+    _check("b", b, unit="m")
+    _check("speed", speed, unit="m/s")
     return (_float(a) + _float(b)) / _float(speed)
 
 
@@ -630,7 +714,7 @@ def rear_lag(front, a, b, speed, dt=None, *, interpolate=False):
         return rear
     if dt is None:
         raise ValueError("dt is needed to lag a sampled front signal")
-    _check("dt", dt)
+    _check("dt", dt, unit="s")
     front = _float(front)
     if front.ndim < 1:
         raise ValueError("front must have a time axis first: shape (n_steps, ...)")
@@ -713,7 +797,8 @@ def half_car_bump(t, height, length, speed, a, b, start=0.0):
     """
     lag = wheelbase_delay(a, b, speed)
     zf, wf = bump(t, height, length, speed, start)
-    zr, wr = bump(t, height, length, speed, _float(start) + lag)
+    # the rear bump may fall after the horizon (a short run): only the front one is checked
+    zr, wr = _bump_core(*(_float(x) for x in (t, height, length, speed)), _float(start) + lag)
     shape = jnp.broadcast_shapes(zf.shape, zr.shape)
     ax = 1 if len(shape) >= 1 else 0
     return Profile(*(jnp.stack([jnp.broadcast_to(f, shape), jnp.broadcast_to(r, shape)], axis=ax)
@@ -744,11 +829,11 @@ def step_steer(t, amplitude_sw=float(np.deg2rad(15.0)), start=2.0, ramp=0.2,
 
     Road-wheel angle `delta_drv` [rad], shape `broadcast(t, ...)`.
     """
-    _check("t", t, positive=False)
-    _check("amplitude_sw", amplitude_sw, positive=False)
-    _check("start", start, positive=False)
-    _check("ramp", ramp)
-    _check("ratio", ratio)
+    _check("t", t, positive=False, unit="s")
+    _check("amplitude_sw", amplitude_sw, positive=False, unit="rad")
+    _check("start", start, positive=False, unit="s")
+    _check("ramp", ramp, unit="s")
+    _check("ratio", ratio, unit="-")
     return _step_core(*(_float(x) for x in (t, amplitude_sw, start, ramp, ratio)))
 
 
@@ -777,11 +862,11 @@ def single_lane_change(t, amplitude_sw=float(np.deg2rad(40.0)), start=2.0, perio
     Road-wheel angle `delta_drv` [rad], shape `broadcast(t, ...)`; zero from `start + period`
     (6 s by default) on.
     """
-    _check("t", t, positive=False)
-    _check("amplitude_sw", amplitude_sw, positive=False)
-    _check("start", start, positive=False)
-    _check("period", period)
-    _check("ratio", ratio)
+    _check("t", t, positive=False, unit="s")
+    _check("amplitude_sw", amplitude_sw, positive=False, unit="rad")
+    _check("start", start, positive=False, unit="s")
+    _check("period", period, unit="s")
+    _check("ratio", ratio, unit="-")
     return _slc_core(*(_float(x) for x in (t, amplitude_sw, start, period, ratio)))
 
 
@@ -803,8 +888,9 @@ def understeer_gradient(m, lf, lr, Cf, Cr):
     `kus` [s^2/m^2] (9.56e-4 for seed 004's Table 1: m = 1000, lf = 1.1, lr = 1.3,
     Cf = 25325, Cr = 27280); positive means understeer.
     """
-    for name, v in dict(m=m, lf=lf, lr=lr, Cf=Cf, Cr=Cr).items():
-        _check(name, v)
+    for name, v, unit in (("m", m, "kg"), ("lf", lf, "m"), ("lr", lr, "m"), ("Cf", Cf, "N/rad"),
+                          ("Cr", Cr, "N/rad")):
+        _check(name, v, unit=unit)
     m, lf, lr, Cf, Cr = (_float(x) for x in (m, lf, lr, Cf, Cr))
     return m / (lf + lr) ** 2 * (lr / (2 * Cf) - lf / (2 * Cr))
 
@@ -828,12 +914,12 @@ def yaw_rate_reference(delta, vx, lf, lr, kus, mu=None):
 
     `r_ref` [rad/s], shape `broadcast(delta, vx, lf, lr, kus, mu)`.
     """
-    _check("delta", delta, positive=False)
-    _check("vx", vx)
-    _check("lf", lf)
-    _check("lr", lr)
-    _check("kus", kus, positive=False)
-    _check("mu", mu)
+    _check("delta", delta, positive=False, unit="rad")
+    _check("vx", vx, unit="m/s")
+    _check("lf", lf, unit="m")
+    _check("lr", lr, unit="m")
+    _check("kus", kus, positive=False, unit="s^2/m^2")
+    _check("mu", mu, unit="-")
     delta, vx, lf, lr, kus = (_float(x) for x in (delta, vx, lf, lr, kus))
     if _is_concrete(kus) and _is_concrete(vx) and not np.all(np.asarray(1 + kus * vx**2) > 0):
         raise ValueError(f"kus must keep 1 + kus vx^2 > 0 (beyond the critical speed), got "

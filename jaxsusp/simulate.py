@@ -14,9 +14,12 @@ Batch: the leading axes ``S`` of the plant's matrices (each sample its own masse
 stiffnesses, ...), of per-sample controller parameters, of ``x0``, of a per-sample ``w`` and
 of per-sample delays. Internally every signal is laid out batch-last ``(.., B)``.
 
-Divergence: a sample whose state leaves ``|x_i| <= divergence_bound`` or becomes non-finite is
-flagged, frozen, and stops contributing to the metrics; :func:`jaxsusp.metrics.summary`
-reports it as unstable (``inf``), never as a finite RMS.
+Divergence and stability: a sample whose state leaves ``|x_i| <= divergence_bound`` or
+becomes non-finite is flagged ``diverged``, frozen, and stops contributing to the metrics.
+Beside it, ``unstable`` is decided for every sample (:mod:`jaxsusp.stability`): from the
+spectral radius of the sampled loop where it is linear, else by a growth-rate test on the
+trajectory, so a slowly growing loop that never reaches the bound is caught.
+:func:`jaxsusp.metrics.summary` reports an unstable sample as ``inf``, never as a finite RMS.
 """
 from __future__ import annotations
 
@@ -30,6 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsusp import delays as _delays
+from jaxsusp._checks import check_range, check_step
+from jaxsusp import stability as _stability
 from jaxsusp.controllers import Actuator, batch_last
 from jaxsusp.discretize import DiscretePlant, discretize
 from jaxsusp.plants import LinearPlant
@@ -41,10 +46,15 @@ class SimResult:
 
     Arrays (batch axes ``S`` leading): ``sum_sq`` ``S + (p,)`` sum over live steps of
     ``z^2``; ``peak`` ``S + (p,)`` max ``|z|``; ``n_violations`` ``S + (p,)`` steps with
-    ``|z| > bound``; ``bounds`` ``S + (p,)``; ``diverged`` ``S`` bool; ``diverged_at`` ``S``
-    first bad step (``n_steps`` if none); ``t`` ``(T,)`` [s]; ``z`` ``S + (T, p)``;
-    ``x`` ``S + (T, n)``; ``u`` ``S + (T, m)`` (applied input). Static: ``n_steps``, ``dt``
-    [s], ``output_names``.
+    ``|z| > bound``; ``bounds`` ``S + (p,)``; ``diverged`` ``S`` bool (the trajectory left
+    the divergence bound or became non-finite); ``diverged_at`` ``S`` first bad step
+    (``n_steps`` if none); ``unstable`` ``S`` bool (diverged, or the loop was decided
+    unstable by ``stability_test``: see :mod:`jaxsusp.stability`); ``spectral_radius`` ``S``
+    of the sampled loop (NaN where it was not computed); ``t`` ``(T,)`` [s]; ``z``
+    ``S + (T, p)``; ``x`` ``S + (T, n)``; ``u`` ``S + (T, m)`` (applied input). Static:
+    ``n_steps``, ``dt`` [s], ``output_names``, ``bounded`` (which outputs have a finite
+    bound; ``None`` if unknown), ``stability_test`` (``"spectral"``, ``"growth"`` or
+    ``"trajectory"``).
     """
 
     sum_sq: jax.Array
@@ -53,6 +63,8 @@ class SimResult:
     bounds: jax.Array
     diverged: jax.Array
     diverged_at: jax.Array
+    unstable: jax.Array | None = None
+    spectral_radius: jax.Array | None = None
     t: jax.Array | None = None
     z: jax.Array | None = None
     x: jax.Array | None = None
@@ -60,13 +72,15 @@ class SimResult:
     n_steps: int = 0
     dt: float = 0.0
     output_names: tuple[str, ...] = ()
+    bounded: tuple[bool, ...] | None = None
+    stability_test: str = "trajectory"
 
 
 jax.tree_util.register_dataclass(
     SimResult,
-    data_fields=["sum_sq", "peak", "n_violations", "bounds", "diverged", "diverged_at", "t",
-                 "z", "x", "u"],
-    meta_fields=["n_steps", "dt", "output_names"],
+    data_fields=["sum_sq", "peak", "n_violations", "bounds", "diverged", "diverged_at",
+                 "unstable", "spectral_radius", "t", "z", "x", "u"],
+    meta_fields=["n_steps", "dt", "output_names", "bounded", "stability_test"],
 )
 
 
@@ -93,17 +107,31 @@ def _from_batch_last(a, batch_shape, lead=0):
     return a.reshape(tuple(batch_shape) + a.shape[1:])
 
 
-def _delay_setup(delay, dt, n_steps, batch_shape, key, fractional, capacity, name):
-    """Offsets in steps (scalar, ``(B,)`` or ``(n_steps, B)``) and a static buffer size."""
-    proc = _delays.as_process(delay)
+def _delay_setup(delay, dt, n_steps, batch_shape, key, fractional, rounding, capacity, name):
+    """Offsets in steps (scalar, ``(B,)`` or ``(n_steps, B)``) and a static buffer size.
+
+    Refuses, before tracing, a delay at or beyond the horizon (the loop would never see a
+    command: silently passive), one that is not a whole number of steps when neither
+    rounding nor fractional reads were asked for, and one larger than the buffer.
+    """
+    proc = _delays.as_process(delay, name=name)
     if proc is None:
         return None, False, 0
-    max_steps = proc.max_delay() / dt
+    max_s = proc.max_delay()
+    horizon = n_steps * dt
+    if max_s >= horizon:
+        raise ValueError(
+            f"{name} = {max_s:g} s reaches the horizon of {horizon:g} s ({n_steps} steps of "
+            f"{dt:g} s): the loop would never see a command; the delay must be below the "
+            "horizon")
+    max_steps = max_s / dt
     if not fractional:
         max_steps = float(np.round(max_steps))
     cap = capacity or _delays.capacity_for(max_steps, fractional=fractional)
-    _delays.check_capacity(max_steps, cap, fractional=fractional)
+    _delays.check_capacity(max_steps, cap, fractional=fractional, name=name)
     off, varying = proc.offsets(dt, n_steps, batch_shape, key)
+    if not fractional and rounding == "exact":
+        _check_whole_steps(off, dt, name)
     off = jnp.asarray(off)
     if not fractional:
         off = jnp.round(off).astype(jnp.int32)
@@ -113,6 +141,22 @@ def _delay_setup(delay, dt, n_steps, batch_shape, key, fractional, capacity, nam
     elif off.ndim > 0:
         off = jnp.broadcast_to(off, tuple(batch_shape)).reshape(B)
     return off, varying, cap
+
+
+def _check_whole_steps(off, dt, name):
+    if isinstance(off, jax.core.Tracer):
+        raise ValueError(
+            f"{name} is traced, so it cannot be checked to be a whole number of steps of "
+            f"dt = {dt:g} s: pass fractional_delay=True (interpolated, differentiable) or "
+            "delay_rounding='nearest'")
+    o = np.asarray(off, dtype=float)
+    frac = np.abs(o - np.round(o))
+    if frac.size and np.max(frac) > 1e-6:
+        i = int(np.argmax(frac))
+        raise ValueError(
+            f"{name} = {o.reshape(-1)[i] * dt:.6g} s is {o.reshape(-1)[i]:.6g} steps of dt = "
+            f"{dt:g} s, not a whole number: pass delay_rounding='nearest' to round it, or "
+            "fractional_delay=True to interpolate between steps")
 
 
 def _remat_chunk(n_steps: int) -> int:
@@ -147,6 +191,18 @@ def _run(ops, cfg):
         diverged=jnp.zeros((B,), bool),
         diverged_at=jnp.full((B,), n_steps, jnp.int32),
     )
+    growth = cfg["growth"]
+    if growth:
+        # a probe: the same loop from a state perturbed by PROBE_EPS, same disturbance and
+        # delays; the peak of the separation per window of the last half of the horizon
+        n_x = x_init.shape[0]
+        g_start = n_steps - (n_steps // 2 // _stability.GROWTH_WINDOWS) * _stability.GROWTH_WINDOWS
+        g_len = max(1, (n_steps - g_start) // _stability.GROWTH_WINDOWS)
+        sign = jnp.where(jnp.arange(n_x) % 2 == 0, 1.0, -1.0).astype(dtype)[:, None]
+        x2_init = x_init + _stability.probe_eps(dtype) * sign
+        acc0["probe"] = (x2_init, ctrl_state0, ubuf0,
+                         _delays.ring_buffer(st_cap, x2_init) if st_off is not None else None)
+        acc0["win_d"] = jnp.zeros((_stability.GROWTH_WINDOWS, B), dtype)
     w_next_b = jnp.concatenate([w_b[1:], w_b[-1:]], axis=0) if cfg["foh"] else None
 
     xs = dict(k=jnp.arange(n_steps, dtype=jnp.int32), w=w_b)
@@ -157,10 +213,7 @@ def _run(ops, cfg):
     if st_var:
         xs["st_off"] = st_off
 
-    def body(carry, xk):
-        x, cs, ubuf, xbuf, acc = carry
-        k = xk["k"]
-        t = k.astype(dtype) * dt
+    def advance(x, cs, ubuf, xbuf, xk, t, wk):
         cs, u_cmd = ctrl_b.step(cs, x, t)
         if ubuf is not None:
             ubuf = _delays.push(ubuf, u_cmd)
@@ -168,7 +221,6 @@ def _run(ops, cfg):
         else:
             u_del = u_cmd
         u = act_b(u_del) if act_b is not None else u_del
-        wk = jnp.broadcast_to(xk["w"], (xk["w"].shape[0], B))
         x_del = None
         if xbuf is not None:
             xbuf = _delays.push(xbuf, x)
@@ -178,6 +230,14 @@ def _run(ops, cfg):
             x, u, wk, t,
             w_next=None if w_next_b is None else jnp.broadcast_to(xk["w_next"], wk.shape),
             x_delayed=x_del)
+        return x_next, cs, ubuf, xbuf, u, z
+
+    def body(carry, xk):
+        x, cs, ubuf, xbuf, acc = carry
+        k = xk["k"]
+        t = k.astype(dtype) * dt
+        wk = jnp.broadcast_to(xk["w"], (xk["w"].shape[0], B))
+        x_next, cs, ubuf, xbuf, u, z = advance(x, cs, ubuf, xbuf, xk, t, wk)
         alive = ~acc["diverged"]
         # one reduction catches both: NaN fails every comparison, inf exceeds the bound
         ok = jnp.abs(x_next[0]) <= divergence_bound
@@ -187,6 +247,7 @@ def _run(ops, cfg):
         # a non-finite z can only come with a non-finite x_next: that sample is flagged now
         # and summary() reports it as unstable, whatever its sums hold
         zc = jnp.where(alive, z, 0.0)
+        prev = acc
         acc = dict(
             sum_sq=acc["sum_sq"] + zc * zc,
             peak=jnp.maximum(acc["peak"], jnp.abs(zc)),
@@ -195,6 +256,16 @@ def _run(ops, cfg):
             diverged_at=jnp.where(alive & bad, k, acc["diverged_at"]),
         )
         x_next = jnp.where(acc["diverged"][None, :], x, x_next)
+        if growth:
+            x2, cs2, ubuf2, xbuf2 = prev["probe"]
+            x2n, cs2, ubuf2, xbuf2, _, _ = advance(x2, cs2, ubuf2, xbuf2, xk, t, wk)
+            sep = jnp.max(jnp.abs(x2n - x_next), axis=0)
+            sep = jnp.where(jnp.isfinite(sep), sep, jnp.inf)
+            acc["probe"] = (x2n, cs2, ubuf2, xbuf2)
+            j = jnp.clip((k - g_start) // g_len, 0, _stability.GROWTH_WINDOWS - 1)
+            row = jax.lax.dynamic_index_in_dim(prev["win_d"], j, 0, keepdims=False)
+            acc["win_d"] = jax.lax.dynamic_update_index_in_dim(
+                prev["win_d"], jnp.where(k >= g_start, jnp.maximum(row, sep), row), j, 0)
         out = (z, u, x) if save_every else None
         return (x_next, cs, ubuf, xbuf, acc), out
 
@@ -216,7 +287,9 @@ def _run(ops, cfg):
     else:
         carry, _ = jax.lax.scan(body, carry0, xs, unroll=unroll)
         zs = us = xs_saved = None
-    return carry[-1], zs, us, xs_saved
+    acc = dict(carry[-1])
+    acc.pop("probe", None)  # the probe's own state: only its separation is a result
+    return acc, zs, us, xs_saved
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
@@ -259,6 +332,9 @@ def _run_blocked(ops, cfg, B, bs):
     return jax.tree_util.tree_map(merge, out)
 
 
+_STABILITY_TESTS = ("auto", "growth", "trajectory")
+
+
 def simulate(
     plant: LinearPlant | DiscretePlant | Any,
     controller,
@@ -271,17 +347,22 @@ def simulate(
     actuator: Actuator | None = None,
     key=None,
     fractional_delay: bool = False,
+    delay_rounding: str = "exact",
     delay_capacity: int | None = None,
     disturbance_hold: str = "zoh",
     save_every: int = 0,
     save_states: bool = False,
     divergence_bound: float = 1e3,
+    stability_test: str = "auto",
     dtype=None,
     unroll: int = 1,
     remat: bool = False,
     block_size: int | None = None,
 ) -> SimResult:
     """Simulate a sampled-data loop; see the module docstring for the step order.
+
+    Every argument is checked before anything is traced (``ValueError`` / ``TypeError``
+    naming the argument, its value and the allowed range).
 
     Args:
         plant: a continuous :class:`~jaxsusp.plants.LinearPlant` (discretised here, exact
@@ -290,25 +371,38 @@ def simulate(
             batch-last ``step(x, u, w, t, w_next=None, x_delayed=None)`` / ``outputs(x, u, w)``
             methods (for example :class:`jaxsusp.lateral.SingleTrack`).
         controller: a controller of :mod:`jaxsusp.controllers` (pure ``init``/``step``).
-        w: disturbance samples, ``(n_steps, q)`` shared by the batch or ``S + (n_steps, q)``
-            per sample [m/s road velocity, or rad driver steering].
-        dt: step [s]; required for a continuous plant.
+        w: disturbance samples, batch-first: ``(n_steps, q)`` shared by the batch or
+            ``S + (n_steps, q)`` per sample [m/s road velocity, or rad driver steering]; the
+            last axis must be the plant's ``q`` disturbance channels.
+        dt: step [s] (a Python, NumPy or JAX scalar); required for a continuous plant. A step
+            coarser than the fastest plant mode (``dt |lambda|_max > pi``) is refused, above
+            1 it is warned about.
         x0: initial state ``(n,)`` or ``S + (n,)``; zeros by default.
         input_delay: ``None``, seconds (float or per-sample array ``S``), or a process of
-            :mod:`jaxsusp.delays`; the actuator sees ``u(t - tau)``.
+            :mod:`jaxsusp.delays`; the actuator sees ``u(t - tau)``. Must be below the
+            horizon ``n_steps dt``.
         state_delay: the same for a state delay (``plant.A_d x(t - tau)``); the history
             before ``t = 0`` is ``x0``.
         actuator: saturation and effectiveness applied to the delayed command.
         key: ``jax.random`` key for stochastic delay processes.
         fractional_delay: interpolate between neighbouring buffer slots (differentiable in
-            the delay) instead of rounding the delay to whole steps.
+            the delay) instead of reading whole steps.
+        delay_rounding: ``"exact"`` (default): a delay must be a whole number of steps
+            (within 1e-6 step), else ``ValueError``; ``"nearest"``: round it to the nearest
+            step (what a stochastic process with continuous values needs).
         delay_capacity: ring-buffer size (slots); by default the smallest that fits.
         disturbance_hold: ``"zoh"`` or ``"foh"`` (linear plants).
         save_every: keep every ``save_every``-th sample of ``z``, ``u`` (and ``x`` when
             ``save_states``); 0 keeps metrics only (memory ``O(B)``, not ``O(B n_steps)``).
-        divergence_bound: ``|x_i|`` above this (state units, m, m/s, rad) counts as divergence.
-        dtype: computation dtype (``jnp.float32`` for speed); default float64.
-        unroll: ``lax.scan`` unroll factor.
+        divergence_bound: ``|x_i|`` above this (state units, m, m/s, rad) counts as divergence;
+            ``> 0``, ``inf`` allowed (then only non-finite states count).
+        stability_test: how ``SimResult.unstable`` is decided (:mod:`jaxsusp.stability`):
+            ``"auto"`` (default) the spectral radius of the sampled loop where it is linear
+            and time-invariant (and the eigenvalue work fits a few seconds), else the
+            growth-rate test on the trajectory; ``"growth"`` always the trajectory tests;
+            ``"trajectory"`` divergence only (fastest, for inner loops of an optimiser).
+        dtype: computation dtype, ``float32`` (speed) or ``float64`` (default).
+        unroll: ``lax.scan`` unroll factor (int >= 1).
         remat: checkpoint the scan in chunks (of ``save_every`` steps, or about
             ``sqrt(n_steps)``) so that reverse-mode gradients need memory
             ``O(sqrt(n_steps) B)`` rather than ``O(n_steps B)``, at the price of one more
@@ -318,46 +412,64 @@ def simulate(
             samples, same results). Per-sample operands are recognised by their trailing batch
             axis, so no shared parameter may have an axis as long as the batch.
     """
-    if isinstance(plant, LinearPlant):
+    linear_in = isinstance(plant, LinearPlant)
+    _check_plant(plant)
+    _check_controller_type(controller)
+    dt = check_step("dt", dt) if dt is not None else None
+    if linear_in:
         if dt is None:
             raise ValueError("dt (s) is required to discretise a continuous plant")
         if plant.A_d is None and state_delay is not None:
             raise ValueError("state_delay given but the plant has no A_d")
+        if disturbance_hold not in ("zoh", "foh"):
+            raise ValueError(f"disturbance_hold must be 'zoh' or 'foh', got {disturbance_hold!r}")
+        _check_step_vs_modes(plant, dt)
         plant = discretize(plant, dt, disturbance_hold=disturbance_hold)
-    dt = float(plant.dt if dt is None else dt)
-    if isinstance(plant, DiscretePlant) and abs(plant.dt - dt) > 1e-15:
+    dt = check_step("plant.dt", plant.dt) if dt is None else dt
+    if isinstance(plant, DiscretePlant) and abs(plant.dt - dt) > 1e-12 * max(1.0, dt):
         raise ValueError(f"dt={dt} differs from the discrete plant's dt={plant.dt}")
     if isinstance(plant, DiscretePlant) and state_delay is not None and plant.Gamma_d is None:
         raise ValueError("state_delay given but the plant has no state-delay matrix")
-    if int(save_every) < 0:
-        raise ValueError(f"save_every must be >= 0, got {save_every}")
-
-    S = _plant_batch_shape(plant)
-    w = w if isinstance(w, jax.core.Tracer) else np.asarray(w)
-    if w.ndim < 2:
-        raise ValueError(f"w must have shape (n_steps, q) or S + (n_steps, q), got {w.shape}")
-    if w.ndim > 2:
-        S = tuple(jnp.broadcast_shapes(S, w.shape[:-2]))
-    for name, obj in (("x0", x0),):
-        if obj is not None and jnp.ndim(obj) > 1:
-            S = tuple(jnp.broadcast_shapes(S, jnp.shape(obj)[:-1]))
-    for d in (input_delay, state_delay):
-        if isinstance(d, _delays.PerSample) or (
-            d is not None and not isinstance(d, (_delays.Fixed, _delays.TimeVarying,
-                                                 _delays.BernoulliTwoInterval,
-                                                 _delays.MarkovChain)) and jnp.ndim(d) > 0):
-            secs = d.seconds if isinstance(d, _delays.PerSample) else d
-            S = tuple(jnp.broadcast_shapes(S, jnp.shape(secs)))
-    B = math.prod(S)
-    n_steps = int(w.shape[-2])
-    if save_every and n_steps % int(save_every):
-        raise ValueError(f"n_steps={n_steps} must be a multiple of save_every={save_every}")
-    if not jnp.issubdtype(w.dtype, jnp.floating) or (
-        not isinstance(w, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(w)))
-    ):
-        raise ValueError("w must be a finite floating-point array")
-
+    save_every = _count("save_every", save_every, lo=0)
+    unroll = _count("unroll", unroll, lo=1)
+    if block_size is not None:
+        block_size = _count("block_size", block_size, lo=1)
+    if delay_rounding not in ("exact", "nearest"):
+        raise ValueError(f"delay_rounding must be 'exact' or 'nearest', got {delay_rounding!r}")
+    if stability_test not in _STABILITY_TESTS:
+        raise ValueError(f"stability_test must be one of {_STABILITY_TESTS}, got "
+                         f"{stability_test!r}")
+    check_range("divergence_bound", divergence_bound, lo=0.0, allow_inf=True,
+                unit="state units (m, m/s, rad)")
+    divergence_bound = float(divergence_bound)
     dtype = jnp.dtype(dtype or jnp.result_type(float))
+    if dtype not in (jnp.dtype("float32"), jnp.dtype("float64")):
+        raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+
+    n = plant.Phi.shape[-1] if isinstance(plant, DiscretePlant) else int(plant.n_states)
+    m = plant.Gamma_u.shape[-1] if isinstance(plant, DiscretePlant) else None
+    q = plant.Gamma_w.shape[-1] if isinstance(plant, DiscretePlant) else getattr(
+        plant, "n_disturbances", None)
+    w = w if isinstance(w, jax.core.Tracer) else np.asarray(w)
+    _check_w(w, q)
+    n_steps = int(w.shape[-2])
+    if save_every and n_steps % save_every:
+        raise ValueError(f"n_steps={n_steps} must be a multiple of save_every={save_every}")
+    if x0 is not None:
+        x0 = x0 if isinstance(x0, jax.core.Tracer) else np.asarray(x0)
+        if x0.ndim < 1 or x0.shape[-1] != n:
+            raise ValueError(f"x0 has shape {x0.shape}; its last axis must be the plant's "
+                             f"n = {n} states, as (n,) or S + (n,)")
+        _check_finite("x0", x0)
+
+    S = _batch_shape(plant, w, x0, input_delay, state_delay, controller, actuator)
+    B = math.prod(S)
+    m = _check_controller(controller, n, m, S)
+    _check_actuator(actuator, m)
+    if n_steps == 1 and w.ndim > 2:
+        raise ValueError(f"w has shape {w.shape}: {math.prod(w.shape[:-2])} samples of one step "
+                         "each. Is it time-first? w is laid out batch-first, S + (n_steps, q)")
+
     cast = lambda tree: jax.tree_util.tree_map(  # noqa: E731
         lambda a: a.astype(dtype) if hasattr(a, "dtype") and jnp.issubdtype(a.dtype, jnp.floating)
         else a, tree)
@@ -365,20 +477,30 @@ def simulate(
     plant_b = cast(batch_last(plant, S))
     ctrl_b = cast(batch_last(controller, S))
     act_b = cast(batch_last(actuator, S)) if actuator is not None else None
-    n = plant_b.Phi.shape[0] if isinstance(plant_b, DiscretePlant) else plant.n_states
     x_init = jnp.zeros((n, B), dtype) if x0 is None else jnp.broadcast_to(
         _to_batch_last(jnp.asarray(x0, dtype), S, 1), (n, B))
     w_b = _to_batch_last(w, S, 2).astype(dtype) if w.ndim > 2 else w.astype(dtype)[..., None]
     # w_b: (n_steps, q, B or 1)
     keys = (None, None) if key is None else tuple(jax.random.split(key))
     in_off, in_var, in_cap = _delay_setup(input_delay, dt, n_steps, S, keys[0], fractional_delay,
-                                          delay_capacity, "input_delay")
+                                          delay_rounding, delay_capacity, "input_delay")
     st_off, st_var, st_cap = _delay_setup(state_delay, dt, n_steps, S, keys[1], fractional_delay,
-                                          delay_capacity, "state_delay")
+                                          delay_rounding, delay_capacity, "state_delay")
     if in_off is not None and fractional_delay:
         in_off = in_off.astype(dtype)
     if st_off is not None and fractional_delay:
         st_off = st_off.astype(dtype)
+
+    gain = None
+    if (stability_test == "auto" and isinstance(plant, DiscretePlant) and not in_var
+            and not st_var and hasattr(controller, "state_gain")):
+        gain = controller.state_gain(n)
+    radius = None
+    if gain is not None:
+        radius = _stability.loop_radius(
+            plant, gain, None if actuator is None else actuator.effectiveness, in_off,
+            st_off, S, max_steps_in=max(in_cap - 1, 0), max_steps_st=max(st_cap - 1, 0))
+    growth = stability_test != "trajectory" and radius is None
 
     bounds_b = jnp.broadcast_to(
         plant_b.bounds if plant_b.bounds.ndim > 1 else plant_b.bounds[:, None],
@@ -387,7 +509,7 @@ def simulate(
     cfg = dict(dt=dt, n_steps=n_steps, in_var=in_var, st_var=st_var, in_cap=in_cap,
                st_cap=st_cap, fractional=fractional_delay, foh=disturbance_hold == "foh",
                save_every=int(save_every), remat=remat, unroll=unroll,
-               bound=divergence_bound, dtype=dtype)
+               bound=divergence_bound, dtype=dtype, growth=growth)
     # one compiled loop per configuration and operand shapes: an eager call would trace and
     # compile the scan body afresh every time (a new closure each call)
     acc, zs, us, xs_saved = _run_compiled(ops, tuple(sorted(cfg.items())),
@@ -395,16 +517,30 @@ def simulate(
                                           else 0)
 
     back = lambda a: _from_batch_last(a, S)  # noqa: E731
+    diverged = back(acc["diverged"])
+    if radius is not None:
+        unstable = diverged | (radius.reshape(S) > 1.0 + _stability.RADIUS_TOL)
+        rad, test = radius.reshape(S), "spectral"
+    elif growth:
+        unstable = diverged | back(_stability.growth_flags(acc["win_d"],
+                                                           _stability.probe_eps(dtype)))
+        rad, test = jnp.full(S, jnp.nan), "growth"
+    else:
+        unstable, rad, test = diverged, jnp.full(S, jnp.nan), "trajectory"
     res = SimResult(
         sum_sq=back(acc["sum_sq"]),
         peak=back(acc["peak"]),
         n_violations=back(acc["n_viol"]),
         bounds=back(bounds_b),
-        diverged=back(acc["diverged"]),
+        diverged=diverged,
         diverged_at=back(acc["diverged_at"]),
+        unstable=jnp.asarray(unstable),
+        spectral_radius=jnp.asarray(rad),
         n_steps=n_steps,
         dt=dt,
         output_names=tuple(getattr(plant, "output_names", ())),
+        bounded=bounded_outputs(plant),
+        stability_test=test,
     )
     if save_every:
         res = dataclasses.replace(
@@ -415,3 +551,189 @@ def simulate(
             x=back(xs_saved) if save_states else None,
         )
     return res
+
+
+# --------------------------------------------------------------------------------------
+# checks at the boundary: every message names the argument, its value and the allowed range
+
+
+def _count(name, v, *, lo) -> int:
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+    return int(v)
+
+
+def _check_finite(name, a):
+    if isinstance(a, jax.core.Tracer):
+        return
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)) \
+            or isinstance(a.flat[0] if a.size else 0, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a real array, got dtype {a.dtype}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite, got {int(np.sum(~np.isfinite(a)))} "
+                         "non-finite entries")
+
+
+def _check_plant(plant):
+    if isinstance(plant, (LinearPlant, DiscretePlant)):
+        return
+    need = ("dt", "bounds", "output_names", "n_states", "batch_shape", "step", "outputs")
+    missing = [a for a in need if not hasattr(plant, a)]
+    if missing:
+        raise TypeError(f"plant must be a LinearPlant, a DiscretePlant or a nonlinear plant with "
+                        f"{', '.join(need)}; {type(plant).__name__} lacks {', '.join(missing)}")
+
+
+def _check_controller_type(controller):
+    if not (callable(getattr(controller, "init", None))
+            and callable(getattr(controller, "step", None))):
+        raise TypeError(f"controller must have init(n_batch) and step(state, y, t) methods "
+                        f"(see jaxsusp.controllers), got {type(controller).__name__}")
+
+
+def _check_w(w, q):
+    if w.ndim < 2:
+        raise ValueError(f"w must have shape (n_steps, q) or S + (n_steps, q), got {w.shape}")
+    if w.shape[-2] < 1:
+        raise ValueError(f"w has {w.shape[-2]} time steps (shape {w.shape}); the horizon needs "
+                         "at least one step")
+    if q is not None and w.shape[-1] != q:
+        hint = ""
+        if w.ndim >= 2 and w.shape[-1] > q:
+            hint = (" A time-first road (n_steps, ..., B), as the road generators return, must "
+                    "be put batch-first: jnp.moveaxis(w, 0, -2) for (n_steps, q, B), or "
+                    "w.T[..., None] for (n_steps, B).")
+        raise ValueError(f"w has shape {w.shape}: its last axis must be the plant's q = {q} "
+                         f"disturbance channel(s), laid out S + (n_steps, q).{hint}")
+    if not jnp.issubdtype(w.dtype, jnp.floating):
+        raise TypeError(f"w must be a floating-point array, got dtype {w.dtype}")
+    if not isinstance(w, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(w))):
+        raise ValueError("w must be finite, got "
+                         f"{int(np.sum(~np.isfinite(np.asarray(w))))} non-finite entries")
+
+
+def _check_step_vs_modes(plant: LinearPlant, dt: float):
+    """ZOH is exact, but a loop sampled slower than the plant's fastest mode cannot act on it
+    and a scenario event shorter than the step is lost."""
+    A = plant.A
+    if isinstance(A, jax.core.Tracer):
+        return
+    A = np.asarray(A, dtype=float)
+    if not np.all(np.isfinite(A)):
+        raise ValueError("plant.A has non-finite entries (check the plant's parameters)")
+    fastest = float(np.max(np.abs(np.linalg.eigvals(A.reshape((-1,) + A.shape[-2:])))))
+    if fastest * dt > math.pi:
+        raise ValueError(
+            f"dt = {dt:g} s is coarser than the plant's fastest mode ({fastest:.4g} rad/s, "
+            f"dt * |lambda| = {fastest * dt:.3g} > pi): the sampled loop cannot represent it; "
+            f"use dt <= {math.pi / fastest:.3g} s (about {0.2 / fastest:.2g} s for accuracy)")
+    if fastest * dt > 1.0:
+        import warnings
+
+        warnings.warn(f"dt = {dt:g} s is coarse for the plant's fastest mode ({fastest:.4g} "
+                      f"rad/s, dt * |lambda| = {fastest * dt:.3g} > 1)", stacklevel=3)
+
+
+def _lead_shapes(obj, name):
+    """``(label, batch axes)`` of every per-sample field of a controller or actuator."""
+    if not dataclasses.is_dataclass(obj):
+        return []
+    ev = getattr(obj, "event_ndims", {})
+    out = []
+    for f in dataclasses.fields(obj):
+        if f.metadata.get("static"):
+            continue
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            out += _lead_shapes(v, f"{name}.{f.name}")
+        elif isinstance(v, (jax.Array, np.ndarray)):
+            e = ev.get(f.name, 0)
+            if v.ndim > e:
+                out.append((f"{name}.{f.name}", tuple(v.shape[:v.ndim - e])))
+    return out
+
+
+def _batch_shape(plant, w, x0, input_delay, state_delay, controller, actuator):
+    shapes = [("plant", _plant_batch_shape(plant)), ("w", tuple(w.shape[:-2]))]
+    if x0 is not None:
+        shapes.append(("x0", tuple(x0.shape[:-1])))
+    for name, d in (("input_delay", input_delay), ("state_delay", state_delay)):
+        if isinstance(d, _delays.PerSample):
+            shapes.append((name, tuple(jnp.shape(d.seconds))))
+        elif d is not None and not isinstance(d, (_delays.Fixed, _delays.TimeVarying,
+                                                  _delays.BernoulliTwoInterval,
+                                                  _delays.MarkovChain)):
+            shapes.append((name, tuple(jnp.shape(d))))
+    shapes += _lead_shapes(controller, "controller")
+    if actuator is not None:
+        shapes += _lead_shapes(actuator, "actuator")
+    try:
+        return tuple(jnp.broadcast_shapes(*(s for _, s in shapes)))
+    except ValueError:
+        listed = ", ".join(f"{k} {s}" for k, s in shapes if s)
+        raise ValueError(f"batch axes do not broadcast: {listed}") from None
+
+
+def _check_controller(controller, n, m, S) -> int:
+    """Gain widths against the plant, named; returns the number of commands ``m``.
+
+    The widths are checked for the gain controllers (those with ``state_gain``, whose ``K`` or
+    ``rule_gains`` act on the state or its measured ``rows``); any other controller is checked
+    by tracing one step."""
+    for field in ("K", "rule_gains") if hasattr(controller, "state_gain") else ():
+        K = getattr(controller, field, None)
+        if K is None or not hasattr(K, "shape"):
+            continue
+        rows = getattr(controller, "rows", None)
+        need = n if rows is None else len(rows)
+        if rows is not None and any(not 0 <= int(r) < n for r in rows):
+            raise ValueError(f"controller rows {tuple(rows)} must index the plant's n = {n} "
+                             "states")
+        if K.ndim < 2 or K.shape[-1] != need:
+            raise ValueError(
+                f"controller gain {field} has shape {tuple(K.shape)}; its last axis must be "
+                f"{need} ({'the plant states' if rows is None else 'the measured rows'}), "
+                f"as (m, {need}) or S + (m, {need})")
+        if m is not None and K.shape[-2] != m:
+            raise ValueError(f"controller gain {field} has shape {tuple(K.shape)}: {K.shape[-2]} "
+                             f"command rows, but the plant has m = {m} inputs")
+    B = math.prod(S)
+    try:
+        ctrl_b = batch_last(controller, S)
+        st = ctrl_b.init(B)
+        _, u = jax.eval_shape(lambda: ctrl_b.step(st, jnp.zeros((n, B)), jnp.zeros(())))
+    except (TypeError, ValueError, IndexError) as e:
+        raise ValueError(f"controller {type(controller).__name__} does not fit a plant with "
+                         f"n = {n} states (batch {S}): {e}") from None
+    if u.ndim != 2 or u.shape[-1] != B or (m is not None and u.shape[0] != m):
+        raise ValueError(f"controller {type(controller).__name__} commands shape {u.shape}; the "
+                         f"plant needs ({m if m is not None else 'm'}, {B})")
+    return int(u.shape[0])
+
+
+def _check_actuator(actuator, m):
+    if actuator is None:
+        return
+    if not isinstance(actuator, Actuator):
+        raise TypeError(f"actuator must be a jaxsusp.controllers.Actuator (controllers."
+                        f"actuator(u_max, effectiveness)), got {type(actuator).__name__}")
+    for field in ("u_max", "effectiveness"):
+        v = getattr(actuator, field)
+        shape = tuple(np.shape(v))
+        if shape and shape[-1] not in (1, m):
+            raise ValueError(f"actuator.{field} has shape {shape}; its last axis must be the "
+                             f"plant's m = {m} inputs (or 1): a scalar, ({m},), or S + ({m},) "
+                             "per sample")
+
+
+def bounded_outputs(plant) -> tuple[bool, ...] | None:
+    """Which outputs of ``plant`` carry a finite bound: a static tuple of bools (``None``
+    when the bounds are traced and the plant does not carry the flags)."""
+    b = getattr(plant, "bounded", None)
+    if b is not None:
+        return tuple(bool(x) for x in b)
+    bounds = plant.bounds
+    if isinstance(bounds, jax.core.Tracer):
+        return None
+    bounds = np.asarray(bounds)
+    return tuple(bool(np.all(np.isfinite(bounds[..., i]))) for i in range(bounds.shape[-1]))

@@ -45,6 +45,7 @@ from jaxsusp import controllers as ctl
 from jaxsusp import delays as _delays
 from jaxsusp import montecarlo as mc
 from jaxsusp import presets, roads
+from jaxsusp._checks import check_range, check_step
 from jaxsusp.discretize import DiscretePlant, discretize
 from jaxsusp.simulate import simulate
 
@@ -61,12 +62,58 @@ __all__ = [
 # scenarios
 
 
-def _range(name, v):
+def _range(name, v, unit=""):
+    check_range(name, v, lo=0.0, unit=unit, why="a value or a range (lo, hi)")
+    if np.ndim(v) not in (0, 1) or (np.ndim(v) == 1 and np.shape(v)[0] != 2):
+        raise ValueError(f"{name} must be a positive value or a range (lo, hi) in {unit}, "
+                         f"got {v!r}")
     lo, hi = (float(v), float(v)) if np.ndim(v) == 0 else (float(v[0]), float(v[1]))
-    if not (math.isfinite(lo) and math.isfinite(hi)) or lo <= 0 or hi < lo:
-        raise ValueError(f"{name} must be a positive value or a range (lo, hi) with "
-                         f"0 < lo <= hi, got {v!r}")
+    if hi < lo:
+        raise ValueError(f"{name} = {v!r} {unit}: a range (lo, hi) needs 0 < lo <= hi")
     return lo, hi
+
+
+def _check_int(name: str, v, lo: int, hi: int | None = None) -> int:
+    """A Python / numpy int (not a bool) in ``[lo, hi]``."""
+    rng = f"[{lo}, {hi if hi is not None else 'inf'})" if hi is None else f"[{lo}, {hi}]"
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise TypeError(f"{name} must be an int in {rng}, got {type(v).__name__} {v!r}")
+    if v < lo or (hi is not None and v > hi):
+        raise ValueError(f"{name} = {v} is out of range; it must be an int in {rng}")
+    return int(v)
+
+
+def _check_preset(preset) -> "presets.Preset":
+    try:
+        return presets.PRESETS[preset]
+    except (KeyError, TypeError):
+        raise KeyError(f"unknown preset {preset!r}; valid: {sorted(presets.PRESETS)}") from None
+
+
+def _check_scenarios(scenarios, dt, horizon, n_steps):
+    """Events inside the horizon and resolved by the grid (checked before any tracing: the
+    road kernel is jitted, and a bump after the horizon would simply read as zero)."""
+    t_last = (n_steps - 1) * dt
+    for i, sc in enumerate(scenarios):
+        if isinstance(sc, Bump):
+            check_range(f"scenarios[{i}].start", sc.start, lo=0.0, lo_open=False, unit="s")
+            if float(sc.start) >= t_last:
+                raise ValueError(f"scenarios[{i}].start = {float(sc.start):g} s is at or after "
+                                 f"the end of the time grid ({t_last:g} s); a scenario event "
+                                 "must lie inside the horizon")
+            l_lo = _range(f"scenarios[{i}].length", sc.length, "m")[0]
+            v_hi = _range(f"scenarios[{i}].speed", sc.speed, "m/s")[1]
+            if l_lo / v_hi < 2 * dt:
+                raise ValueError(f"scenarios[{i}]: the shortest bump lasts length/speed = "
+                                 f"{l_lo / v_hi:g} s, under two steps (2 dt = {2 * dt:g} s): "
+                                 "not resolved; use a smaller dt or a longer bump")
+        elif isinstance(sc, RandomRoad):
+            v_hi = _range(f"scenarios[{i}].speed", sc.speed, "m/s")[1]
+            adt = 2 * np.pi * roads.N00 * v_hi * dt
+            if adt >= 2.0:
+                raise ValueError(f"dt = {dt:g} s is too coarse for scenarios[{i}].speed "
+                                 f"{v_hi:g} m/s: the ISO road recursion needs "
+                                 f"2 pi n00 v dt = {adt:g} < 2")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,8 +198,19 @@ def scenario_mix(key, n: int, *, dt: float, horizon: float, scenarios: Sequence,
     """
     if not scenarios:
         raise ValueError("scenarios must name at least one Bump or RandomRoad")
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be a positive int, got {n!r}")
+    _check_int("n", n, 1)
+    for i, sc in enumerate(scenarios):
+        if not isinstance(sc, (Bump, RandomRoad)):
+            raise TypeError(f"scenario {i}: expected Bump or RandomRoad, got {sc!r}")
+    t_grid = roads.time_grid(dt, horizon)  # validates dt and horizon
+    dt, horizon = float(dt), float(horizon)
+    _check_scenarios(scenarios, dt, horizon, int(t_grid.shape[0]))
+    if wheelbase is not None:
+        if np.shape(wheelbase) != (2,):
+            raise ValueError(f"wheelbase must be (a, b) in m, got {wheelbase!r}")
+        check_range("wheelbase", wheelbase, lo=0.0, hi=100.0, unit="m")
+    if weights is not None:
+        check_range("weights", weights, lo=0.0, lo_open=False, unit="-")
     wts = np.ones(len(scenarios)) if weights is None else np.asarray(weights, float)
     if wts.shape != (len(scenarios),) or np.any(wts < 0) or wts.sum() <= 0:
         raise ValueError(f"weights must be {len(scenarios)} non-negative numbers, got {weights!r}")
@@ -161,8 +219,7 @@ def scenario_mix(key, n: int, *, dt: float, horizon: float, scenarios: Sequence,
     if counts[-1] < 0:
         raise ValueError(f"n={n} too small for the weights {weights!r}")
     key = mc.as_key(key)
-    T = int(np.floor(float(horizon) / float(dt) + 0.5))
-    roads.time_grid(dt, horizon)  # validates dt and horizon
+    T = int(t_grid.shape[0])
     # per-sample settings, drawn with each scenario's own key (fold_in(key, i))
     kind, h, ln, v, gq, keys = [], [], [], [], [], []
     for i, (sc, c) in enumerate(zip(scenarios, counts)):
@@ -178,15 +235,15 @@ def scenario_mix(key, n: int, *, dt: float, horizon: float, scenarios: Sequence,
         keys.append(g.integers(0, 2**32, size=(c, 2), dtype=np.uint32))
         if isinstance(sc, Bump):
             kind.append(np.zeros(c, int))
-            h.append(uni(_range("Bump.height", sc.height)))
-            ln.append(uni(_range("Bump.length", sc.length)))
-            v.append(uni(_range("Bump.speed", sc.speed)))
+            h.append(uni(_range("Bump.height", sc.height, "m")))
+            ln.append(uni(_range("Bump.length", sc.length, "m")))
+            v.append(uni(_range("Bump.speed", sc.speed, "m/s")))
             gq.append(np.full(c, roads.iso_gq("A")))
         else:
             kind.append(np.ones(c, int))
             h.append(np.full(c, np.nan))
             ln.append(np.ones(c))
-            v.append(uni(_range("RandomRoad.speed", sc.speed)))
+            v.append(uni(_range("RandomRoad.speed", sc.speed, "m/s")))
             gq.append(np.full(c, float(roads.iso_gq(sc.road_class))))
     kind = np.concatenate(kind)
     args = (np.concatenate(keys), kind, np.concatenate(h), np.concatenate(ln),
@@ -278,9 +335,18 @@ def make_batch(key, preset: str, spec: Mapping[str, Any], n: int, *, dt: float,
         n, dt, horizon, scenarios, weights: as :func:`scenario_mix`.
         fixed: preset parameters replaced for every sample.
     """
+    pre = _check_preset(preset)
+    _check_int("n", n, 1)
+    dt = check_step("dt", dt)
+    roads.time_grid(dt, horizon)
+    if not scenarios:
+        raise ValueError("scenarios must name at least one Bump or RandomRoad")
+    unknown_fixed = set(fixed or {}) - set(pre.params)
+    if unknown_fixed:
+        raise KeyError(f"fixed names {sorted(unknown_fixed)} are not parameters of preset "
+                       f"{preset!r} (valid: {sorted(pre.params)})")
     key = mc.as_key(key)
     p = mc.sample(jax.random.fold_in(key, 0), spec, n)
-    pre = presets.PRESETS[preset]
     unknown = set(p) - set(pre.params) - {DELAY_KEY, EFFECT_KEY}
     if unknown:
         raise KeyError(f"spec names {sorted(unknown)} are not parameters of preset {preset!r} "
@@ -335,7 +401,7 @@ class Policy:
     """Trainable ``params`` (any pytree of float arrays), ``make(params, batch) ->
     controller`` and optionally ``gains(params, batch) -> (N, m, n)``, the effective
     state-feedback gain on each sample (for the spectral-radius guard), ``structure`` (the
-    RESULTS.md word) and ``frozen``: leaves the optimiser must not move (same tree of bools)."""
+    results.json word, ``docs/results.md``) and ``frozen``: leaves the optimiser must not move (same tree of bools)."""
 
     params: Any
     make: Callable
@@ -346,6 +412,9 @@ class Policy:
 def state_feedback_policy(K0) -> Policy:
     """``u = K x``; ``K0`` ``(m, n)`` [SI]."""
     K0 = jnp.asarray(K0, dtype=float)
+    ctl.StateFeedback(K0)  # rank and finiteness of the warm start
+    if K0.ndim != 2:
+        raise ValueError(f"K0 must be one (m, n) gain, got shape {K0.shape}")
     return Policy(K0, lambda K, b: ctl.StateFeedback(K),
                   lambda K, b: jnp.broadcast_to(K, (b.n,) + K.shape), "state_feedback")
 
@@ -353,7 +422,15 @@ def state_feedback_policy(K0) -> Policy:
 def output_feedback_policy(K0, rows: Sequence[int], n_states: int) -> Policy:
     """``u = K x[rows]``; ``K0`` ``(m, len(rows))``."""
     K0 = jnp.asarray(K0, dtype=float)
+    n_states = _check_int("n_states", n_states, 1)
+    rows = tuple(rows)
+    ctl.OutputFeedback(K0, rows)  # rank, finiteness, rows >= 0 and width
+    if K0.ndim != 2:
+        raise ValueError(f"K0 must be one (m, len(rows)) gain, got shape {K0.shape}")
     rows = tuple(int(r) for r in rows)
+    if max(rows) >= n_states:
+        raise ValueError(f"rows = {rows} reaches state {max(rows)} but n_states = {n_states} "
+                         f"(indices 0..{n_states - 1})")
 
     def full(K, b):
         Kf = jnp.zeros((K.shape[0], n_states), K.dtype).at[:, jnp.asarray(rows)].set(K)
@@ -367,6 +444,12 @@ def fuzzy_policy(rule_gains0, grades: Callable, premise: Callable) -> Policy:
     parameters: ``premise(batch.params) -> (N,)`` (e.g. ``lambda p: 1 / p["ms"]``),
     ``grades`` as :class:`~jaxsusp.controllers.FuzzyStateFeedback`."""
     rg = jnp.asarray(rule_gains0, dtype=float)
+    if rg.ndim != 3:
+        raise ValueError(f"rule_gains0 must be an (r, m, n) stack of rule gains, got shape "
+                         f"{rg.shape}")
+    ctl.FuzzyStateFeedback(rg, premise=0.0, grades=grades)  # finiteness, callables
+    if not callable(grades) or not callable(premise):
+        raise TypeError("grades and premise must be callables (see FuzzyStateFeedback)")
 
     def make(R, b):
         return ctl.FuzzyStateFeedback(R, premise=premise(b.params), grades=grades)
@@ -397,10 +480,40 @@ class Objective:
     scales: Mapping[str, float] | None = None
     margin: float = 0.0
 
+    def __post_init__(self):
+        if not isinstance(self.weights, Mapping) or not self.weights:
+            raise ValueError(f"weights must map at least one output name to a weight, got "
+                             f"{self.weights!r}")
+        for o, wt in self.weights.items():
+            # any finite weight: a negative one (rewarding an output) is a legitimate probe
+            check_range(f"weights[{o!r}]", wt, unit="-")
+        if isinstance(self.constraints, str):
+            raise TypeError(f"constraints must be a sequence of output names, got the string "
+                            f"{self.constraints!r} (write ({self.constraints!r},))")
+        if self.scales:
+            missing = set(self.weights) - set(self.scales)
+            if missing:
+                raise KeyError(f"scales lacks weighted outputs {sorted(missing)}")
+            for o, sc in self.scales.items():
+                check_range(f"scales[{o!r}]", sc, lo=0.0, why="same units as the output")
+        check_range("margin", self.margin, lo=0.0, lo_open=False, hi=1.0, hi_open=True,
+                    unit="-", why="peak ratios must stay <= 1 - margin")
+
+    def check_outputs(self, output_names: Sequence[str]) -> None:
+        """``KeyError`` listing the valid names if a weight or constraint names no output."""
+        names = list(output_names)
+        unknown = [o for o in (*self.weights, *self.constraints) if o not in names]
+        if unknown:
+            raise KeyError(f"objective names outputs {unknown} that the plant does not have; "
+                           f"valid: {names}")
+
 
 def simulate_batch(controller, batch: Batch, *, remat=False, block_size=None,
-                   fractional_delay=False, save_every=0):
-    """:func:`jaxsusp.simulate.simulate` of one controller on every sample of ``batch``."""
+                   fractional_delay=False, save_every=0, stability_test="auto"):
+    """:func:`jaxsusp.simulate.simulate` of one controller on every sample of ``batch``.
+
+    The batch's delays are drawn from continuous distributions, so they are rounded to the
+    nearest step (or interpolated with ``fractional_delay``)."""
     act = None
     if batch.effectiveness is not None:
         act = ctl.Actuator(jnp.inf, jnp.asarray(batch.effectiveness)[:, None])
@@ -411,7 +524,8 @@ def simulate_batch(controller, batch: Batch, *, remat=False, block_size=None,
         delay = _delays.PerSample(batch.delay, max_seconds=batch.max_delay)
     return simulate(batch.plant, controller, batch.w, dt=batch.dt, input_delay=delay,
                     actuator=act, remat=remat, block_size=block_size,
-                    fractional_delay=fractional_delay, save_every=save_every)
+                    fractional_delay=fractional_delay, delay_rounding="nearest",
+                    save_every=save_every, stability_test=stability_test)
 
 
 class Evaluation(NamedTuple):
@@ -430,9 +544,14 @@ def evaluate(controller, batch: Batch, objective: Objective, output_names: Seque
     """Objective ``mean_s sum_o w_o rms_o(s) / scale_o`` and constraint margins.
 
     A diverged sample contributes a constant 10 (no gradient) to the objective and a margin
-    of +1 to every constraint, so it can never look feasible.
+    of +1 to every constraint, so it can never look feasible. Inside the optimiser only the
+    trajectory decides divergence (an eigenvalue verdict per sample and iteration would cost
+    more than the simulation); reported results come from :func:`simulate_batch`, which
+    decides stability.
     """
-    res = simulate_batch(controller, batch, remat=remat, block_size=block_size)
+    objective.check_outputs(output_names)
+    res = simulate_batch(controller, batch, remat=remat, block_size=block_size,
+                         stability_test="trajectory")
     names = list(output_names)
     rms = jnp.sqrt(res.sum_sq / res.n_steps)  # (N, p)
     div = res.diverged
@@ -451,6 +570,7 @@ def evaluate(controller, batch: Batch, objective: Objective, output_names: Seque
 def smooth_max(x, temperature: float, axis=None):
     """``t log sum exp(x / t)``: a smooth upper bound of ``max(x)`` (exceeds it by at most
     ``t log(count)``), so a constraint on it is conservative."""
+    check_range("temperature", temperature, lo=0.0, why="in the units of x")
     return temperature * jax.scipy.special.logsumexp(jnp.asarray(x) / temperature, axis=axis)
 
 
@@ -562,6 +682,31 @@ def minimize(fn: Callable, params0, *, lr: float | Callable = 0.02, steps: int =
     Returns a :class:`MinimizeResult`; its ``params`` is always an accepted (feasible)
     iterate when ``feasible`` is True, never a merely penalised one.
     """
+    if not callable(fn):
+        raise TypeError(f"fn must be a callable p -> (f, g, aux), got {type(fn).__name__}")
+    if not callable(lr):
+        check_range("lr", lr, lo=0.0, hi=10.0, unit="-",
+                    why="relative to the per-leaf scale |p0| + rel_floor max|p0|")
+    _check_int("steps", steps, 1)
+    _check_int("inner_steps", inner_steps, 1)
+    _check_int("val_every", val_every, 1)
+    _check_int("patience", patience, 1)
+    check_range("mu0", mu0, lo=0.0)
+    check_range("mu_growth", mu_growth, lo=1.0, lo_open=False)
+    check_range("mu_max", mu_max, lo=float(mu0), lo_open=False, why="at least mu0")
+    check_range("rel_floor", rel_floor, lo=0.0)
+    check_range("min_delta", min_delta, lo=0.0, lo_open=False, hi=1.0, hi_open=True)
+    check_range("clip", clip, lo=0.0, optional=True, why="or None for no clipping")
+    for name, f in (("accept", accept), ("val_fn", val_fn)):
+        if f is not None and not callable(f):
+            raise TypeError(f"{name} must be a callable or None, got {type(f).__name__}")
+    leaves = jax.tree_util.tree_leaves(params0)
+    if not leaves:
+        raise ValueError("params0 has no array leaves to optimise")
+    for i, a in enumerate(leaves):
+        if not np.all(np.isfinite(np.asarray(a, dtype=float))):
+            raise ValueError(f"params0 leaf {i} (shape {np.shape(a)}) has NaN or inf entries; "
+                             "the warm start must be finite")
     t0 = time.perf_counter()
     scale = _tree_scale(params0, rel_floor)
 
@@ -704,6 +849,14 @@ def refine(policy: Policy, train: Batch, objective: Objective, output_names: Seq
     ``<= 1 - val_margin`` (``None``: no validation constraint).
     """
     names = tuple(output_names)
+    if not isinstance(policy, Policy):
+        raise TypeError(f"policy must be a tune.Policy (state_feedback_policy, ...), got "
+                        f"{type(policy).__name__}")
+    if not isinstance(train, Batch) or (val is not None and not isinstance(val, Batch)):
+        raise TypeError("train and val must be tune.Batch instances (see make_batch)")
+    objective.check_outputs(names)
+    check_range("val_margin", val_margin, lo=0.0, lo_open=False, hi=1.0, hi_open=True,
+                unit="-", optional=True, why="or None for no validation constraint")
 
     def fn(p):
         ev = evaluate(policy.make(p, train), train, objective, names, remat=remat,
@@ -763,10 +916,21 @@ def make_sensitivity(preset: str, params: Mapping[str, float], controller, w, *,
     preset's constructor and the exact ZOH (``expm``) inside ``grad``. ``w`` ``(T, q)``
     [m/s]; ``metric(SimResult) -> scalar``. Gradients are per SI unit of the parameter.
     """
+    pre = _check_preset(preset)
+    if isinstance(wrt, str):
+        raise TypeError(f"wrt must be a sequence of names, got the string {wrt!r}")
     names = list(wrt)
-    unknown = [k for k in names if k != "tau" and k not in presets.PRESETS[preset].params]
+    if not names:
+        raise ValueError("wrt must name at least one of 'tau' and the preset's parameters")
+    unknown = [k for k in names if k != "tau" and k not in pre.params]
     if unknown:
-        raise KeyError(f"wrt names {unknown} are not parameters of preset {preset!r}")
+        raise KeyError(f"wrt names {unknown} are not parameters of preset {preset!r} "
+                       f"(valid: 'tau' and {sorted(pre.params)})")
+    dt = check_step("dt", dt)
+    check_range("max_tau", max_tau, lo=0.0, hi=10.0, unit="s")
+    if not callable(metric):
+        raise TypeError(f"metric must be a callable SimResult -> scalar, got "
+                        f"{type(metric).__name__}")
 
     def f(x, c):
         p = {**params, **{k: v for k, v in x.items() if k != "tau"}}
@@ -794,6 +958,8 @@ def sensitivity(preset: str, params: Mapping[str, float], controller, w, *, dt: 
                 max_tau: float | None = None):
     """One-off :func:`make_sensitivity` at delay ``tau`` [s] and the given ``params``:
     returns ``(value, {name: d metric / d name})``."""
+    check_range("tau", tau, lo=0.0, lo_open=False, hi=10.0, unit="s")
+    dt = check_step("dt", dt)
     cap = float(max_tau if max_tau is not None else max(2 * tau, tau + 5 * dt))
     f = make_sensitivity(preset, params, controller, w, dt=dt, metric=metric, wrt=wrt,
                          max_tau=cap)
@@ -802,4 +968,6 @@ def sensitivity(preset: str, params: Mapping[str, float], controller, w, *, dt: 
 
 def central_difference(f: Callable[[float], float], x: float, h: float) -> float:
     """``(f(x + h) - f(x - h)) / (2 h)``."""
+    check_range("x", x)
+    check_range("h", h, lo=0.0, why="in the units of x")
     return (float(f(x + h)) - float(f(x - h))) / (2.0 * h)

@@ -54,6 +54,8 @@ def _mat(name, X, rows=None, cols=None) -> np.ndarray:
 
 
 def _scalar(name, x, *, positive=False, nonneg=False) -> float:
+    if isinstance(x, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a real scalar, not a bool ({x!r})")
     try:
         v = float(x)
     except (TypeError, ValueError):
@@ -102,7 +104,11 @@ def frequency_response(A, B, C, D=None, omega=None) -> np.ndarray:
     ``omega`` ``(k,)`` rad/s.
     """
     A, B, C, D = _abcd(A, B, C, D)
+    if omega is None:
+        raise ValueError("omega (rad/s) is required: the frequencies to evaluate G at")
     w = np.atleast_1d(np.asarray(omega, dtype=float))
+    if w.ndim != 1 or not np.all(np.isfinite(w)):
+        raise ValueError(f"omega must be a 1-D array of finite frequencies in rad/s, got {omega!r}")
     n = A.shape[0]
     # one Hessenberg-free batched solve; fine for the small systems here
     M = 1j * w[:, None, None] * np.eye(n) - A
@@ -130,6 +136,10 @@ def hinf_norm(A, B, C, D=None, *, rtol: float = 1e-9, return_frequency: bool = F
     Raises ``ValueError`` if an array has the wrong shape or NaNs, or ``A`` is not Hurwitz.
     """
     A, B, C, D = _abcd(A, B, C, D)
+    rtol = _scalar("rtol", rtol, positive=True)
+    if rtol >= 0.1:
+        raise ValueError(f"rtol = {rtol:g} must lie in (0, 0.1): it is the relative accuracy "
+                         "of the norm")
     _require_hurwitz(A)
     ev = np.linalg.eigvals(A)
     cand = np.unique(np.concatenate([[0.0], np.abs(ev.imag), np.abs(ev)]))
@@ -446,7 +456,7 @@ def sampled_delay_spectral_radius(A, B, K, dt, d: int) -> float:
     B = _mat("B", B, rows=n)
     m = B.shape[1]
     K = _mat("K", K, m, n)
-    if int(d) != d or d < 0:
+    if isinstance(d, (bool, np.bool_)) or int(d) != d or d < 0:
         raise ValueError(f"d must be a non-negative integer number of steps, got {d!r}")
     d = int(d)
     Phi, Gam = zoh(A, B, dt)
@@ -485,7 +495,7 @@ def sampled_delay_frequency_response(A, B_u, K, B_w, C_z, D_zu=None, D_zw=None, 
     p = C_z.shape[0]
     D_zu = np.zeros((p, m)) if D_zu is None else _mat("D_zu", D_zu, p, m)
     D_zw = np.zeros((p, q)) if D_zw is None else _mat("D_zw", D_zw, p, q)
-    if int(d) != d or d < 0:
+    if isinstance(d, (bool, np.bool_)) or int(d) != d or d < 0:
         raise ValueError(f"d must be a non-negative integer number of steps, got {d!r}")
     w = np.atleast_1d(np.asarray(omega, dtype=float))
     if np.any(w < 0) or np.any(w >= np.pi / _scalar("dt", dt, positive=True)):

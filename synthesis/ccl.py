@@ -18,7 +18,7 @@ Stopping. ``tr(X Y) - n`` reaching zero is the textbook test, but it is reached 
 limit; the test that matters is whether the *original* non-convex condition holds at the
 iterate, checked in float64 by a caller-supplied ``certify(point)``. For controller synthesis
 that is typically "fix the gain of the iterate and solve the convex analysis LMI": that
-certified iterates much earlier than waiting for the trace gap (``DESIGN.md``, Numerics).
+certified iterates much earlier than waiting for the trace gap.
 
 **Eta-relaxation** (sufficient, convex). For ``R > 0`` and any scalar ``eta``,
 ``(L - eta R) R^-1 (L - eta R) >= 0`` gives ``L R^-1 L >= 2 eta L - eta^2 R``, so

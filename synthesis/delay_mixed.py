@@ -1,7 +1,7 @@
 r"""Delay-dependent robust mixed H2/H-inf state feedback for the half car with input delay.
 
-Seed 000 (Liu, Pang & Yao, Processes 8(3) 359, 2020), Theorem 1, as restated in
-``spec/000_halfcar_mixed_delay.md`` §6 (signs restored). Plant (main-text form, SI units)::
+Seed 000 (Liu, Pang & Yao, Processes 8(3) 359, 2020), Theorem 1, with the signs lost in
+the published text restored (docs/reproduction.md). Plant (main-text form, SI units)::
 
     x' = (A + dA) x + B1 w + (B2 + dB2) u(t - tau),     u = K x,   0 <= tau <= tau_bar
     z1 = (C1 + dC1) x + (D1 + dD1) u(t - tau)          (H-inf: [z_c'', phi''], m/s^2, rad/s^2)
@@ -9,8 +9,8 @@ Seed 000 (Liu, Pang & Yao, Processes 8(3) 359, 2020), Theorem 1, as restated in
     [dA dB2] = H F [E1 E2],  [dC1 dD1] = Hz F [E1 E2],  F scalar, |F| <= 1
 
 ``x`` ``(8,)`` of ``jaxsusp.plants.half_car``, ``u`` ``(2,)`` [N], ``w = z_r'`` ``(2,)`` [m/s].
-``Hz = (spread / ms) [1, 0]^T`` is the paper's ambiguity 8 made consistent: ``z_c'' =
-(F_f + F_r) / ms`` carries the same ``1/ms`` as ``A`` and ``B2``, so with it the certificate
+``Hz = (spread / ms) [1, 0]^T`` is our consistent reading of the paper's output uncertainty:
+``z_c'' = (F_f + F_r) / ms`` carries the same ``1/ms`` as ``A`` and ``B2``, so with it the certificate
 covers the three masses of Fig. 2 exactly (``uncertain_output=False`` gives the paper's form).
 
 **Theorem 1** (decision variables ``L, R, W > 0``, ``M`` sym., ``N``, ``V``, ``eps > 0``;
@@ -26,7 +26,7 @@ covers the three masses of Fig. 2 exactly (``uncertain_output=False`` gives the 
          Th1 = [H; 0_8; 0_2; tau H; Hz],  Th2 = [E1 L, E2 V, 0_2, 0_8, 0_2]
     (17) [[M, N], [N^T, L R^-1 L]] >= 0                           (non-convex)
     (18) [[L, (C2_j L + D2_j V)^T], [*, gamma2^2 / gamma^2]] > 0,  j = 1..6 (row-wise, with
-         the control rows, ambiguity 7)
+         the control rows; reconstructed, see docs/reproduction.md)
 
 (17) is handled by cone complementarity linearization (the paper's eqs. 48-53: ``S`` with
 ``[[M, N], [N^T, S]] >= 0`` and ``[[T, J], [J, G]] >= 0``, pairs ``S T = L J = R G = I``) or by
@@ -40,7 +40,7 @@ proves: for every constant ``tau`` in ``[0, tau_bar]`` and every ``ms`` with
 ``1/ms in (1 +- spread)/ms0``: the loop is stable, ``||T_z1w||_inf < gamma``, and
 ``sup_t |z2_j(t)| < gamma2 ||w||_2`` (zero initial state).
 
-**Scaling** (``DESIGN.md``): states by :func:`synthesis.lmi.auto_state_scaling`, control in
+**Scaling** (see ``docs/architecture.md``): states by :func:`synthesis.lmi.auto_state_scaling`, control in
 kN, the uncertainty factors balanced (``H s``, ``E / s``: Petersen is invariant to it).
 ``z1`` and ``w`` stay in SI units, so gamma is in physical units.
 """
@@ -68,7 +68,7 @@ __all__ = [
 ]
 
 PAPER = {"tau_bar": 0.02, "gamma": 28.2843, "gamma2": 26.4537}
-"""The paper's design point (spec §8)."""
+"""The paper's design point (tau_bar and the printed gammas)."""
 
 MASSES = (500 / 1.1, 500.0, 500 / 0.9)
 """Fig. 2's sprung masses [kg]: the edges of ``1/ms in (1 +- 0.1)/500`` (454.5, 500, 555.6)."""
@@ -159,7 +159,7 @@ def problem_data(params: Mapping | None = None, *, spread: float = 0.1,
                  uncertain_output: bool = True, u_unit: float = 1e3) -> DelayData:
     """Scaled :class:`DelayData` of the half car (``params``: overrides of preset
     ``halfcar_liu2020``, SI units; ``spread``: relative ``1/ms`` uncertainty; ``u_unit``
-    [N]: the control unit of the scaled problem, kN by default, spec §6)."""
+    [N]: the control unit of the scaled problem, kN by default)."""
     if not (0 <= spread < 1):
         raise ValueError(f"spread must be in [0, 1), got {spread!r}")
     m = physical_matrices(params, spread=spread, uncertain_output=uncertain_output)
@@ -182,6 +182,9 @@ def problem_data(params: Mapping | None = None, *, spread: float = 0.1,
 
 
 def _check_point(tau_bar, gamma=None, gamma2=None):
+    for name, g in (("tau_bar", tau_bar), ("gamma", gamma), ("gamma2", gamma2)):
+        if isinstance(g, (bool, np.bool_)):
+            raise TypeError(f"{name} must be a positive number, not a bool ({g!r})")
     try:
         tau_bar = float(tau_bar)
     except (TypeError, ValueError):

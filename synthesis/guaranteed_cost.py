@@ -1,6 +1,6 @@
 """Robust guaranteed-cost control of the state-delayed bicycle model (seed 004, Jin et al. 2015).
 
-Plant (spec/004 Eq. 7), ``x = [beta, r]`` (rad, rad/s), ``u = delta_f`` (rad)::
+Plant (Jin et al., Eq. 7), ``x = [beta, r]`` (rad, rad/s), ``u = delta_f`` (rad)::
 
     x' = (A + Aa Ne) x + (Ad + Ad~ Ne) x(t - tau) + (B + Bu Ne) u,     |Ne(t)| <= 1
 
@@ -24,7 +24,8 @@ would in fact change the answer: Lemma 1 treats ``Na = Ne I2`` as a full 2x2 blo
 ``R = 1`` a scaling by ``phi0`` raised the optimal bound from 5.4e-4 to 1.8e-3), so the
 problem is solved in the paper's SI coordinates. What does need scaling is the objective: the
 optimal costs are 1e-4..1e-1 and the optimum is flat in ``K``, so at Clarabel's 1e-7 gap the
-gains wandered by 10-20 % between tolerances (the spec's R = 1 table is such a point). The
+gains wandered by 10-20 % between tolerances (the reference R = 1 gains in
+docs/reproduction.md are such a point). The
 objective is divided by ``J0 = 0.1 s * phi0' Q phi0`` (``objective_scale``), after which the
 optimal cost agrees to 6 digits for scalings 1e3..1e4 and the gains to ~1e-3.
 
@@ -44,8 +45,8 @@ __all__ = ["lateral_data", "rgcsc", "rgcc", "cost_bound", "closed_loop_corners",
            "check_weights", "delay_independent_lmi_feasible", "PHI0", "SynthesisError"]
 
 PHI0 = np.array([0.02, 0.1])
-"""Initial function of the cost (spec/004 ambiguity 7): constant ``[beta, r] = [0.02 rad,
-0.1 rad/s]`` on ``[-tau, 0]``."""
+"""Initial function of the cost (assumed, see docs/reproduction.md): constant
+``[beta, r] = [0.02 rad, 0.1 rad/s]`` on ``[-tau, 0]``."""
 
 
 # --------------------------------------------------------------------------------------
@@ -112,6 +113,8 @@ def _check_data(A, Ad, B, Aa, Adt, Bu):
 
 def _check_phi_tau(phi0, tau, n):
     phi0 = _mat("phi0", np.asarray(phi0, float).reshape(-1), (n,))
+    if isinstance(tau, (bool, np.bool_)):
+        raise TypeError(f"tau must be a number of seconds >= 0, not a bool ({tau!r})")
     tau = float(tau)
     if not np.isfinite(tau) or tau < 0:
         raise ValueError(f"tau must be finite and >= 0 s, got {tau!r}")

@@ -1,7 +1,7 @@
 r"""State-feedback H-inf synthesis with peak (energy-to-peak) constraints; T-S fuzzy and
 reliable (actuator-fault) versions. Seed 002 (Shao, Naghdy & Du, MSSP 2016).
 
-Plant (per rule ``i``, SI units, state ordering of ``SPEC.md``)::
+Plant (per rule ``i``, SI units, state ordering of :func:`jaxsusp.plants.damper_motor_quarter_car`)::
 
     x' = A_i x + B_i u_f + Bw_i w,     z1 = C1_i x + D1_i u_f + E1_i w   (H-inf output)
     z2_q = C2q_i x + D2q_i u_f,        |z2_q(t)| <= b_q                  (peak outputs)
@@ -26,7 +26,7 @@ closed loop is stable with ``||T_z1w||_inf < gamma = sqrt(g)`` and the storage f
 ``dQ/dt`` term that the paper, and this code, ignore: the sprung mass is a load condition).
 The paper writes ``-gamma^2 I`` and ``-I``; the solve uses the equivalent ``gamma`` form
 (``[..., -gamma I, E1^T; ..., -gamma I]`` with ``Q_gamma = gamma Q_paper``, ``Y_gamma = gamma
-Y_paper``, the same gain), as ``DESIGN.md`` recommends: over 60 seed-002 cases (5 designs x
+Y_paper``, the same gain), the better-conditioned form: over 60 seed-002 cases (5 designs x
 4 rho x 3 margins) it gave a verified ``optimal`` point in 10-20 iterations in 59 (the miss,
 at ``rel_margin = 1e-7``, was caught by the certificate check; the default 1e-6 had none),
 while the ``gamma^2`` form (``g ~ 500`` next to ``Q ~ 1e-3``) needed 16-37 iterations and
@@ -365,10 +365,12 @@ def _build_problem(S, rho, effect, fault_model, relaxation, rel_margin, form="ga
 def _design(rules_in, *, name, structure, perf_output, peak_outputs, peak_bounds, rho,
             effectiveness, fault_model, scaling, rel_margin, solver_options,
             nominal_memberships=None, relaxation="all_pairs", form="gamma"):
+    if isinstance(rho, (bool, np.bool_)):
+        raise TypeError(f"rho must be a positive number, not a bool ({rho!r})")
     rho = float(rho)
     if not np.isfinite(rho) or rho <= 0:
         raise ValueError(f"rho must be positive and finite (it is the energy level of the peak "
-                         f"constraints), got {rho!r}")
+                         f"constraints), got rho = {rho!r}; allowed range (0, inf)")
     rules = _rules(rules_in)
     first = rules_in if hasattr(rules_in, "A") else rules_in[0]
     names = _names(first)

@@ -35,6 +35,7 @@ Example (bounded-real lemma, ``||C (sI - A)^-1 B||_inf < gamma``)::
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -287,6 +288,19 @@ class LMIProblem:
     constraints: Callable[[Mapping[str, Any]], Sequence[cp.Constraint]] | None = None
     rel_margin: float = 1e-6
 
+    def __post_init__(self):
+        if not self.variables:
+            raise ValueError("LMIProblem needs at least one decision variable")
+        if not callable(self.build):
+            raise TypeError(f"build must be a callable v -> {{name: block}}, got "
+                            f"{type(self.build).__name__}")
+        if isinstance(self.rel_margin, (bool, np.bool_)) or not (
+                isinstance(self.rel_margin, (int, float, np.number))
+                and 0 <= float(self.rel_margin) < 1):
+            # a negative margin would let the solver return a point on the wrong side
+            raise ValueError(f"rel_margin = {self.rel_margin!r} must be a number in [0, 1) "
+                             "(strictness of each LMI relative to its data)")
+
 
 @dataclasses.dataclass(frozen=True)
 class SolveInfo:
@@ -376,7 +390,7 @@ class Certificate:
 
 @dataclasses.dataclass
 class Design:
-    """A synthesised controller ``u = K x`` (SI units, state ordering of ``SPEC.md``).
+    """A synthesised controller ``u = K x`` (SI units, state ordering of :mod:`jaxsusp.plants`).
 
     - ``name``, ``structure`` (``"state_feedback"``, ``"fuzzy_state_feedback"``, ...)
     - ``gain``: ``(m, n)`` gain at the nominal point.
@@ -412,7 +426,7 @@ class Design:
         return np.linalg.solve(Q.T, Y.T).T
 
     def to_dict(self) -> dict:
-        """The ``designs[]`` entry of ``RESULTS.md`` (without ``verified``)."""
+        """The ``designs[]`` entry of ``results.json`` (``docs/results.md``; without ``verified``)."""
         return {
             "name": self.name, "structure": self.structure,
             "gain": np.asarray(self.gain).tolist(),
@@ -473,8 +487,28 @@ def solve(problem: LMIProblem, *, solver: str = "CLARABEL", verify_tol: float = 
     Returns ``point`` (name -> float64 array) and the verified :class:`Certificate` (its
     ``bounds`` evaluated by ``problem.bounds`` on the point).
     """
+    if not isinstance(problem, LMIProblem):
+        raise TypeError(f"problem must be an LMIProblem, got {type(problem).__name__}")
+    if isinstance(verify_tol, (bool, np.bool_)) or not (
+            isinstance(verify_tol, (int, float, np.number)) and 0 <= float(verify_tol) <= 1e-6):
+        # a loose tolerance would certify blocks that are not negative definite
+        raise ValueError(f"verify_tol = {verify_tol!r} must lie in [0, 1e-6] (relative to "
+                         "each block's norm; 0 is strict)")
+    if isinstance(accept, str):
+        accept = (accept,)
+    bad = [a for a in accept if a not in ("optimal", "optimal_inaccurate")]
+    if bad or not accept:
+        raise ValueError(f"accept = {tuple(accept)!r} may hold only 'optimal' and "
+                         "'optimal_inaccurate'; an infeasible or unbounded status never "
+                         "certifies anything")
+    if not (isinstance(backoff, (int, float, np.number)) and math.isfinite(backoff)
+            and 0 <= backoff < 1):
+        raise ValueError(f"backoff = {backoff!r} must be a number in [0, 1)")
     v = problem.variables
     blocks = problem.build(v)
+    if not blocks:
+        raise ValueError("problem.build returned no LMI blocks: nothing would be certified")
+    label = "LMI problem with blocks " + ", ".join(repr(k) for k in blocks)
     const = problem.build(_zero_point(v))
     cons = []
     for name, B in blocks.items():
@@ -494,7 +528,8 @@ def solve(problem: LMIProblem, *, solver: str = "CLARABEL", verify_tol: float = 
             prob.solve(solver=solver, verbose=verbose, **solver_options)
         except cp.SolverError as e:
             raise SynthesisError(
-                f"{solver} failed ({e}); the LMIs may be infeasible or badly scaled: run "
+                f"{solver} failed on the {label} ({e}); the LMIs may be infeasible or badly "
+                "scaled: run "
                 "synthesis.lmi.feasp(problem) to see by how much") from e
         return prob, time.perf_counter() - t0
 
@@ -521,8 +556,11 @@ def solve(problem: LMIProblem, *, solver: str = "CLARABEL", verify_tol: float = 
     if prob.status not in accept:
         hint = (" (run synthesis.lmi.feasp(problem) to see by how much)"
                 if prob.status in ("infeasible", "infeasible_inaccurate") else "")
+        what = ("infeasible" if "infeasible" in str(prob.status) else
+                "not solved accurately" if "inaccurate" in str(prob.status) else "not solved")
         raise SynthesisError(f"{solver} returned status {prob.status!r} after "
-                             f"{info.iterations} iterations{hint}" + (f"; {notes}" if notes else ""))
+                             f"{info.iterations} iterations: the {label} is {what}{hint}"
+                             + (f"; {notes}" if notes else ""))
     point = _numeric_point(v)
     bounds = dict(problem.bounds(point)) if problem.bounds is not None else {}
     cert = Certificate(solver=solver, status=info.status, iterations=info.iterations,

@@ -99,6 +99,8 @@ import itertools
 import cvxpy as cp
 import numpy as np
 
+from jaxsusp._checks import check_range
+
 from . import analysis
 from .lmi import (Certificate, Design, LMIProblem, SynthesisError, auto_state_scaling,
                   robust_block, solve, sym, sym_bmat)
@@ -194,6 +196,11 @@ def _check_design_args(rho, he, u_max, du_max):
         raise ValueError(f"u_max must be > 0 N, got {u_max!r}")
     if not (np.isfinite(du_max) and 0 <= du_max < u_max):
         raise ValueError(f"need 0 <= du_max < u_max (N), got du_max={du_max!r}, u_max={u_max!r}")
+    check_range("rho", rho, lo=0.0, why="the energy level of the peak constraints")
+    check_range("he", he, lo=0.0, lo_open=False, hi=1.0, hi_open=True, unit="-",
+                why="the gain-perturbation size |H E|")
+    check_range("u_max", u_max, lo=0.0, unit="N")
+    check_range("du_max", du_max, lo=0.0, lo_open=False, unit="N")
 
 
 def _scaled(rules, Tx, Tu, tau=1.0):

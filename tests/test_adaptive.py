@@ -110,7 +110,7 @@ def _target_pair(t, C_t, K_t):
 @pytest.mark.parametrize("law", ["adaptive", "adaptive_robust"])
 def test_manifold_filter_is_the_target_when_s_is_zero(law):
     """On a target trajectory, started on the manifold, ``s`` stays 0; started off it by
-    ``s0``, ``s = s0 exp(-C_t t)`` (spec/003: ``(p + C_t) s = x'' + C_t x' + K_t (x - x0)``)."""
+    ``s0``, ``s = s0 exp(-C_t t)`` (Burkan: ``(p + C_t) s = x'' + C_t x' + K_t (x - x0)``)."""
     dt, T = 1e-4, 4.0
     t = np.arange(int(T / dt)) * dt
     ctrl = (C.ModelReachingAdaptive.burkan2017(dt) if law == "adaptive"
@@ -306,7 +306,7 @@ def exp_res(tmp_path_factory):
 
 def _continuous_loop(p, law, road):
     """``solve_ivp`` right-hand side of the Table-1 quarter car (absolute coordinates
-    ``[x2, x2', x1, x1']``, written out from spec/003 Eq. 37) with the continuous Zuo law
+    ``[x2, x2', x1, x1']``, written out from Burkan et al. Eq. 37) with the continuous Zuo law
     (``zeta, a_hat`` appended) or no control (``law=None``)."""
     ms, mu, ks, cs, kt = (p[k] for k in ("ms", "mu", "ks", "cs", "kt"))
     A, f = road["amplitude"], road["frequency"]
@@ -382,6 +382,6 @@ def test_experiment_results_schema_and_certificates(exp_res):
     assert h["verified"]["max_lmi_eig"] < 0
     # the box certificate bounds the independently computed norm at every corner
     assert h["verified"]["hinf_norm_max_over_corners"] <= h["certified"]["hinf_gamma"]
-    # the linearised corner loop is unstable (spec/003 caveat), the nominal one is not
+    # the linearised corner loop is unstable (docs/reproduction.md), the nominal one is not
     assert r["linearised"]["corner"]["spectral_abscissa"] > 1.0
     assert -0.02 < r["linearised"]["nominal"]["spectral_abscissa"] < 0

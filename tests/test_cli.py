@@ -74,6 +74,7 @@ def test_passive_experiment_end_to_end(tmp_path):
     for key in ("plant", "designs", "scenarios", "reported", "figures"):
         assert key in c
     sc = c["scenarios"][0]
+    assert type(res["config"]["plant"]["ms"]) is float  # --set text typed by its key
     assert sc["plant_params"]["ms"] == 600.0 and c["plant"]["params"]["ms"] == 600.0
     # re-simulate the documented scenario with an independent NumPy ZOH loop
     d = sc["disturbance"]
@@ -86,8 +87,8 @@ def test_passive_experiment_end_to_end(tmp_path):
     np.testing.assert_allclose(m["peak_defl_ratio"], np.abs(z[:, 1]).max() / 0.1, rtol=1e-9)
     np.testing.assert_allclose(m["peak_tyre_load_ratio"],
                                np.abs(z[:, 2]).max() / ((600.0 + 40.0) * 9.81), rtol=1e-9)
-    # seed 000's passive bump numbers (spec/000 section 9 item 4), the half car keeps ms = 600
-    # only where asked; the spec's numbers are for ms = 500, so check the unmodified run below
+    # seed 000's passive bump numbers (docs/reproduction.md), the half car keeps ms = 600
+    # only where asked; the reference numbers are for ms = 500, so check the unmodified run below
     hc = cases["halfcar_liu2020"]["scenarios"][0]["plant_params"]
     assert hc["ms"] == 600.0
 
@@ -97,7 +98,7 @@ def test_passive_half_car_reproduces_spec_bump_numbers():
 
     cfg = passive.default_config(True)
     m = passive.run_case("halfcar_liu2020", cfg)["scenarios"][0]["metrics"]["passive"]
-    # spec/000 section 9 item 4 (P1): 4.6 m/s^2, 5.4 rad/s^2, 0.091 m, 0.077 m, F_radio,r 1.12
+    # P1 reference (docs/reproduction.md): 4.6 m/s^2, 5.4 rad/s^2, 0.091 m, 0.077 m, F_radio,r 1.12
     np.testing.assert_allclose(
         [m["peak_body_acc"], m["peak_pitch_acc"], m["peak_defl_front"], m["peak_defl_rear"],
          m["peak_tyre_load_rear_ratio"]], [4.6, 5.4, 0.091, 0.077, 1.12], rtol=0.02)

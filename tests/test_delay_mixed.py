@@ -1,6 +1,6 @@
 """Theorem 1 of seed 000 (synthesis/delay_mixed.py): data, LMI structure, designs, checks.
 
-Tolerances: matrices against spec §2 to the printed digits (rtol 1e-3); certified bounds are
+Tolerances: matrices against the paper's, to the printed digits (rtol 1e-3); certified bounds are
 compared with independent numbers strictly (``<``), the dissipation inequality on simulated
 trajectories with 1e-3 of the input energy (Heun integration at 0.1 ms).
 """
@@ -195,7 +195,7 @@ def test_certificate_implies_lk_dissipation_on_random_trajectories(binding, data
 
 
 def test_eta_relaxation_design_is_certified_and_verified(data):
-    """The convex alternative to CCL (spec §6): a line search on eta, each point a single
+    """The convex alternative to CCL: a line search on eta, each point a single
     SDP; its gain, re-certified by the exact analysis LMI, must pass the same frequency-sweep
     check at every (ms, tau) of the grid."""
     r = dm.synthesize(tau_bar=TAU, gamma=12.0, gamma2=dm.PAPER["gamma2"], method="eta",

@@ -57,14 +57,14 @@ def test_gain_is_w_z_inverse_and_bound_consistent(designs100):
 
 
 def test_spec_table_gains_for_r1000(designs100):
-    # spec/004 section 4 (R = 1000 rows are well conditioned; R = 1 lies on a flat optimum)
+    # docs/reproduction.md gains (R = 1000 rows are well conditioned; R = 1 lies on a flat optimum)
     np.testing.assert_allclose(designs100[("rgcsc", 1000.0)].gain, [[0.357, -0.311]], atol=2e-3)
     np.testing.assert_allclose(designs100[("rgcc", 1000.0)].gain, [[-0.0072, -0.0060]],
                                atol=3e-4)
 
 
 def test_invariant_to_sign_of_Ad(d100, designs100):
-    """spec section 1: congruence with diag(I, -I, ...) maps the LMI for +Ad to the one for
+    """Congruence with diag(I, -I, ...) maps the LMI for +Ad to the one for
     -Ad, so feasibility, optimal cost and gain coincide."""
     neg = data("100kmh", -1.0)
     np.testing.assert_allclose(neg["Ad"], -d100["Ad"])
@@ -117,7 +117,7 @@ def test_rgcsc_closed_loop_stable_with_state_delay(d100, designs100):
 
 
 def test_q_i_r1_gains_have_small_transport_delay_margin(d100, designs100):
-    """The spec's finding in linear form: u(t - tau) on the physical (no state delay) model."""
+    """Reference finding, linear form: u(t - tau) on the physical (no state delay) model."""
     for kind in ("rgcsc", "rgcc"):
         K = designs100[(kind, 1.0)].gain
         assert analysis.delay_margin(d100["A"], d100["B"], K) < 0.08

@@ -37,7 +37,7 @@ def test_config_sizes_and_kr_variant():
     cfg, used = common.apply_overrides(quick, {"plant.kr": 16000})
     assert used == {"plant.kr"} and cfg["plant"]["kr"] == 16000.0
     a = dm.physical_matrices(cfg["plant"])["A"]
-    # x4' row: -t22 k_r x2 with t22 = 1/ms + b^2/Iy (spec §2)
+    # x4' row: -t22 k_r x2 with t22 = 1/ms + b^2/Iy (docs/models.md)
     t22 = 1 / 500 + 2.5**2 / 1222
     assert a[3, 1] == pytest.approx(-t22 * 16000.0, rel=1e-9)
 

@@ -100,7 +100,7 @@ def test_conventional_gamma_matches_paper(conventional):
 
 def test_conventional_at_rho_one_matches_spec_quick_check():
     d = hinf.hinf_state_feedback(presets.build("iwm_shao2016"), rho=1.0)
-    assert d.certified["hinf_gamma"] == pytest.approx(9.09, abs=0.01)  # spec/002: 9.09
+    assert d.certified["hinf_gamma"] == pytest.approx(9.09, abs=0.01)  # reference: 9.09
 
 
 def test_fuzzy_certificate_holds_on_dense_mass_grid(fuzzy, grid_plants):

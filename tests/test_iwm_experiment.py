@@ -1,6 +1,6 @@
 """Seed 002 experiment ``iwm_reliable_fuzzy`` end to end (quick mode), checked from its
 ``results.json`` alone with code paths independent of the experiment: the plant rebuilt
-from spec/002 in NumPy, an exact-ZOH NumPy loop for the bump, Hamiltonian H-inf norms."""
+from the paper in NumPy, an exact-ZOH NumPy loop for the bump, Hamiltonian H-inf norms."""
 from __future__ import annotations
 
 import json
@@ -39,7 +39,7 @@ def _scenario(res, name):
 
 
 def spec_plant(p):
-    """spec/002 matrices, written out again here (independent of jaxsusp.plants)."""
+    """The paper's matrices, written out again here (independent of jaxsusp.plants)."""
     ms, mu, md, ks, cs, kd, cd, kt = (p[k] for k in ("ms", "mu", "md", "ks", "cs", "kd", "cd",
                                                     "kt"))
     A = np.array([[0, 1, 0, 0, 0, -1],

@@ -1,6 +1,6 @@
 """Seed 004 experiment ``lateral_guaranteed_cost`` end to end (quick mode, trimmed), checked
-from its ``results.json`` alone against independent re-computations: the spec/004 matrices
-written out again in NumPy, the LMIs (13)/(27) rebuilt from the stored decision variables,
+from its ``results.json`` alone against independent re-computations: the paper's (Jin et al.)
+matrices written out again in NumPy, the LMIs (13)/(27) rebuilt from the stored decision variables,
 the cost and a tracking run re-integrated by the method of steps with scipy ``solve_ivp``,
 and transport-delay margins from the loop's frequency response."""
 from __future__ import annotations
@@ -32,7 +32,7 @@ def res(tmp_path_factory):
 
 
 def spec_matrices(vx, s=0.2):
-    """spec/004 Eq. 4 and 7 written out again (A, Ad, B and the directions Aa, Adt, Bu)."""
+    """Jin et al. Eq. 4 and 7 written out again (A, Ad, B and the directions Aa, Adt, Bu)."""
     m, Iz, lf, lr, Cf, Cr = (VEH[k] for k in ("m", "Iz", "lf", "lr", "Cf", "Cr"))
     b1 = lf + lr
 
@@ -219,7 +219,7 @@ def test_transport_delay_margins_and_the_80ms_finding(res):
         mk = "step" if vx < 10 else "slc"
         met = scenario(res, f"tier2_{mk}_dugoff_delay80ms")["metrics"][name]
         assert met["unstable"] == (nominal < 0.08), (name, nominal, met)
-        if name.endswith("_R1"):  # the spec's finding with Q = I, R = 1
+        if name.endswith("_R1"):  # reference finding with Q = I, R = 1 (docs/reproduction.md)
             assert met["unstable"] and met["tail_rms_yaw_rate_error_deg_s"] > 5.0
     assert res["findings"]["confirmed"] is True
     # RGCSC at 100 km/h keeps a gain floor (robust open loop fails Theorem 1): never > 80 ms
@@ -240,7 +240,7 @@ def test_tier1_lane_change_reintegrated(res):
     K = np.array(d["gain"])
     m, lf, lr, Cf, Cr = (VEH[k] for k in ("m", "lf", "lr", "Cf", "Cr"))
     kus = m / (lf + lr) ** 2 * (lr / (2 * Cf) - lf / (2 * Cr))
-    assert kus == pytest.approx(9.56e-4, rel=2e-3)  # spec section 4
+    assert kus == pytest.approx(9.56e-4, rel=2e-3)  # understeer gradient, docs/reproduction.md
 
     def drv(t):  # 40 deg SW one-period sine on [2, 6] s, steering ratio 16
         return np.deg2rad(40) / 16 * np.sin(2 * np.pi * (t - 2) / 4) if 2 <= t <= 6 else 0.0

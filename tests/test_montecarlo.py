@@ -1,9 +1,12 @@
 """Monte-Carlo sampling, chunked/resumable runs and summary statistics."""
+import functools
 import json
 import os
 import subprocess
 import sys
 import textwrap
+import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +14,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from jaxsusp import atomic
 from jaxsusp import controllers as C
 from jaxsusp import metrics, presets, roads
 from jaxsusp import montecarlo as mc
@@ -226,28 +230,41 @@ class Killed(Exception):
     pass
 
 
+# Instrumentation of _counting_qc lives in module globals: a jit=False fn is fingerprinted by
+# its source and closure, so state kept in a closure would (rightly) make every run differ.
+_CALLS: list = []
+_KILL_AFTER = [None]
+_QC_JIT = jax.jit(qc_fn)  # shares the compilation cache with run()'s jit of qc_fn
+
+
+def _counting_qc(p, k):
+    if _KILL_AFTER[0] is not None and len(_CALLS) == _KILL_AFTER[0]:
+        raise Killed
+    _CALLS.append(np.asarray(p["ms"])[0])  # host-side, not traceable: like real instrumentation
+    return _QC_JIT(p, k)
+
+
 def test_resume_after_interruption(qc_params, qc_reference, tmp_path):
     key = jax.random.key(2)
-    jf = jax.jit(qc_fn)  # shares the compilation cache with run()'s jit of qc_fn
-    calls = []
-
-    def counting(p, k, kill_after=None):
-        if kill_after is not None and len(calls) == kill_after:
-            raise Killed
-        calls.append(int(np.asarray(p["ms"])[0] == qc_params["ms"][0]))
-        return jf(p, k)
-
+    calls = _CALLS
+    counting = _counting_qc
+    calls.clear()
     ckpt = tmp_path / "sweep"
-    with pytest.raises(Killed):
-        mc.run(lambda p, k: counting(p, k, kill_after=4), qc_params, chunk_size=1, key=key,
-               checkpoint_dir=ckpt, jit=False)
+    _KILL_AFTER[0] = 4
+    try:
+        with pytest.raises(Killed):
+            mc.run(counting, qc_params, chunk_size=1, key=key, checkpoint_dir=ckpt, jit=False)
+    finally:
+        _KILL_AFTER[0] = None
     assert len(calls) == 4
     assert sorted(f.name for f in ckpt.glob("chunk_*.npz")) == [
         f"chunk_{i:06d}.npz" for i in range(4)]
     manifest = json.loads((ckpt / "manifest.json").read_text())
     assert manifest["fingerprint"]["n_samples"] == N_QC
     assert manifest["fingerprint"]["chunk_size"] == 1
+    assert manifest["fingerprint"]["fn_sha256"].startswith("source:")  # jit=False, not traced
     # a write killed half-way leaves only a temp file: ignored (and cleaned) on resume
+    # (the writer-less name of earlier versions)
     (ckpt / ".chunk_000004.npz.abc.tmp").write_bytes(b"partial")
 
     calls.clear()
@@ -283,10 +300,216 @@ def test_chunk_file_from_another_run_is_rejected(tmp_path):
     os.replace(tmp_path / "r2" / "chunk_000001.npz", tmp_path / "r1" / "chunk_000001.npz")
     with pytest.raises(mc.CheckpointMismatchError, match="does not belong"):
         mc.run(_toy, a, chunk_size=2, key=0, checkpoint_dir=tmp_path / "r1")
+    # on request, the foreign chunk is recomputed instead (and named in a warning)
+    with pytest.warns(mc.CheckpointWarning, match="chunk_000001.npz does not belong"):
+        fixed = mc.run(_toy, a, chunk_size=2, key=0, checkpoint_dir=tmp_path / "r1",
+                       on_mismatch="recompute")
+    fresh = mc.run(_toy, a, chunk_size=2, key=0)
+    for k in fresh:
+        np.testing.assert_array_equal(fixed[k], fresh[k])
     # chunk files without a manifest
     os.remove(tmp_path / "r2" / "manifest.json")
     with pytest.raises(mc.CheckpointMismatchError, match="no manifest"):
         mc.run(_toy, a, chunk_size=2, key=1, checkpoint_dir=tmp_path / "r2")
+
+
+def _scaled(scale):
+    def f(p, key):
+        return {"y": p["a"] * scale + jax.vmap(lambda k: jax.random.normal(k))(key)}
+    return f
+
+
+def test_changed_fn_is_refused_and_recompute_restarts(tmp_path):
+    """Same parameters, key and chunking but another fn (here a changed captured constant,
+    the default tag=None): resuming would return the old fn's numbers."""
+    a = {"a": jnp.arange(6.0)}
+    ckpt = tmp_path / "sweep"
+    old = mc.run(_scaled(jnp.asarray(2.0)), a, chunk_size=2, key=0, checkpoint_dir=ckpt)
+    # an equal fn (another closure, same code and constant) resumes: nothing recomputed
+    seen = []
+    same = mc.run(_scaled(jnp.asarray(2.0)), a, chunk_size=2, key=0, checkpoint_dir=ckpt,
+                  progress=seen.append)
+    assert [s.computed for s in seen] == [False] * 3
+    np.testing.assert_array_equal(same["y"], old["y"])
+
+    new_fn = _scaled(jnp.asarray(3.0))
+    with pytest.raises(mc.CheckpointMismatchError, match=r"(?s)differing fields:\n  fn_sha256: "
+                       r"checkpoint 'lowered:[0-9a-f]{64}', this run 'lowered:[0-9a-f]{64}'"):
+        mc.run(new_fn, a, chunk_size=2, key=0, checkpoint_dir=ckpt)
+    np.testing.assert_array_equal(mc.run(_scaled(jnp.asarray(2.0)), a, chunk_size=2, key=0,
+                                         checkpoint_dir=ckpt)["y"], old["y"])  # untouched
+
+    (ckpt / "notes.txt").write_text("mine")  # not a checkpoint file: must survive the wipe
+    with pytest.warns(mc.CheckpointWarning, match=f"removing manifest.json.*{ckpt}"):
+        got = mc.run(new_fn, a, chunk_size=2, key=0, checkpoint_dir=ckpt, on_mismatch="recompute")
+    fresh = mc.run(new_fn, a, chunk_size=2, key=0)
+    np.testing.assert_array_equal(got["y"], fresh["y"])
+    assert not np.array_equal(got["y"], old["y"])
+    assert (ckpt / "notes.txt").read_text() == "mine"
+    seen.clear()
+    again = mc.run(new_fn, a, chunk_size=2, key=0, checkpoint_dir=ckpt, progress=seen.append)
+    assert [s.computed for s in seen] == [False] * 3  # the rewritten checkpoint is new_fn's
+    np.testing.assert_array_equal(again["y"], fresh["y"])
+
+
+def test_fn_fingerprint_sees_code_constants_and_closures():
+    chunk = {"a": jnp.arange(3.0)}
+    keys = mc.sample_keys(0, 0, 3)
+    fp = lambda f, **kw: mc.fn_fingerprint(f, chunk, keys, **kw)  # noqa: E731
+    base = fp(_scaled(jnp.asarray(2.0)))
+    assert base.startswith("lowered:") and base == fp(_scaled(jnp.asarray(2.0)))
+    assert fp(_scaled(jnp.asarray(2.0 + 1e-15))) != base  # one ulp-ish in a captured array
+    big = np.linspace(0.0, 1.0, 100_000)
+    big2 = big.copy()
+    big2[-1] += 1e-9
+
+    def uses(c):
+        return lambda p, k: {"y": p["a"] + jnp.sum(jnp.asarray(c))}
+
+    assert fp(uses(big)) != fp(uses(big2))  # large constants are printed in full, not elided
+
+    def f(p, k):
+        return {"y": p["a"] * 2.0}
+    g_src = "def f(p, k):\n    return {'y': p['a'] * 2.0 + 1.0}\n"
+    ns: dict = {}
+    exec(g_src, ns)
+    assert fp(f) != fp(ns["f"])  # same name, other code
+    assert fp(f) != mc.fn_fingerprint(f, {"a": jnp.arange(4.0)}, keys)  # other shapes
+    # jit=False: source, defaults and closure values instead of a trace
+    src = fp(_scaled(2.0), jit=False)
+    assert src.startswith("source:") and src == fp(_scaled(2.0), jit=False)
+    assert fp(_scaled(3.0), jit=False) != src
+    assert fp(functools.partial(lambda p, k, s: p, s=1.0), jit=False) != fp(
+        functools.partial(lambda p, k, s: p, s=2.0), jit=False)
+    # a jax.jit function given with jit=False is still fingerprinted by its lowering
+    assert fp(jax.jit(_scaled(jnp.asarray(2.0))), jit=False).startswith("lowered:")
+
+
+_FP_SCRIPT = """
+import jax, jax.numpy as jnp, numpy as np
+import jaxsusp
+from jaxsusp import controllers, metrics, presets, roads
+from jaxsusp import montecarlo as mc
+from jaxsusp.simulate import simulate
+DT = 1e-3
+T = roads.time_grid(DT, 0.2)
+K = jnp.asarray([[-8000.0, -3000.0, 1000.0, 200.0]])
+def fn(p, keys):
+    jitter = jax.vmap(lambda k: jax.random.uniform(k, minval=0.9, maxval=1.1))(keys)
+    _, w = roads.bump(T[:, None], (p["h"] * jitter)[None, :], 3.0, 15.0)
+    plant = presets.build("quarter_it2_nonfragile", ms=p["ms"], mu=p["mu"])
+    res = simulate(plant, controllers.StateFeedback(K), jnp.moveaxis(w, 0, -1)[..., None], dt=DT)
+    return metrics.summary(res)
+chunk = {"ms": np.full(3, 300.0), "mu": np.full(3, 40.0), "h": np.full(3, 0.05)}
+print("FP", mc.fn_fingerprint(fn, chunk, mc.sample_keys(1, 0, 3)))
+"""
+
+
+def test_fn_fingerprint_is_identical_in_separate_processes(tmp_path):
+    """The lowered text carries no file paths or line numbers: the same fn defined in files
+    at different paths and lines hashes the same in two fresh processes (as a resumed sweep
+    after a crash needs), and the same as here."""
+    outs = []
+    for i, pad in enumerate(("", "\n\n\n# shifted\n")):
+        f = tmp_path / f"dir{i}" / f"script_{i}.py"
+        f.parent.mkdir()
+        f.write_text(pad + _FP_SCRIPT)
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        r = subprocess.run([sys.executable, str(f)], capture_output=True, text=True, env=env,
+                           timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        outs.append([ln for ln in r.stdout.splitlines() if ln.startswith("FP ")][-1])
+    assert outs[0] == outs[1] and outs[0].startswith("FP lowered:")
+    ns: dict = {}
+    exec(_FP_SCRIPT.replace('print("FP", ', "_ = ("), ns)
+    here = ns["mc"].fn_fingerprint(ns["fn"], ns["chunk"], ns["mc"].sample_keys(1, 0, 3))
+    assert outs[0] == "FP " + here
+
+
+def test_corrupt_chunk_is_warned_and_recomputed_bitwise(tmp_path):
+    a = {"a": jnp.arange(7.0)}
+    ckpt = tmp_path / "sweep"
+    clean = mc.run(_toy, a, chunk_size=2, key=3)
+    mc.run(_toy, a, chunk_size=2, key=3, checkpoint_dir=ckpt)
+    c1, c2 = ckpt / "chunk_000001.npz", ckpt / "chunk_000002.npz"
+    c1.write_bytes(c1.read_bytes()[: c1.stat().st_size // 2])  # truncated
+    c2.write_bytes(b"garbage, not a zip archive")
+    seen = []
+    with pytest.warns(mc.CheckpointWarning) as rec:
+        got = mc.run(_toy, a, chunk_size=2, key=3, checkpoint_dir=ckpt, progress=seen.append)
+    msgs = [str(w.message) for w in rec]
+    assert any(str(c1) in m and "unreadable" in m for m in msgs), msgs
+    assert any(str(c2) in m and "unreadable" in m for m in msgs), msgs
+    assert [s.computed for s in seen] == [False, True, True, False]
+    for k in clean:
+        np.testing.assert_array_equal(got[k], clean[k])
+    # the recomputed chunks were rewritten (atomically: no temp files left) and now load
+    assert not [p for p in ckpt.iterdir() if p.name.endswith(".tmp")]
+    seen.clear()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = mc.run(_toy, a, chunk_size=2, key=3, checkpoint_dir=ckpt, progress=seen.append)
+    assert [s.computed for s in seen] == [False] * 4
+    np.testing.assert_array_equal(again["y"], clean["y"])
+
+
+def test_stale_temp_files_of_killed_writes_are_removed(tmp_path):
+    """A writer SIGKILLed between write and rename leaves ``.<name>.<host>_<pid>.*.tmp``; the
+    next run removes it, and only it: not a live writer's temp, nor other files."""
+    ckpt = tmp_path / "sweep"
+    ckpt.mkdir()
+    code = textwrap.dedent(f"""
+        import os, signal
+        from jaxsusp.atomic import write_atomic
+        def die(f):
+            f.write(b"half a chunk")
+            f.flush()
+            os.kill(os.getpid(), signal.SIGKILL)
+        write_atomic({str(ckpt / "chunk_000000.npz")!r}, die, binary=True)
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == -9, r.stderr[-2000:]
+    (dead,) = [p for p in ckpt.iterdir() if p.name.endswith(".tmp")]
+    info = atomic.temp_name_info(dead.name)
+    assert info.target == "chunk_000000.npz" and info.pid not in (None, os.getpid())
+    assert not (ckpt / "chunk_000000.npz").exists()
+    host = atomic._host()
+    live = ckpt / f".chunk_000001.npz.{host}_{os.getpid()}.abcd1234.tmp"   # this process
+    remote_new = ckpt / ".chunk_000002.npz.otherhost_12.abcd1234.tmp"
+    remote_old = ckpt / ".manifest.json.otherhost_12.abcd1234.tmp"
+    unrelated = ckpt / f".figure.png.{host}_999999999.abcd1234.tmp"        # not a checkpoint file
+    for p in (live, remote_new, remote_old, unrelated):
+        p.write_bytes(b"x")
+    old = time.time() - 2 * atomic.STALE_AGE_S
+    os.utime(remote_old, (old, old))
+    a = {"a": jnp.arange(4.0)}
+    got = mc.run(_toy, a, chunk_size=2, key=0, checkpoint_dir=ckpt)
+    left = {p.name for p in ckpt.iterdir() if p.name.endswith(".tmp")}
+    assert left == {live.name, remote_new.name, unrelated.name}
+    np.testing.assert_array_equal(got["y"], mc.run(_toy, a, chunk_size=2, key=0)["y"])
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_written_files_respect_the_umask(tmp_path, monkeypatch, umask, mode):
+    old = os.umask(umask)
+    try:
+        assert atomic.current_umask() == umask
+        f = atomic.write_atomic(tmp_path / "out" / "result.json", lambda fh: fh.write("{}"))
+        mc.run(_toy, {"a": jnp.arange(4.0)}, chunk_size=2, key=0, checkpoint_dir=tmp_path / "c")
+        written = [f, tmp_path / "c" / "manifest.json", tmp_path / "c" / "chunk_000000.npz",
+                   tmp_path / "c" / "chunk_000001.npz"]
+        assert {p.name: oct(p.stat().st_mode & 0o777) for p in written} == {
+            p.name: oct(mode) for p in written}
+
+        # the os.umask fallback (no /proc) reads the same mask and leaves it unchanged
+        def no_proc(*a, **k):
+            raise OSError("no /proc")
+        monkeypatch.setattr(atomic, "open", no_proc, raising=False)
+        assert atomic.current_umask() == umask
+        monkeypatch.undo()
+        assert atomic.current_umask() == umask
+    finally:
+        os.umask(old)
 
 
 # --------------------------------------------------------------------------------------
@@ -314,7 +537,7 @@ def test_summary_excludes_diverged_samples(qc_params):
     np.testing.assert_allclose(st["max"], good.max(), rtol=0)
     np.testing.assert_allclose([st["p5"], st["p50"], st["p95"]],
                                np.percentile(good, [5, 50, 95]), rtol=1e-14)
-    assert "diverged" not in s["metrics"]
+    assert "diverged" not in s["metrics"] and "unstable" not in s["metrics"]
     # stable samples match the all-stable run
     stable = mc.run(qc_fn, qc_params, chunk_size=N_QC, key=2)
     np.testing.assert_array_equal(out["rms_body_acc"][~bad], stable["rms_body_acc"][~bad])
@@ -354,6 +577,37 @@ def test_constraint_stats():
     assert cs["worst_ratio"] == 1.2 and cs["worst_constraint"] == "peak_defl_ratio"
     assert cs["per_constraint"]["peak_force_ratio"]["fraction_satisfied"] == pytest.approx(3 / 5)
     assert cs["per_constraint"]["peak_force_ratio"]["worst_ratio"] == 0.9
+    assert cs["n_unstable"] is None and cs["n_failed"] == 1
+
+
+def test_unstable_samples_are_excluded_and_counted_as_failures():
+    # samples 2 and 3 are unstable (bounded but growing: finite, large values), 3 also
+    # diverged; sample 5 diverged without an unstable flag (given separately: still failed)
+    x = np.array([1.0, 2.0, 1e6, 5e6, 3.0, 1e9])
+    unstable = np.array([False, False, True, True, False, False])
+    diverged = np.array([False, False, False, True, False, True])
+    for s in (mc.summarize({"x": x, "diverged": diverged, "unstable": unstable}),
+              mc.summarize({"x": x}, diverged, unstable=unstable)):
+        assert (s["n"], s["n_diverged"], s["n_unstable"], s["n_failed"]) == (6, 2, 2, 3)
+        assert s["failure_rate"] == pytest.approx(3 / 6)
+        st = s["metrics"]["x"]
+        assert st["mean"] == pytest.approx(2.0) and st["max"] == 3.0 and st["n_used"] == 3
+        assert set(s["metrics"]) == {"x"}
+    # without the unstable flag the unstable samples would have been averaged in
+    s_div = mc.summarize({"x": x, "diverged": diverged})
+    assert s_div["n_unstable"] is None and s_div["metrics"]["x"]["mean"] > 1e5
+    # 0/1 integer flags are accepted
+    s01 = mc.summarize({"x": x}, diverged.astype(int), unstable=unstable.astype(np.int8))
+    assert s01["n_failed"] == 3
+
+    r = {"peak_defl_ratio": np.array([0.5, 0.9, 40.0, np.inf, 0.2, 0.1])}
+    cs = mc.constraint_stats({**r, "unstable": unstable}, diverged)
+    assert (cs["n_diverged"], cs["n_unstable"], cs["n_failed"]) == (2, 2, 3)
+    assert cs["failure_rate"] == pytest.approx(0.5)
+    assert cs["worst_ratio"] == 0.9 and cs["worst_constraint"] == "peak_defl_ratio"
+    assert cs["fraction_satisfied"] == pytest.approx(3 / 6)  # the failed count as violating
+    assert set(cs["per_constraint"]) == {"peak_defl_ratio"}
+    assert mc.constraint_stats(r, diverged, unstable=unstable) == cs
 
 
 # --------------------------------------------------------------------------------------
@@ -402,7 +656,7 @@ def fn(p, keys):
     plant = presets.build("quarter_it2_nonfragile", ms=p["ms"], mu=p["mu"])
     w = jax.vmap(lambda k: roads.iso_road(k, 1e-3, 300, 15.0, "C").w)(keys)
     res = simulate(plant, controllers.StateFeedback(K), w, dt=1e-3,
-                   input_delay=PerSample(p["tau"], max_seconds=0.05),
+                   input_delay=PerSample(p["tau"], max_seconds=0.05), delay_rounding="nearest",
                    actuator=controllers.actuator(2500.0))
     return metrics.summary(res)
 params = mc.sample(0, {"ms": mc.Uniform(256.0, 384.0), "mu": mc.Uniform(35.0, 45.0),

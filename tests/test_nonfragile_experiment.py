@@ -71,7 +71,7 @@ def test_passive_bump_rms_matches_numpy_resimulation(result):
 
 
 def test_paper_output_gain_unstable_with_35ms_delay(result):
-    """The finding of spec/001: u = K y with the printed K is stable without delay and not
+    """Finding (docs/reproduction.md): u = K y with the printed K is stable without delay and not
     stable with a 35 ms delay (lifted-delay eigenvalues recomputed here)."""
     cfg, r = result
     d = {x["name"]: x for x in r["designs"]}["paper_K"]

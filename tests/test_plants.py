@@ -1,4 +1,4 @@
-"""Plant matrices against the hand-derived element formulas of the spec files."""
+"""Plant matrices against the hand-derived element formulas of the papers (docs/models.md)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,7 +31,7 @@ def test_quarter_car_elements():
 def test_half_car_matches_spec_numbers_and_appendix():
     p = presets.build("halfcar_liu2020")
     A = np.asarray(p.A)
-    # spec/000 section 2, A (P1), printed to 3-5 significant digits
+    # seed 000's paper, A (P1), printed to 3-5 significant digits
     np.testing.assert_allclose(A[2], [-61.460, 27.787, -3.7644, 1.0474, 0, 0, 3.7644, -1.0474],
                                rtol=2e-4, atol=1e-3)
     np.testing.assert_allclose(A[3], [17.100, -184.979, 1.0474, -6.9723, 0, 0, -1.0474, 6.9723],
@@ -52,7 +52,7 @@ def test_half_car_matches_spec_numbers_and_appendix():
     np.testing.assert_allclose(-A[:, 4:6], T @ B1_a, atol=1e-9)
     # accelerations from the appendix rows 2 and 4 equal the main-text C1
     np.testing.assert_allclose(np.asarray(p.C_z)[0] @ T, A_a[1], atol=1e-9)
-    # passive modes of P1 (spec: 1.16, 2.06, 11.03, 11.30 Hz)
+    # passive modes of P1 (reference: 1.16, 2.06, 11.03, 11.30 Hz)
     f = np.sort(np.abs(np.linalg.eigvals(A)) / 2 / np.pi)[::2]
     np.testing.assert_allclose(f, [1.16, 2.06, 11.03, 11.30], atol=0.01)
 
@@ -137,3 +137,32 @@ def test_preset_overrides_validate():
     with pytest.raises(ValueError, match="Iy"):
         presets.build("halfcar_liu2020", Iy=-3.0)
     assert presets.build("halfcar_liu2020_kr16k").A[3, 1] != presets.build("halfcar_liu2020").A[3, 1]
+
+
+@pytest.mark.parametrize("ctor, bad, msg", [
+    ("quarter_it2_nonfragile", dict(ms=2e6), r"ms = 2e\+06 kg .*\(0, 1e\+06\] kg"),
+    ("quarter_it2_nonfragile", dict(kt=5e9), r"kt = 5e\+09 N/m .*\(0, 1e\+09\] N/m"),
+    ("halfcar_liu2020", dict(cf=1e12), r"cf = 1e\+12 N s/m"),
+    ("iwm_shao2016", dict(md=-30.0), r"md = -30 kg"),
+    ("lateral_jin2015_30kmh", dict(vx=0.0), r"vx = 0 m/s"),
+    ("lateral_jin2015_30kmh", dict(Iz=1e12), r"Iz = 1e\+12 kg m\^2"),
+])
+def test_implausible_magnitudes_raise_with_unit_and_range(ctor, bad, msg):
+    with pytest.raises(ValueError, match=msg):
+        presets.build(ctor, **bad)
+
+
+def test_bool_parameters_are_not_numbers():
+    with pytest.raises(TypeError, match="ms must be a number in kg, not a bool"):
+        plants.quarter_car(**{**QC, "ms": True})
+    with pytest.raises(TypeError, match="vx"):
+        presets.build("lateral_jin2015_30kmh", vx=np.bool_(True))
+
+
+def test_limits_keep_a_batch_with_one_bad_sample_out():
+    ms = np.array([300.0, 320.0, np.nan])
+    with pytest.raises(ValueError, match=r"ms = .*nan.*kg"):
+        plants.quarter_car(**{**QC, "ms": ms})
+    # the 1 kg rig wheel and an inf actuator bound are valid
+    p = plants.quarter_car(3.45, 1.0, 900.0, 7.5, 2500.0, u_max=float("inf"))
+    assert np.isinf(float(p.bounds[3]))

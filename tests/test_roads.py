@@ -400,7 +400,7 @@ def test_yaw_rate_reference_is_bicycle_steady_state(name):
 def test_yaw_rate_reference_values_and_saturation():
     p = presets.PRESETS["lateral_jin2015_30kmh"].params
     kus = roads.understeer_gradient(p["m"], p["lf"], p["lr"], p["Cf"], p["Cr"])
-    # spec/004 section 5: step steer 15 deg SW at 30 km/h -> 3.05 deg/s; SLC 40 deg at 100 km/h
+    # seed 004 reference: step steer 15 deg SW at 30 km/h -> 3.05 deg/s; SLC 40 deg at 100 km/h
     r = roads.yaw_rate_reference(roads.step_steer(5.0), 30 / 3.6, p["lf"], p["lr"], kus)
     assert round(float(np.rad2deg(r)), 2) == 3.05
     r = roads.yaw_rate_reference(roads.single_lane_change(3.0), 100 / 3.6, p["lf"], p["lr"], kus)

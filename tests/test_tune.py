@@ -106,7 +106,7 @@ def test_refinement_never_returns_a_gain_that_diverges_or_violates_on_training(b
     # independent re-simulation with the simulator itself (whole-step delays)
     plant = presets.build("iwm_shao2016", ms=np.asarray(batch.params["ms"]))
     res = simulate(plant, ctl.StateFeedback(jnp.asarray(K)), batch.w, dt=DT,
-                   input_delay=np.asarray(batch.delay))
+                   input_delay=np.asarray(batch.delay), delay_rounding="nearest")
     m = metrics.summary(res)
     assert not np.any(np.asarray(m["diverged"]))
     for o in HARD:

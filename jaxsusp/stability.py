@@ -1,0 +1,310 @@
+"""Is a sampled closed loop stable? Decided from the loop's matrices where it is linear.
+
+A simulation over a finite horizon cannot tell a slowly unstable loop from a stable one: a
+loop with continuous poles at ``+0.4 +- 7.2j`` grows by only ``e^{1.2} = 3.3`` in 3 s and
+never reaches a divergence bound. :func:`jaxsusp.simulate.simulate` therefore decides
+stability in one of two ways and reports it as ``SimResult.unstable``:
+
+* **spectral** (linear plant, linear time-invariant controller, no delay or a fixed or
+  per-sample fixed delay, integer or fractional): the loop is the linear recursion on the
+  augmented state ``xi_k = [x_k, u_{k-1}, ..., u_{k-L}, x_{k-1}, ..., x_{k-Ls}]``
+  (:func:`delayed_loop_matrix`) and it is stable iff the spectral radius of that matrix is
+  below one. Saturation is left out: this is the stability of the equilibrium, where the
+  saturation is inactive. A radius above ``1 + RADIUS_TOL`` is unstable; the margin keeps an
+  exact integrator (radius 1 up to rounding) from being called unstable. Eagerly the radius
+  comes from LAPACK's eigenvalues; under ``jit`` from :func:`gelfand_radius` (matrix
+  products only, an upper bound within ``GELFAND_TOL`` of the radius).
+* **growth** (everything else: nonlinear plants, stateful or time-varying controllers,
+  time-varying or stochastic delays): the trajectory test (``diverged``) plus a probe: the
+  same loop, run beside the real one from an initial state :data:`PROBE_EPS` away (same
+  disturbance, delays, controller), so the separation of the two is the loop's own
+  response, free of the input. A sample is unstable when the separation's peak never shrinks
+  over the :data:`GROWTH_WINDOWS` windows of the last half of the horizon and ends at least
+  :data:`GROWTH_TOTAL` times the initial offset (:func:`growth_flags`). It catches growth
+  that stays below the divergence bound, and a random road or a manoeuvre cannot trigger
+  it; it tests one trajectory (a nonlinear loop may be stable on one and not another), and
+  costs a second simulation of those loops.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+RADIUS_TOL = 1e-5
+"""Spectral radii in ``(1, 1 + RADIUS_TOL]`` count as stable: marginal loops (an integrator),
+and the resolution of :func:`gelfand_radius`, the radius used under ``jit``."""
+
+SPECTRAL_BUDGET = 4e10
+"""Flops of eigenvalue work above which ``"auto"`` falls back to the growth test: about ten
+seconds on one core."""
+
+GROWTH_WINDOWS = 4
+GROWTH_TOTAL = 10.0
+PROBE_EPS = 1e-6
+"""Offset of the probe's initial state, in each state's SI unit (alternating signs), in
+float64; float32 runs use :func:`probe_eps` (1e-3), far enough above rounding."""
+
+
+def probe_eps(dtype) -> float:
+    """The probe offset for a computation dtype."""
+    return PROBE_EPS if jnp.dtype(dtype) == jnp.float64 else 1e-3
+
+
+def delayed_loop_matrix(Phi, Gamma_u, K, *, input_delay=0.0, effectiveness=None,
+                        Gamma_d=None, state_delay=None) -> np.ndarray:
+    """Transition matrix of the sampled loop ``u_cmd_k = K x_k``, ``u_k = E u_cmd_{k-d}``,
+    ``x_{k+1} = Phi x_k + Gamma_u u_k (+ Gamma_d x_{k-ds})`` (the simulator's step order).
+
+    A fractional delay ``d = d0 + f`` reads ``(1 - f) u_cmd_{k-d0} + f u_cmd_{k-d0-1}``, as
+    :func:`jaxsusp.delays.read_fractional` does.
+
+    Args (batch-first NumPy arrays, batch ``B``):
+        Phi: ``(B, n, n)``; Gamma_u: ``(B, n, m)``; K: ``(B, m, n)`` state gain [SI].
+        input_delay: ``(B,)`` or scalar input delay in steps (``>= 0``, may be fractional).
+        effectiveness: ``(B, m)`` actuator effectiveness ``E`` (``None``: 1).
+        Gamma_d: ``(B, n, n)`` state-delay input matrix or ``None``.
+        state_delay: ``(B,)`` or scalar state delay in steps (with ``Gamma_d``).
+
+    Returns:
+        ``(B, N, N)`` with ``N = n + m L + n Ls``, ``L`` and ``Ls`` the largest whole number
+        of past commands and states the delays reach.
+    """
+    Phi = np.asarray(Phi, float)
+    B, n, _ = Phi.shape
+    Gu = np.broadcast_to(np.asarray(Gamma_u, float), (B, n, Gamma_u.shape[-1]))
+    m = Gu.shape[-1]
+    K = np.broadcast_to(np.asarray(K, float), (B, m, n))
+    E = np.ones((B, m)) if effectiveness is None else np.broadcast_to(
+        np.asarray(effectiveness, float), (B, m))
+    GE = Gu * E[:, None, :]
+    c, L = _taps(input_delay, B)
+    if Gamma_d is not None:
+        Gd = np.broadcast_to(np.asarray(Gamma_d, float), (B, n, n))
+        s, Ls = _taps(0.0 if state_delay is None else state_delay, B)
+    else:
+        Gd, s, Ls = None, None, 0
+    N = n + m * L + n * Ls
+    F = np.zeros((B, N, N))
+    F[:, :n, :n] = Phi + c[:, 0, None, None] * (GE @ K)
+    for j in range(1, L + 1):  # u_{k-j} enters x_{k+1}
+        F[:, :n, n + m * (j - 1):n + m * j] = c[:, j, None, None] * GE
+    if L:
+        F[:, n:n + m, :n] = K  # the new command u_k
+        for j in range(1, L):
+            F[:, n + m * j:n + m * (j + 1), n + m * (j - 1):n + m * j] = np.eye(m)
+    if Gd is not None:
+        F[:, :n, :n] += s[:, 0, None, None] * Gd
+        o = n + m * L
+        for j in range(1, Ls + 1):
+            F[:, :n, o + n * (j - 1):o + n * j] = s[:, j, None, None] * Gd
+        if Ls:
+            F[:, o:o + n, :n] = np.eye(n)
+            for j in range(1, Ls):
+                F[:, o + n * j:o + n * (j + 1), o + n * (j - 1):o + n * j] = np.eye(n)
+    return F
+
+
+def _taps(delay, B):
+    """Read weights ``(B, L + 1)`` over offsets ``0..L`` of a (fractional) delay in steps."""
+    d = np.broadcast_to(np.asarray(delay, float), (B,))
+    d0 = np.floor(d + 1e-9)
+    f = np.clip(d - d0, 0.0, 1.0)
+    f[f < 1e-9] = 0.0
+    L = int(np.max(d0 + (f > 0))) if B else 0
+    w = np.zeros((B, L + 1))
+    i = np.arange(B)
+    w[i, d0.astype(int)] = 1.0 - f
+    nz = f > 0
+    w[i[nz], d0[nz].astype(int) + 1] = f[nz]
+    return w, L
+
+
+def spectral_radius(F, *, threads: int | None = None) -> np.ndarray:
+    """``max |eig(F_b)|`` for every ``F_b`` of ``F`` ``(B, N, N)``; ``(B,)`` float64.
+
+    Identical matrices are decomposed once (a delay sweep over one plant repeats them), and
+    the batch is split over ``threads`` (default: the CPU count) since LAPACK releases the GIL.
+    """
+    F = np.ascontiguousarray(F, dtype=float)
+    B = F.shape[0]
+    if B == 0:
+        return np.zeros(0)
+    flat = F.reshape(B, -1)
+    uniq, inv = np.unique(flat, axis=0, return_inverse=True)
+    U = uniq.reshape((-1,) + F.shape[1:])
+    # a non-finite gain (an optimiser's bad step) has no spectrum: it is unstable
+    finite = np.all(np.isfinite(U), axis=(1, 2))
+    out = np.full(len(U), np.inf)
+    V = U[finite]
+    nt = max(1, min(threads or os.cpu_count() or 1, len(V) // 64 or 1))
+    radius = lambda P: np.max(np.abs(np.linalg.eigvals(P)), axis=-1) if len(P) else np.zeros(0)  # noqa: E731
+    if nt == 1:
+        rad = [radius(V)]
+    else:
+        with concurrent.futures.ThreadPoolExecutor(nt) as ex:
+            rad = list(ex.map(radius, np.array_split(V, nt)))
+    out[finite] = np.concatenate(rad)
+    return out[inv.reshape(-1)]
+
+
+def growth_flags(separation, eps: float = PROBE_EPS) -> jax.Array:
+    """The growth test on a probe trajectory.
+
+    Args:
+        separation: ``(W, B)``: per window of the last half of the horizon (oldest first) the
+            peak ``max_i |x2_i - x_i|`` between the loop and a copy started
+            ``eps`` away (same disturbance, delays and controller).
+
+    Returns:
+        ``(B,)`` bool: the separation never shrinks from window to window and ends at least
+        ``GROWTH_TOTAL`` times the initial offset. A stable loop forgets the offset (the
+        separation decays); an unstable one amplifies it whatever the disturbance does, so
+        random roads and manoeuvres do not trigger it.
+    """
+    steps = jnp.all(separation[1:] >= separation[:-1], axis=0)
+    return steps & (separation[-1] >= GROWTH_TOTAL * eps)
+
+
+def loop_radius(plant, gain, effectiveness, input_delay, state_delay, batch_shape, *,
+                max_steps_in: int = 0, max_steps_st: int = 0, budget=None):
+    """Spectral radius of every sample's sampled loop, ``batch_shape`` flattened to ``(B,)``,
+    or ``None`` when the eigenvalue work (distinct samples x ``25 N^3`` flops eagerly,
+    ``48 N^3`` per sample under ``jit``) would exceed ``budget`` (default
+    :data:`SPECTRAL_BUDGET`; then the caller falls back to the growth test).
+
+    Args:
+        plant: a :class:`~jaxsusp.discretize.DiscretePlant` (batch axes broadcastable to
+            ``batch_shape``).
+        gain: state gain ``(m, n)`` or ``S + (m, n)`` (``controller.state_gain(n)``).
+        effectiveness: actuator effectiveness, scalar, ``(m,)`` or ``S + (m,)``; ``None``: 1.
+        input_delay, state_delay: ``None``, or offsets in steps, scalar or ``(B,)``.
+        batch_shape: ``S``.
+        max_steps_in, max_steps_st: static number of past commands / states the delays can
+            reach (needed when the offsets are traced: the ring buffer's capacity minus one).
+
+    Computed on the host (LAPACK) outside any gradient: stability is a verdict, not a
+    differentiable quantity. Concrete operands go to LAPACK on the host (identical samples
+    decomposed once, the batch split over threads); traced ones to XLA's eigenvalue routine.
+    """
+    S = tuple(batch_shape)
+    B = math.prod(S)
+    n, m = plant.Phi.shape[-1], plant.Gamma_u.shape[-1]
+    full = lambda a, ev: jnp.broadcast_to(jnp.asarray(a), S + ev).reshape((B,) + ev)  # noqa: E731
+    eff = jnp.ones((m,)) if effectiveness is None else jnp.asarray(effectiveness, float)
+    if eff.ndim == 0:
+        eff = jnp.full((m,), eff)
+    ops = dict(Phi=full(plant.Phi, (n, n)), Gamma_u=full(plant.Gamma_u, (n, m)),
+               K=full(gain, (m, n)), E=full(eff, (m,)),
+               d_in=jnp.zeros((B,)) if input_delay is None
+               else full(input_delay, ()).astype(float))
+    if state_delay is not None:
+        ops.update(Gamma_d=full(plant.Gamma_d, (n, n)), d_st=full(state_delay, ()).astype(float))
+
+    budget = SPECTRAL_BUDGET if budget is None else float(budget)
+    L = 0 if input_delay is None else int(max_steps_in)
+    Ls = 0 if state_delay is None else int(max_steps_st)
+    N = n + m * L + n * Ls
+    if not any(isinstance(v, jax.core.Tracer) for v in ops.values()):
+        a = {k: np.asarray(v, dtype=float) for k, v in ops.items()}
+        # distinct samples only: a delay sweep over a few plants repeats most of them
+        rows = np.concatenate([v.reshape(B, -1) for v in a.values()], axis=1)
+        _, first, inv = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+        if 25.0 * N ** 3 * len(first) > budget:
+            return None
+        u = {k: v[first] for k, v in a.items()}
+        F = delayed_loop_matrix(u["Phi"], u["Gamma_u"], u["K"], input_delay=u["d_in"],
+                                effectiveness=u["E"], Gamma_d=u.get("Gamma_d"),
+                                state_delay=u.get("d_st"))
+        return jnp.asarray(spectral_radius(F)[inv.reshape(-1)])
+    if 48.0 * N ** 3 * B > budget:
+        return None
+    # traced (jit, a sharded Monte-Carlo chunk): the same matrix in XLA, and its radius by
+    # repeated squaring, matrix products only (a host callback does not partition over
+    # devices, and batched LAPACK calls once deadlocked two host devices' thread pool)
+    ops = jax.lax.stop_gradient(ops)
+    return gelfand_radius(_loop_matrix_traced(ops, n, m, L, Ls))
+
+
+SQUARINGS = 24
+GELFAND_TOL = 1e-5
+"""Relative excess of :func:`gelfand_radius` over the true radius it allows for: with
+``2^24`` powers, a transient constant up to ``e^100`` costs less than this."""
+
+
+def gelfand_radius(F, squarings: int = SQUARINGS) -> jax.Array:
+    """Upper bound ``||F^j||^(1/j)``, ``j = 2^squarings``, of the spectral radius of every
+    ``F_b`` of ``F`` ``(B, N, N)``: ``(B,)`` (``inf`` for a non-finite matrix).
+
+    Gelfand's formula: the bound is never below the radius and, with ``j = 2^24``, exceeds it
+    by less than :data:`GELFAND_TOL` relatively unless the loop's transient gain exceeds
+    ``e^100``. Each squaring is normalised by the largest entry and its logarithm kept, so
+    nothing overflows. Matrix products only: jit-, vmap- and sharding-friendly.
+    """
+    finite = jnp.all(jnp.isfinite(F), axis=(-2, -1))
+    F = jnp.where(finite[:, None, None], F, 0.0)
+    s0 = jnp.max(jnp.abs(F), axis=(-2, -1))
+    F = F / jnp.where(s0 > 0, s0, 1.0)[:, None, None]
+    log0 = jnp.log(jnp.where(s0 > 0, s0, 1.0))
+
+    def square(i, c):
+        G, logs = c
+        G = G @ G
+        s = jnp.max(jnp.abs(G), axis=(-2, -1))
+        ok = s > 0
+        G = G / jnp.where(ok, s, 1.0)[:, None, None]
+        # log ||F^(2^(i+1))|| = 2 log ||F^(2^i)|| + log s; a nilpotent matrix reaches 0
+        return G, jnp.where(ok, 2.0 * logs + jnp.log(jnp.where(ok, s, 1.0)), -jnp.inf)
+
+    _, logs = jax.lax.fori_loop(0, squarings, square, (F, log0))
+    # the max-entry norm is within a factor N of the spectral norm: irrelevant after 2^24
+    rad = jnp.exp(logs / 2.0 ** squarings)
+    rad = jnp.where(s0 > 0, rad, 0.0)
+    return jnp.where(finite, rad, jnp.inf)
+
+
+def _one_hot_taps(d, L):
+    """Read weights ``(B, L + 1)`` of (fractional) offsets ``d`` ``(B,)`` in steps."""
+    d0 = jnp.floor(d + 1e-9)
+    f = jnp.clip(d - d0, 0.0, 1.0)
+    f = jnp.where(f < 1e-9, 0.0, f)
+    i = d0.astype(jnp.int32)
+    return (1.0 - f)[:, None] * jax.nn.one_hot(i, L + 1) + f[:, None] * jax.nn.one_hot(
+        i + 1, L + 1)
+
+
+def _loop_matrix_traced(ops, n, m, L, Ls):
+    """:func:`delayed_loop_matrix` in ``jax.numpy`` with static history lengths."""
+    Phi, K = ops["Phi"], ops["K"]
+    B = Phi.shape[0]
+    GE = ops["Gamma_u"] * ops["E"][:, None, :]
+    c = _one_hot_taps(ops["d_in"], L)
+    top = [Phi + c[:, 0, None, None] * (GE @ K)]
+    top += [c[:, j, None, None] * GE for j in range(1, L + 1)]
+    if Ls:
+        Gd = ops["Gamma_d"]
+        sw = _one_hot_taps(ops["d_st"], Ls)
+        top[0] = top[0] + sw[:, 0, None, None] * Gd
+        top += [sw[:, j, None, None] * Gd for j in range(1, Ls + 1)]
+    elif "Gamma_d" in ops:
+        top[0] = top[0] + ops["Gamma_d"]
+    N = n + m * L + n * Ls
+    rows = [jnp.concatenate(top, axis=-1)]
+    z = lambda r, c_: jnp.zeros((B, r, c_), Phi.dtype)  # noqa: E731
+    if L:
+        shift = jnp.broadcast_to(jnp.eye(m * (L - 1), m * L, dtype=Phi.dtype), (B, m * (L - 1),
+                                                                                m * L))
+        rows.append(jnp.concatenate([K, z(m, N - n)], axis=-1))
+        rows.append(jnp.concatenate([z(m * (L - 1), n), shift, z(m * (L - 1), n * Ls)],
+                                    axis=-1))
+    if Ls:
+        eye = jnp.broadcast_to(jnp.eye(n, dtype=Phi.dtype), (B, n, n))
+        shift = jnp.broadcast_to(jnp.eye(n * (Ls - 1), n * Ls, dtype=Phi.dtype),
+                                 (B, n * (Ls - 1), n * Ls))
+        rows.append(jnp.concatenate([eye, z(n, m * L + n * Ls)], axis=-1))
+        rows.append(jnp.concatenate([z(n * (Ls - 1), n + m * L), shift], axis=-1))
+    return jnp.concatenate(rows, axis=-2)
