@@ -18,9 +18,10 @@ stability in one of two ways and reports it as ``SimResult.unstable``:
   time-varying or stochastic delays): the trajectory test (``diverged``) plus a probe: the
   same loop, run beside the real one from an initial state :data:`PROBE_EPS` away (same
   disturbance, delays, controller), so the separation of the two is the loop's own
-  response, free of the input. A sample is unstable when the separation's peak never shrinks
-  over the :data:`GROWTH_WINDOWS` windows of the last half of the horizon and ends at least
-  :data:`GROWTH_TOTAL` times the initial offset (:func:`growth_flags`). It catches growth
+  response, free of the input. A sample is unstable when the separation's peak grows by
+  :data:`GROWTH_STEP` from window to window over the :data:`GROWTH_WINDOWS` windows of the
+  last half of the horizon and ends at least :data:`GROWTH_TOTAL` times the initial offset
+  (:func:`growth_flags`). It catches growth
   that stays below the divergence bound, and a random road or a manoeuvre cannot trigger
   it; it tests one trajectory (a nonlinear loop may be stable on one and not another), and
   costs a second simulation of those loops.
@@ -44,6 +45,7 @@ SPECTRAL_BUDGET = 4e10
 seconds on one core."""
 
 GROWTH_WINDOWS = 4
+GROWTH_STEP = 1.2
 GROWTH_TOTAL = 10.0
 PROBE_EPS = 1e-6
 """Offset of the probe's initial state, in each state's SI unit (alternating signs), in
@@ -161,12 +163,14 @@ def growth_flags(separation, eps: float = PROBE_EPS) -> jax.Array:
             ``eps`` away (same disturbance, delays and controller).
 
     Returns:
-        ``(B,)`` bool: the separation never shrinks from window to window and ends at least
-        ``GROWTH_TOTAL`` times the initial offset. A stable loop forgets the offset (the
-        separation decays); an unstable one amplifies it whatever the disturbance does, so
-        random roads and manoeuvres do not trigger it.
+        ``(B,)`` bool: the separation grows by at least ``GROWTH_STEP`` from window to window
+        and ends at least ``GROWTH_TOTAL`` times the initial offset. A stable loop forgets the
+        offset (the separation decays); an unstable one amplifies it whatever the disturbance
+        does, so random roads and manoeuvres do not trigger it; a bounded loop that does not
+        contract (a robust law chattering inside its ultimate bound) saturates the
+        separation and is not called unstable either.
     """
-    steps = jnp.all(separation[1:] >= separation[:-1], axis=0)
+    steps = jnp.all(separation[1:] >= GROWTH_STEP * separation[:-1], axis=0)
     return steps & (separation[-1] >= GROWTH_TOTAL * eps)
 
 
