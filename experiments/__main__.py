@@ -84,10 +84,15 @@ def _module(name: str):
                                  f"{', '.join(EXPERIMENTS)}") from None
 
 
-def prepare(names: list[str], *, quick: bool, seed: int, sets: dict) -> list[tuple]:
+def prepare(names: list[str], *, quick: bool, seed: int, sets: dict,
+            notes: list | None = None) -> list[tuple]:
     """``(name, module, cfg)`` for each experiment, every override coerced and checked
     (per key, then the module's ``validate_config``), before anything is computed. Any
-    problem raises :class:`~experiments.config.ConfigError` naming the experiment and key."""
+    problem raises :class:`~experiments.config.ConfigError` naming the experiment and key.
+
+    A bare ``plant.<k>`` on a multi-plant experiment is copied into each case that has ``k``
+    (:func:`~experiments.config.spread_to_cases`); ``notes`` (when given) collects one line
+    per such override naming the cases it changed."""
     config.refuse_runner_keys(sets)
     mods = [_module(n) for n in names]
     out, used, valid = [], set(), set()
@@ -96,6 +101,7 @@ def prepare(names: list[str], *, quick: bool, seed: int, sets: dict) -> list[tup
             defaults = mod.default_config(quick)
             cfg, u = config.apply(defaults, sets, declared=config.declared(mod),
                                   strict=len(mods) == 1)
+            spread = config.spread_to_cases(cfg, sets, u)
             cfg["quick"], cfg["seed"] = quick, seed
             hook = getattr(mod, "validate_config", None)
             if hook is not None:
@@ -105,8 +111,15 @@ def prepare(names: list[str], *, quick: bool, seed: int, sets: dict) -> list[tup
         used |= u
         valid |= set(config.flat(defaults)) - set(config.RUNNER_KEYS)
         out.append((name, mod, cfg))
+        if notes is not None:
+            notes += [f"{name}: {n}" if len(mods) > 1 else n for n in spread]
     unused = [k for k in sets if k not in used]
     if unused:
+        for name, mod, cfg in out:  # case.<unknown>.…: name the valid cases
+            e = config.unknown_case_key(unused[0], cfg, config.schema(
+                mod.default_config(quick), config.declared(mod)))
+            if e is not None:
+                raise config.ConfigError(f"{name}: {e}")
         e = config.unknown_key(unused[0], valid)
         raise config.ConfigError(f"{e} (no experiment of {', '.join(names)} has it)")
     return out
@@ -130,8 +143,11 @@ def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
     first (:func:`prepare`, :func:`common.check_out_dir`), raising ``ConfigError``."""
     from tqdm.auto import tqdm
 
-    prepared = prepare(names, quick=quick, seed=seed, sets=sets)
+    notes: list[str] = []
+    prepared = prepare(names, quick=quick, seed=seed, sets=sets, notes=notes)
     common.check_out_dir(out, names)
+    for n in notes:  # a bare plant.<k> on a multi-plant experiment: which cases it changed
+        print(f"jaxsusp: {n}", file=sys.stderr)
     mods, cfgs = [m for _, m, _ in prepared], [c for _, _, c in prepared]
     rows, timings, failed = [], {}, []
     total = sum(mod.n_units(cfg) for mod, cfg in zip(mods, cfgs))
@@ -226,7 +242,8 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a setting, e.g. plant.ms=600 or road.speed=20 (typed "
-                            "and range-checked; seed and quick: use --seed / --quick)")
+                            "and range-checked; seed and quick: use --seed / --quick); in "
+                            "passive, case.NAME.plant.ms=600 changes one plant case only")
         p.add_argument("--debug", **dbg)
         if cmd == "run":
             p.add_argument("--tune", action="store_true",

@@ -450,12 +450,69 @@ def unknown_key(key: str, valid) -> ConfigError:
     return ConfigError(f"--set {key}: unknown setting{hint} valid: {', '.join(valid)}")
 
 
+# A multi-plant experiment (``passive``) lists its cases under this key of its default
+# configuration, ``{"case": {name: {"plant": {param: None, ...}}}}``: ``case.<name>.plant.<k>``
+# sets one case's parameter, a bare ``plant.<k>`` every case that has ``k``.
+CASES_KEY = "case"
+
+
+def cases_of(cfg: dict) -> dict | None:
+    """``cfg``'s per-case section (name -> settings), or ``None`` for a one-plant experiment."""
+    cases = cfg.get(CASES_KEY)
+    return cases if isinstance(cases, dict) and cases else None
+
+
+def unknown_case_key(key: str, defaults: dict, sch: dict) -> ConfigError | None:
+    """The error for a ``case.<name>...`` key that is not in ``sch``: an unknown case lists
+    the valid case names, a known case's unknown key lists that case's keys."""
+    cases = cases_of(defaults)
+    if cases is None or not key.startswith(CASES_KEY + "."):
+        return None
+    name = key.split(".")[1]
+    if name not in cases:
+        near = difflib.get_close_matches(name, list(cases), n=1, cutoff=0.6)
+        hint = f"; did you mean {near[0]!r}?" if near else ""
+        return ConfigError(f"--set {key}: unknown case {name!r}{hint or ';'} valid cases: "
+                           f"{', '.join(cases)}")
+    return unknown_key(key, [k for k in sch if k.startswith(f"{CASES_KEY}.{name}.")])
+
+
+def spread_to_cases(cfg: dict, overrides: dict[str, Any], used) -> list[str]:
+    """Copy each bare ``plant.<k>`` override of a multi-plant ``cfg`` into every case that has
+    ``k`` (and no ``case.<name>.plant.<k>`` of its own), so the effective per-case values are
+    in the configuration; returns one line per such override naming the cases it changed."""
+    cases = cases_of(cfg)
+    if cases is None:
+        return []
+    notes = []
+    for key, raw in overrides.items():
+        if key not in used or not key.startswith("plant."):
+            continue
+        *path, last = key.split(".")
+        hit = []
+        for name, case in cases.items():
+            node = case
+            for p in path:
+                node = node.get(p) if isinstance(node, dict) else None
+            if not isinstance(node, dict) or last not in node:
+                continue
+            if f"{CASES_KEY}.{name}.{key}" in overrides:  # the case's own setting wins
+                continue
+            node[last] = copy.deepcopy(get(cfg, key))
+            hit.append(name)
+        shown = str(raw).strip() if isinstance(raw, Text) else _show(raw)
+        notes.append(f"{key}={shown} applies to cases {', '.join(hit) or '(none)'}; use "
+                     f"{CASES_KEY}.<name>.{key} to change one")
+    return notes
+
+
 def apply(defaults: dict, overrides: dict[str, Any], *, declared: dict[str, Spec] | None = None,
           strict: bool = True) -> tuple[dict, set]:
     """Copy of ``defaults`` with ``overrides`` coerced and checked; ``(cfg, used_keys)``.
 
     With ``strict`` an unknown key is an error; otherwise it is skipped (``run all``: each
-    key only needs to match some experiment).
+    key only needs to match some experiment). ``case.<name>.<key>`` of a multi-plant
+    experiment is checked against that case's keys (:data:`CASES_KEY`).
     """
     refuse_runner_keys(overrides)
     sch = schema(defaults, declared)
@@ -464,7 +521,7 @@ def apply(defaults: dict, overrides: dict[str, Any], *, declared: dict[str, Spec
     for key, value in overrides.items():
         if key not in sch:
             if strict:
-                raise unknown_key(key, sch)
+                raise unknown_case_key(key, defaults, sch) or unknown_key(key, sch)
             continue
         node = cfg
         *path, last = key.split(".")

@@ -36,13 +36,29 @@ def default_config(quick: bool) -> dict:
     params = sorted({k for p in presets.PRESETS.values() for k in p.params})
     return {
         "sim": {"dt": 1e-3, "bump_start": 0.5},
+        # every case that has the parameter (the runner copies a --set plant.<k> into
+        # case.<name>.plant.<k> of each such case and says which)
         "plant": {k: None for k in params},  # None: the preset's own value
+        # one case only: --set case.quarter_it2_rig.plant.ms=4 (config.CASES_KEY)
+        config.CASES_KEY: {name: {"plant": {k: None for k in presets.PRESETS[name].params}}
+                           for name in CASES},
         "road": {"speed": None},  # m/s; None: the paper's speed
     }
 
 
-# plant.* are None (the preset's own value); their ranges come from config.BY_NAME
+# plant.* and case.<name>.plant.* are None (the preset's own value); their ranges come from
+# config.BY_NAME
 CONFIG_SPEC = {}
+
+
+def case_params(name: str, cfg: dict) -> dict:
+    """Case ``name``'s plant parameters: the preset's, then ``plant.*`` (every case that has
+    the key), then ``case.<name>.plant.*`` (this case only); ``None`` keeps the one before."""
+    params = dict(presets.PRESETS[name].params)
+    own = ((cfg.get(config.CASES_KEY) or {}).get(name) or {}).get("plant") or {}
+    for src in (cfg.get("plant") or {}, own):
+        params.update({k: v for k, v in src.items() if v is not None and k in params})
+    return params
 
 
 def validate_config(cfg: dict) -> None:
@@ -54,8 +70,7 @@ def validate_config(cfg: dict) -> None:
     speed = cfg["road"]["speed"]
     if speed is not None:  # the half car's rear wheel meets the bump (a + b) / v later
         for name, (kind, _) in CASES.items():
-            params = {**presets.PRESETS[name].params,
-                      **{k: v for k, v in cfg["plant"].items() if v is not None}}
+            params = case_params(name, cfg)
             if kind == "bump" and "a" in presets.PRESETS[name].params:
                 rear = cfg["sim"]["bump_start"] + (params["a"] + params["b"]) / speed
                 if rear >= HORIZON[kind]:
@@ -99,8 +114,7 @@ def _disturbance(kind, ref, plant_params, cfg, t):
 def run_case(name: str, cfg: dict) -> dict:
     kind, ref = CASES[name]
     preset = presets.PRESETS[name]
-    params = dict(preset.params)
-    params.update({k: v for k, v in cfg["plant"].items() if v is not None and k in params})
+    params = case_params(name, cfg)
     built = preset.build(**{k: v for k, v in params.items() if k in preset.params})
     plant = built[0] if isinstance(built, tuple) else built
     dt = float(cfg["sim"]["dt"])

@@ -84,6 +84,20 @@ BAD_SETS = [
     (["passive", "--set", "plant.mass=3"], ["plant.mass", "did you mean 'plant.ms'"]),
     (["passive", "--set", "design.rho=1"], ["design.rho", "unknown setting"]),
     (["all", "--set", "plant.mass=3"], ["plant.mass", "no experiment"]),
+    # one case of a multi-plant experiment: case.<name>.plant.<key>
+    (["passive", "--set", "case.rig.plant.ms=4"],
+     ["case.rig.plant.ms", "unknown case 'rig'", "valid cases: ", "quarter_it2_rig",
+      "halfcar_liu2020"]),
+    (["all", "--set", "case.quarter_it2_rg.plant.ms=4"],
+     ["passive", "unknown case", "did you mean 'quarter_it2_rig'", "valid cases: "]),
+    (["passive", "--set", "case.quarter_it2_rig.plant.ms=abc"],
+     ["case.quarter_it2_rig.plant.ms", "'abc'", "kg"]),
+    (["passive", "--set", "case.quarter_it2_rig.plant.ms=0"],
+     ["case.quarter_it2_rig.plant.ms", "[0.1, 100000] kg"]),
+    (["passive", "--set", "case.quarter_it2_rig.plant.a=1"],  # the rig has no axle distance
+     ["case.quarter_it2_rig.plant.a", "unknown setting", "valid: case.quarter_it2_rig.plant."]),
+    (["passive", "--set", "case.halfcar_liu2020_kr16k.plant.a=10", "--set", "road.speed=5"],
+     ["road.speed", "halfcar_liu2020_kr16k rear wheel"]),  # the cross-key check sees it
     (["passive", "--set", "seed=5"], ["seed", "--seed"]),
     (["quarter_it2_nonfragile", "--set", "quick=false"], ["quick", "--quick"]),
     (["passive", "--set", "plant.ms"], ["plant.ms", "KEY=VALUE"]),
@@ -258,3 +272,62 @@ def test_effective_config_is_recorded(tmp_path, monkeypatch):
                      "--set", "plant.ms=600"]) == 0
     res = json.loads((tmp_path / "passive" / "results.json").read_text())
     assert res["config"]["plant"]["ms"] == 600.0 and type(res["config"]["plant"]["ms"]) is float
+
+
+def _stub_passive(monkeypatch, seen):
+    """passive.run without the simulations: records each case's effective parameters."""
+    from experiments import passive
+
+    def fast_run(cfg, out_dir, progress=None):
+        seen.update({n: passive.case_params(n, cfg) for n in passive.CASES})
+        return {**common.results_skeleton("passive", "p", quick=True, seed=0), "cases": []}
+
+    monkeypatch.setattr(passive, "run", fast_run)
+
+
+def test_per_case_override_reaches_only_that_case(tmp_path, monkeypatch, capsys):
+    from jaxsusp import presets
+
+    seen = {}
+    _stub_passive(monkeypatch, seen)
+    assert cli.main(["run", "passive", "--quick", "--out", str(tmp_path),
+                     "--set", "case.quarter_it2_rig.plant.ms=4.5"]) == 0
+    assert seen["quarter_it2_rig"]["ms"] == 4.5
+    for name, params in seen.items():
+        if name != "quarter_it2_rig":
+            assert params == presets.PRESETS[name].params, name
+    assert "applies to cases" not in capsys.readouterr().err  # no bare plant.* given
+    cfg = json.loads((tmp_path / "passive" / "results.json").read_text())["config"]
+    assert cfg["case"]["quarter_it2_rig"]["plant"]["ms"] == 4.5
+    assert cfg["case"]["quarter_it2_nonfragile"]["plant"]["ms"] is None
+    assert cfg["plant"]["ms"] is None
+
+
+def test_bare_plant_override_names_the_cases_it_changes(tmp_path, monkeypatch, capsys):
+    from experiments import passive
+    from jaxsusp import presets
+
+    seen = {}
+    _stub_passive(monkeypatch, seen)
+    capsys.readouterr()
+    assert cli.main(["run", "passive", "--quick", "--out", str(tmp_path), "--set", "plant.ms=600",
+                     "--set", "case.quarter_it2_rig.plant.ms=4"]) == 0
+    with_ms = [n for n in passive.CASES if "ms" in presets.PRESETS[n].params]
+    changed = [n for n in with_ms if n != "quarter_it2_rig"]
+    err = capsys.readouterr().err
+    notes = [ln for ln in err.splitlines() if "applies to cases" in ln]
+    assert notes == [f"jaxsusp: plant.ms=600 applies to cases {', '.join(changed)}; "
+                     f"use case.<name>.plant.ms to change one"]
+    assert seen["quarter_it2_rig"]["ms"] == 4.0  # the case's own setting wins
+    assert all(seen[n]["ms"] == 600.0 for n in changed)
+    assert all("ms" not in seen[n] for n in passive.CASES if n not in with_ms)
+    cfg = json.loads((tmp_path / "passive" / "results.json").read_text())["config"]
+    assert cfg["plant"]["ms"] == 600.0  # the bare setting, and each case's effective value
+    assert {n: cfg["case"][n]["plant"]["ms"] for n in with_ms} == {
+        **{n: 600.0 for n in changed}, "quarter_it2_rig": 4.0}
+    # run all: the note names the experiment; a one-plant experiment prints none
+    notes = []
+    cli.prepare(["passive", "halfcar_mixed_delay"], quick=True, seed=0,
+                sets=config.parse_sets(["plant.kr=16000"]), notes=notes)
+    assert notes == ["passive: plant.kr=16000 applies to cases halfcar_liu2020, "
+                     "halfcar_liu2020_kr16k; use case.<name>.plant.kr to change one"]

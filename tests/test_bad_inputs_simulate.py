@@ -315,3 +315,27 @@ def test_traced_and_concrete_verdicts_agree():
     assert np.all(traced <= eager * (1 + stability.GELFAND_TOL))
     tol = 1 + stability.RADIUS_TOL
     assert np.array_equal(traced > tol, eager > tol) and np.any(eager > tol)
+
+
+def test_growth_probe_raises_no_false_alarm_on_random_roads():
+    """The probe measures the loop's own response (the separation of two copies), so a
+    stationary random road, whose windowed energy fluctuates by factors of ten, never calls a
+    stable loop unstable; the same loop with a gain beyond its delay margin is caught, and the
+    verdict agrees with the spectral one away from the margin."""
+    from jaxsusp import roads
+
+    n = 256
+    plant = car(ms=np.linspace(300.0, 500.0, n))
+    keys = jax.random.split(jax.random.key(1), n)
+    w = jax.vmap(lambda k: roads.iso_road(k, DT, 3000, 20.0, "C").w)(keys).reshape(n, 3000, 1)
+    for gain, expect_unstable in ((K * 0.0, False), (K, False), (K * 12.0, None)):
+        g = simulate(plant, C.StateFeedback(gain), w, dt=DT, input_delay=0.03,
+                     stability_test="growth")
+        s = simulate(plant, C.StateFeedback(gain), w, dt=DT, input_delay=0.03)
+        assert g.stability_test == "growth" and s.stability_test == "spectral"
+        if expect_unstable is False:
+            assert not np.any(np.asarray(g.unstable)) and not np.any(np.asarray(s.unstable))
+        else:
+            clear = np.asarray(s.spectral_radius) > 1.001  # away from the margin
+            assert np.any(clear)
+            assert np.all(np.asarray(g.unstable)[clear])

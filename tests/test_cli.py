@@ -91,6 +91,10 @@ def test_passive_experiment_end_to_end(tmp_path):
     # only where asked; the reference numbers are for ms = 500, so check the unmodified run below
     hc = cases["halfcar_liu2020"]["scenarios"][0]["plant_params"]
     assert hc["ms"] == 600.0
+    # the bare plant.ms reached every case with an ms, and results.json's config says so
+    assert res["config"]["case"]["halfcar_liu2020"]["plant"]["ms"] == 600.0
+    assert cases["quarter_it2_rig"]["plant"]["params"]["ms"] == 600.0
+    assert "ms" not in res["config"]["case"]["lateral_jin2015_30kmh"]["plant"]
 
 
 def test_passive_half_car_reproduces_spec_bump_numbers():
