@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import math
 import time
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
@@ -54,7 +55,7 @@ __all__ = [
     "state_feedback_policy", "output_feedback_policy", "fuzzy_policy", "Objective",
     "simulate_batch", "evaluate", "smooth_max", "spectral_radius", "MinimizeResult",
     "minimize", "RefineResult", "refine", "make_sensitivity", "sensitivity", "central_difference",
-    "InfeasibleStartError",
+    "InfeasibleStartError", "ParameterError",
 ]
 
 
@@ -88,6 +89,91 @@ def _check_preset(preset) -> "presets.Preset":
         return presets.PRESETS[preset]
     except (KeyError, TypeError):
         raise KeyError(f"unknown preset {preset!r}; valid: {sorted(presets.PRESETS)}") from None
+
+
+class ParameterError(KeyError, ValueError):
+    """A parameter name that the plant (preset or constructor) does not take, or a required
+    constructor parameter given neither in ``fixed`` nor in the spec. Both a ``KeyError`` (as
+    the preset checks always raised) and a ``ValueError``."""
+
+    def __str__(self):
+        return str(self.args[0]) if self.args else ""
+
+
+@dataclasses.dataclass(frozen=True)
+class _PlantSource:
+    """A preset or a plant constructor, resolved: ``build(**kw)`` makes the plant from the
+    given parameters only (for a constructor, its own defaults fill the rest)."""
+
+    label: str                      # for messages
+    build: Callable                 # hashable (a jit static argument)
+    names: frozenset                # valid parameter names (None: any, the callable has **kw)
+    required: frozenset             # parameters that must be given (constructor only)
+    known: Mapping                  # parameter values known before sampling
+    preset: "presets.Preset | None" = None
+
+
+def _plant_source(source) -> _PlantSource:
+    """A preset name, or any callable of named parameters returning a
+    :class:`~jaxsusp.plants.LinearPlant` (e.g. ``functools.partial(plants.quarter_car,
+    mu=45.0, ...)``), checked by :func:`inspect.signature`."""
+    if isinstance(source, str):
+        pre = _check_preset(source)
+        return _PlantSource(repr(source), functools.partial(presets.build, source),
+                            frozenset(pre.params), frozenset(), dict(pre.params), pre)
+    from jaxsusp.plants import LinearPlant
+    if isinstance(source, LinearPlant):
+        raise TypeError("pass a plant constructor (a callable of named parameters returning a "
+                        "LinearPlant, e.g. functools.partial(plants.quarter_car, ms=400.0, "
+                        "...)), not a built plant: the parameters are sampled and the plant "
+                        "rebuilt per sample")
+    if not callable(source):
+        raise KeyError(f"unknown preset {source!r}; valid: {sorted(presets.PRESETS)} or a "
+                       "plant constructor (a callable returning a LinearPlant)")
+    try:
+        sig = inspect.signature(source)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"cannot read the parameters of plant constructor {source!r}: {e}") \
+            from None
+    names, required, known, var_kw = set(), set(), {}, False
+    for prm in sig.parameters.values():
+        if prm.kind is prm.VAR_KEYWORD:
+            var_kw = True
+            continue
+        if prm.kind in (prm.VAR_POSITIONAL, prm.POSITIONAL_ONLY):
+            continue
+        names.add(prm.name)
+        if prm.default is prm.empty:
+            required.add(prm.name)
+        else:
+            known[prm.name] = prm.default
+    try:
+        hash(source)
+        build = source
+    except TypeError:  # an unhashable callable: a partial wrapper is hashable (by identity)
+        build = functools.partial(source)
+    label = getattr(source, "__name__", None) or getattr(getattr(source, "func", None),
+                                                         "__name__", None) or repr(source)
+    return _PlantSource(f"constructor {label}", build, None if var_kw else frozenset(names),
+                        frozenset(required), known)
+
+
+def _check_names(src: _PlantSource, what: str, given, extra=()) -> None:
+    if src.names is None:
+        return
+    unknown = set(given) - set(src.names) - set(extra)
+    if unknown:
+        ex = f" and {', '.join(repr(e) for e in extra)}" if extra else ""
+        raise ParameterError(f"{what} names {sorted(unknown)} are not parameters of "
+                             f"{'preset ' if src.preset is not None else ''}{src.label} "
+                             f"(valid: {sorted(src.names)}{ex})")
+
+
+def _check_required(src: _PlantSource, given) -> None:
+    missing = set(src.required) - set(given)
+    if missing:
+        raise ParameterError(f"required parameter(s) {sorted(missing)} of {src.label} are "
+                             "neither fixed (fixed=) nor sampled (spec)")
 
 
 def _check_scenarios(scenarios, dt, horizon, n_steps):
@@ -288,8 +374,11 @@ class Batch:
     history per sample (e.g. drawn once from a stochastic network-delay process, so every
     training iteration sees the same draws), or ``None``;
     ``effectiveness`` ``(N,)`` actuator effectiveness (``None``: 1); ``params`` dict of
-    ``(N,)`` sampled parameters (SI). Static: ``max_delay`` [s] (sizes the delay buffer),
-    ``dt`` [s].
+    ``(N,)`` sampled parameters (SI); ``u_max`` actuator force bound [N] (``None``: unbounded,
+    no saturation; else a scalar, ``(m,)`` or ``(N, m)``): :func:`simulate_batch` (hence
+    training and evaluation) clips the delayed command to ``[-u_max, u_max]`` exactly as
+    ``simulate(..., actuator=controllers.actuator(u_max))``. Static: ``max_delay`` [s]
+    (sizes the delay buffer), ``dt`` [s].
     """
 
     plant: DiscretePlant
@@ -299,6 +388,7 @@ class Batch:
     params: dict
     max_delay: float = 0.0
     dt: float = 1e-3
+    u_max: jax.Array | None = None
 
     @property
     def n(self) -> int:
@@ -310,7 +400,7 @@ class Batch:
 
 
 jax.tree_util.register_dataclass(
-    Batch, data_fields=["plant", "w", "delay", "effectiveness", "params"],
+    Batch, data_fields=["plant", "w", "delay", "effectiveness", "params", "u_max"],
     meta_fields=["max_delay", "dt"])
 
 @functools.partial(jax.jit, static_argnames=("preset", "names", "fixed", "dt"))
@@ -318,55 +408,109 @@ def _plant_chunk(*vals, preset, names, fixed, dt):
     return discretize(presets.build(preset, **dict(fixed), **dict(zip(names, vals))), dt)
 
 
+@functools.partial(jax.jit, static_argnames=("build", "names", "fixed", "dt"))
+def _ctor_chunk(*vals, build, names, fixed, dt):
+    return discretize(build(**dict(fixed), **dict(zip(names, vals))), dt)
+
+
 DELAY_KEY = "input_delay"
 EFFECT_KEY = "effectiveness"
 
 
-def make_batch(key, preset: str, spec: Mapping[str, Any], n: int, *, dt: float,
+def make_batch(key, preset, spec: Mapping[str, Any], n: int, *, dt: float,
                horizon: float, scenarios: Sequence, weights=None,
-               fixed: Mapping[str, float] | None = None) -> Batch:
+               fixed: Mapping[str, Any] | None = None, u_max=None) -> Batch:
     """Sampled plants, delays and roads as a :class:`Batch`.
 
     Args:
         key: seed or key; plants use ``fold_in(key, 0)``, roads ``fold_in(key, 1)``.
-        preset: :mod:`jaxsusp.presets` name.
-        spec: ``name -> distribution`` (:mod:`jaxsusp.montecarlo`) over the preset's
+        preset: a :mod:`jaxsusp.presets` name, or a plant constructor: any callable of named
+            parameters returning a :class:`~jaxsusp.plants.LinearPlant`, e.g.
+            ``functools.partial(plants.quarter_car, ms=400.0, mu=45.0, ks=20e3, cs=1.5e3,
+            kt=180e3, z_max=0.08, u_max=2500.0)``. Its parameters are read with
+            :func:`inspect.signature` (for a partial: the remaining and the bound keywords);
+            only what is given (bound, ``fixed``, ``spec``) and the constructor's own defaults
+            apply: nothing is borrowed from a preset. The road (one wheel, or two with the rear
+            lagging by ``(a + b) / speed`` when ``plant.model == "half_car"``) follows the built
+            plant.
+        spec: ``name -> distribution`` (:mod:`jaxsusp.montecarlo`) over the plant's
             parameters (SI), plus ``"input_delay"`` [s] and ``"effectiveness"`` [-].
         n, dt, horizon, scenarios, weights: as :func:`scenario_mix`.
-        fixed: preset parameters replaced for every sample.
+        fixed: plant parameters replaced (preset) or given (constructor) for every sample.
+        u_max: actuator bound used in training and evaluation (:attr:`Batch.u_max`):
+            ``None`` (default) no saturation (the behaviour before this option existed, even
+            when the plant states a force bound); a number or ``(m,)`` bound [N]; or
+            ``"plant"``: the plant's own bound on each input (the output of the same name,
+            e.g. ``force`` <= ``u_max`` of :func:`~jaxsusp.plants.quarter_car`; ``inf``
+            where none), per sample.
+
+    Raises:
+        ParameterError (a ``KeyError`` and a ``ValueError``) naming a parameter the plant
+        does not take, or a required constructor parameter neither fixed nor sampled;
+        ``KeyError`` for an unknown preset name; ``TypeError`` for a built plant instead of
+        a constructor.
     """
-    pre = _check_preset(preset)
+    src = _plant_source(preset)
+    pre = src.preset
     _check_int("n", n, 1)
     dt = check_step("dt", dt)
     roads.time_grid(dt, horizon)
     if not scenarios:
         raise ValueError("scenarios must name at least one Bump or RandomRoad")
-    unknown_fixed = set(fixed or {}) - set(pre.params)
-    if unknown_fixed:
-        raise KeyError(f"fixed names {sorted(unknown_fixed)} are not parameters of preset "
-                       f"{preset!r} (valid: {sorted(pre.params)})")
+    _check_names(src, "fixed", fixed or {})
     key = mc.as_key(key)
     p = mc.sample(jax.random.fold_in(key, 0), spec, n)
-    unknown = set(p) - set(pre.params) - {DELAY_KEY, EFFECT_KEY}
-    if unknown:
-        raise KeyError(f"spec names {sorted(unknown)} are not parameters of preset {preset!r} "
-                       f"(valid: {sorted(pre.params)} and {DELAY_KEY!r}, {EFFECT_KEY!r})")
-    allp = {**pre.params, **(fixed or {})}
-    sampled = {k: jnp.asarray(v, float) for k, v in p.items() if k in pre.params}
-    if not sampled:  # one plant for all: still give the batch a sample axis
-        sampled = {"ms": jnp.full((n,), float(allp["ms"]))}
+    _check_names(src, "spec", p, extra=(DELAY_KEY, EFFECT_KEY))
+    _check_required(src, set(fixed or {}) | set(p))
+    if src.names is None:
+        is_par = lambda k: k not in (DELAY_KEY, EFFECT_KEY)  # noqa: E731
+    else:
+        is_par = lambda k: k in src.names  # noqa: E731
+    sampled = {k: jnp.asarray(v, float) for k, v in p.items() if is_par(k)}
+    if pre is not None:
+        allp = {**pre.params, **(fixed or {})}
+        if not sampled:  # one plant for all: still give the batch a sample axis
+            sampled = {"ms": jnp.full((n,), float(allp["ms"]))}
+    else:
+        allp = {**src.known, **(fixed or {})}
     # validate the concrete samples once (ValueError naming the parameter), then build and
     # discretise in fixed-size jitted chunks
     # (the constructors' checks are range checks: the extremes of each sample suffice, and a
     # fixed shape (2,) avoids recompiling the eager constructor for every batch size)
-    presets.build(preset, **{**(fixed or {}), **{
+    plant0 = src.build(**{**(fixed or {}), **{
         k: np.array([np.min(np.asarray(x)), np.max(np.asarray(x))]) for k, x in sampled.items()}})
     names_s = tuple(sampled)
-    fixed_t = tuple(sorted((k, float(x)) for k, x in (fixed or {}).items()))
-    dplant = _chunked(lambda *a: _plant_chunk(*a, preset=preset, names=names_s,
-                                              fixed=fixed_t, dt=float(dt)),
-                      tuple(sampled[k] for k in names_s), chunk=_CHUNK, axis_out=0)
-    wb = (float(allp["a"]), float(allp["b"])) if pre.model == "half_car" else None
+    if pre is not None:
+        fixed_t = tuple(sorted((k, float(x)) for k, x in (fixed or {}).items()))
+        dplant = _chunked(lambda *a: _plant_chunk(*a, preset=preset, names=names_s,
+                                                  fixed=fixed_t, dt=float(dt)),
+                          tuple(sampled[k] for k in names_s), chunk=_CHUNK, axis_out=0)
+        wb = (float(allp["a"]), float(allp["b"])) if pre.model == "half_car" else None
+    else:
+        from jaxsusp.plants import LinearPlant
+        if not isinstance(plant0, LinearPlant):
+            raise TypeError(f"plant {src.label} returned {type(plant0).__name__}, not a "
+                            "jaxsusp.plants.LinearPlant")
+        fixed_t = tuple(sorted((k, x if isinstance(x, (str, bool)) else float(x))
+                               for k, x in (fixed or {}).items()))
+        if names_s:
+            dplant = _chunked(lambda *a: _ctor_chunk(*a, build=src.build, names=names_s,
+                                                     fixed=fixed_t, dt=float(dt)),
+                              tuple(sampled[k] for k in names_s), chunk=_CHUNK, axis_out=0)
+        else:  # one plant for all, broadcast to the sample axis
+            d1 = _ctor_chunk(build=src.build, names=(), fixed=fixed_t, dt=float(dt))
+            dplant = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), d1)
+        if plant0.model == "half_car":
+            if "a" in sampled or "b" in sampled:
+                raise ValueError("a half car's wheelbase (a, b) sets the rear road lag: fix it "
+                                 "(fixed= or the constructor), do not sample it")
+            wb = (float(allp["a"]), float(allp["b"]))
+        elif plant0.n_disturbances == 1:
+            wb = None
+        else:
+            raise ValueError(f"plant {src.label} (model {plant0.model!r}) has "
+                             f"{plant0.n_disturbances} disturbance channels; make_batch's roads "
+                             "drive one wheel (q = 1) or a half car (model 'half_car', q = 2)")
     w, info = scenario_mix(jax.random.fold_in(key, 1), n, dt=dt, horizon=horizon,
                            scenarios=scenarios, weights=weights, wheelbase=wb)
     delay = p.get(DELAY_KEY)
@@ -377,8 +521,31 @@ def make_batch(key, preset: str, spec: Mapping[str, Any], n: int, *, dt: float,
     params = {k: jnp.asarray(v) for k, v in p.items()}
     params["scenario"] = jnp.asarray(info["scenario"])
     params["speed"] = jnp.asarray(info["speed"])
+    um = _batch_u_max(u_max, plant0, dplant, n)
     return Batch(dplant, w, None if md == 0.0 else jnp.asarray(delay), eff, params, md,
-                 float(dt))
+                 float(dt), um)
+
+
+def _batch_u_max(u_max, plant0, dplant, n):
+    """``make_batch``'s ``u_max`` as an ``(N, m)`` bound [N] (or ``None``)."""
+    if u_max is None:
+        return None
+    m = int(np.shape(dplant.Gamma_u)[-1])
+    if isinstance(u_max, str):
+        if u_max != "plant":
+            raise ValueError(f"u_max must be None, a bound [N] or 'plant', got {u_max!r}")
+        outs = tuple(getattr(plant0, "output_names", ()))
+        ins = tuple(getattr(plant0, "input_names", ()))
+        cols = [jnp.asarray(dplant.bounds)[:, outs.index(nm)] if nm in outs
+                else jnp.full((n,), jnp.inf) for nm in ins[:m]]
+        if len(cols) < m:
+            cols += [jnp.full((n,), jnp.inf)] * (m - len(cols))
+        return jnp.stack(cols, axis=-1)
+    ctl.actuator(u_max)  # validated: > 0 (inf allowed), not NaN
+    um = jnp.asarray(u_max, dtype=float)
+    if um.ndim > 1 or (um.ndim == 1 and um.shape[0] not in (1, m)):
+        raise ValueError(f"u_max must be a scalar or ({m},) bound [N], got shape {um.shape}")
+    return jnp.broadcast_to(um, (n, m))
 
 
 def with_delay_history(batch: Batch, process, key) -> Batch:
@@ -512,11 +679,15 @@ def simulate_batch(controller, batch: Batch, *, remat=False, block_size=None,
                    fractional_delay=False, save_every=0, stability_test="auto"):
     """:func:`jaxsusp.simulate.simulate` of one controller on every sample of ``batch``.
 
-    The batch's delays are drawn from continuous distributions, so they are rounded to the
+    The actuator applies ``effectiveness * clip(u, -u_max, u_max)`` with the batch's
+    :attr:`Batch.u_max` (``None``: no clipping) and effectiveness (``None``: 1). The batch's
+    delays are drawn from continuous distributions, so they are rounded to the
     nearest step (or interpolated with ``fractional_delay``)."""
     act = None
-    if batch.effectiveness is not None:
-        act = ctl.Actuator(jnp.inf, jnp.asarray(batch.effectiveness)[:, None])
+    if batch.effectiveness is not None or batch.u_max is not None:
+        um = jnp.inf if batch.u_max is None else jnp.asarray(batch.u_max)
+        eff = 1.0 if batch.effectiveness is None else jnp.asarray(batch.effectiveness)[:, None]
+        act = ctl.Actuator(um, eff)
     delay = None
     if batch.delay is not None and jnp.ndim(batch.delay) == 2:
         delay = _delays.TimeVarying(batch.delay, max_seconds=batch.max_delay)
@@ -902,9 +1073,9 @@ def refine(policy: Policy, train: Batch, objective: Objective, output_names: Seq
 # sensitivities
 
 
-def make_sensitivity(preset: str, params: Mapping[str, float], controller, w, *, dt: float,
+def make_sensitivity(preset, params: Mapping[str, float], controller, w, *, dt: float,
                      metric: Callable, wrt: Sequence[str] = ("tau", "ms"),
-                     max_tau: float = 0.05):
+                     max_tau: float = 0.05, u_max=None):
     """Jitted ``(x, controller=None) -> (value, {name: d metric / d name})`` for ``x`` a dict
     of floats (a controller of the same structure as ``controller`` may be passed per call:
     one compilation serves every gain).
@@ -915,17 +1086,29 @@ def make_sensitivity(preset: str, params: Mapping[str, float], controller, w, *,
     names are preset parameters (SI units, e.g. ``"ms"`` [kg]), entering through the
     preset's constructor and the exact ZOH (``expm``) inside ``grad``. ``w`` ``(T, q)``
     [m/s]; ``metric(SimResult) -> scalar``. Gradients are per SI unit of the parameter.
+
+    ``preset`` may also be a plant constructor (as in :func:`make_batch`): ``params`` then
+    holds the parameters it is given (its own defaults fill the rest; a required one must
+    be in ``params`` or ``wrt``). ``u_max`` (default ``None``: none) saturates the actuator
+    as ``simulate(..., actuator=controllers.actuator(u_max))``.
     """
-    pre = _check_preset(preset)
+    src = _plant_source(preset)
+    pre = src.preset
     if isinstance(wrt, str):
         raise TypeError(f"wrt must be a sequence of names, got the string {wrt!r}")
     names = list(wrt)
     if not names:
         raise ValueError("wrt must name at least one of 'tau' and the preset's parameters")
-    unknown = [k for k in names if k != "tau" and k not in pre.params]
-    if unknown:
-        raise KeyError(f"wrt names {unknown} are not parameters of preset {preset!r} "
-                       f"(valid: 'tau' and {sorted(pre.params)})")
+    if pre is not None:
+        unknown = [k for k in names if k != "tau" and k not in pre.params]
+        if unknown:
+            raise KeyError(f"wrt names {unknown} are not parameters of preset {preset!r} "
+                           f"(valid: 'tau' and {sorted(pre.params)})")
+    else:
+        _check_names(src, "params", params)
+        _check_names(src, "wrt", names, extra=("tau",))
+        _check_required(src, set(params) | set(names))
+    act = None if u_max is None else ctl.actuator(u_max)
     dt = check_step("dt", dt)
     check_range("max_tau", max_tau, lo=0.0, hi=10.0, unit="s")
     if not callable(metric):
@@ -934,17 +1117,18 @@ def make_sensitivity(preset: str, params: Mapping[str, float], controller, w, *,
 
     def f(x, c):
         p = {**params, **{k: v for k, v in x.items() if k != "tau"}}
-        plant = presets.build(preset, **p)
+        plant = src.build(**p)
         tau = x.get("tau", jnp.asarray(0.0))
         res = simulate(plant, c, w, dt=dt,
                        input_delay=_delays.Fixed(tau, max_seconds=float(max_tau)),
-                       fractional_delay=True)
+                       fractional_delay=True, actuator=act)
         return metric(res)
 
     vg = jax.jit(jax.value_and_grad(f))
 
     def call(x, c=None):
-        xx = {k: jnp.asarray(float(x.get(k, params.get(k, 0.0)))) for k in names}
+        xx = {k: jnp.asarray(float(x.get(k, params.get(k, src.known.get(k, 0.0)))))
+              for k in names}
         if "tau" in xx and not 0.0 <= float(xx["tau"]) <= max_tau:
             raise ValueError(f"tau must be in [0, max_tau = {max_tau}] s, got {float(xx['tau'])}")
         v, g = vg(xx, controller if c is None else c)
@@ -953,17 +1137,17 @@ def make_sensitivity(preset: str, params: Mapping[str, float], controller, w, *,
     return call
 
 
-def sensitivity(preset: str, params: Mapping[str, float], controller, w, *, dt: float,
+def sensitivity(preset, params: Mapping[str, float], controller, w, *, dt: float,
                 tau: float, metric: Callable, wrt: Sequence[str] = ("tau", "ms"),
-                max_tau: float | None = None):
+                max_tau: float | None = None, u_max=None):
     """One-off :func:`make_sensitivity` at delay ``tau`` [s] and the given ``params``:
     returns ``(value, {name: d metric / d name})``."""
     check_range("tau", tau, lo=0.0, lo_open=False, hi=10.0, unit="s")
     dt = check_step("dt", dt)
     cap = float(max_tau if max_tau is not None else max(2 * tau, tau + 5 * dt))
     f = make_sensitivity(preset, params, controller, w, dt=dt, metric=metric, wrt=wrt,
-                         max_tau=cap)
-    return f({"tau": tau, **{k: params[k] for k in wrt if k != "tau"}})
+                         max_tau=cap, u_max=u_max)
+    return f({"tau": tau, **{k: params[k] for k in wrt if k != "tau" and k in params}})
 
 
 def central_difference(f: Callable[[float], float], x: float, h: float) -> float:
