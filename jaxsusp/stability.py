@@ -65,7 +65,7 @@ def delayed_loop_matrix(Phi, Gamma_u, K, *, input_delay=0.0, effectiveness=None,
     A fractional delay ``d = d0 + f`` reads ``(1 - f) u_cmd_{k-d0} + f u_cmd_{k-d0-1}``, as
     :func:`jaxsusp.delays.read_fractional` does.
 
-    Args (batch-first NumPy arrays, batch ``B``):
+    Args (batch-first arrays, batch ``B``):
         Phi: ``(B, n, n)``; Gamma_u: ``(B, n, m)``; K: ``(B, m, n)`` state gain [SI].
         input_delay: ``(B,)`` or scalar input delay in steps (``>= 0``, may be fractional).
         effectiveness: ``(B, m)`` actuator effectiveness ``E`` (``None``: 1).
@@ -77,53 +77,36 @@ def delayed_loop_matrix(Phi, Gamma_u, K, *, input_delay=0.0, effectiveness=None,
         of past commands and states the delays reach.
     """
     Phi = np.asarray(Phi, float)
+    if Phi.ndim != 3 or Phi.shape[1] != Phi.shape[2]:
+        raise ValueError(f"Phi must be (B, n, n), got shape {Phi.shape}")
     B, n, _ = Phi.shape
-    Gu = np.broadcast_to(np.asarray(Gamma_u, float), (B, n, Gamma_u.shape[-1]))
-    m = Gu.shape[-1]
-    K = np.broadcast_to(np.asarray(K, float), (B, m, n))
-    E = np.ones((B, m)) if effectiveness is None else np.broadcast_to(
-        np.asarray(effectiveness, float), (B, m))
-    GE = Gu * E[:, None, :]
-    c, L = _taps(input_delay, B)
+    m = np.shape(Gamma_u)[-1]
+    ops = dict(Phi=Phi, Gamma_u=np.broadcast_to(np.asarray(Gamma_u, float), (B, n, m)),
+               K=np.broadcast_to(np.asarray(K, float), (B, m, n)),
+               E=np.ones((B, m)) if effectiveness is None
+               else np.broadcast_to(np.asarray(effectiveness, float), (B, m)),
+               d_in=_steps("input_delay", input_delay, B))
+    L = _reach(ops["d_in"])
+    Ls = 0
     if Gamma_d is not None:
-        Gd = np.broadcast_to(np.asarray(Gamma_d, float), (B, n, n))
-        s, Ls = _taps(0.0 if state_delay is None else state_delay, B)
-    else:
-        Gd, s, Ls = None, None, 0
-    N = n + m * L + n * Ls
-    F = np.zeros((B, N, N))
-    F[:, :n, :n] = Phi + c[:, 0, None, None] * (GE @ K)
-    for j in range(1, L + 1):  # u_{k-j} enters x_{k+1}
-        F[:, :n, n + m * (j - 1):n + m * j] = c[:, j, None, None] * GE
-    if L:
-        F[:, n:n + m, :n] = K  # the new command u_k
-        for j in range(1, L):
-            F[:, n + m * j:n + m * (j + 1), n + m * (j - 1):n + m * j] = np.eye(m)
-    if Gd is not None:
-        F[:, :n, :n] += s[:, 0, None, None] * Gd
-        o = n + m * L
-        for j in range(1, Ls + 1):
-            F[:, :n, o + n * (j - 1):o + n * j] = s[:, j, None, None] * Gd
-        if Ls:
-            F[:, o:o + n, :n] = np.eye(n)
-            for j in range(1, Ls):
-                F[:, o + n * j:o + n * (j + 1), o + n * (j - 1):o + n * j] = np.eye(n)
-    return F
+        ops["Gamma_d"] = np.broadcast_to(np.asarray(Gamma_d, float), (B, n, n))
+        ops["d_st"] = _steps("state_delay", 0.0 if state_delay is None else state_delay, B)
+        Ls = _reach(ops["d_st"])
+    return np.asarray(_loop_matrix(ops, n, m, L, Ls))
 
 
-def _taps(delay, B):
-    """Read weights ``(B, L + 1)`` over offsets ``0..L`` of a (fractional) delay in steps."""
+def _steps(name, delay, B) -> np.ndarray:
+    """A delay in steps, ``(B,)``, finite and ``>= 0`` (a negative one would wrap around the
+    history and give a plausible, wrong matrix)."""
     d = np.broadcast_to(np.asarray(delay, float), (B,))
-    d0 = np.floor(d + 1e-9)
-    f = np.clip(d - d0, 0.0, 1.0)
-    f[f < 1e-9] = 0.0
-    L = int(np.max(d0 + (f > 0))) if B else 0
-    w = np.zeros((B, L + 1))
-    i = np.arange(B)
-    w[i, d0.astype(int)] = 1.0 - f
-    nz = f > 0
-    w[i[nz], d0[nz].astype(int) + 1] = f[nz]
-    return w, L
+    if not np.all(np.isfinite(d)) or np.any(d < 0):
+        raise ValueError(f"{name} must be finite and >= 0 steps, got {delay!r}")
+    return d
+
+
+def _reach(d) -> int:
+    """Largest whole number of past samples the (fractional) delays ``d`` read."""
+    return int(np.max(np.ceil(d - 1e-9))) if d.size else 0
 
 
 def spectral_radius(F, *, threads: int | None = None) -> np.ndarray:
@@ -231,7 +214,7 @@ def loop_radius(plant, gain, effectiveness, input_delay, state_delay, batch_shap
     # repeated squaring, matrix products only (a host callback does not partition over
     # devices, and batched LAPACK calls once deadlocked two host devices' thread pool)
     ops = jax.lax.stop_gradient(ops)
-    return gelfand_radius(_loop_matrix_traced(ops, n, m, L, Ls))
+    return gelfand_radius(_loop_matrix(ops, n, m, L, Ls))
 
 
 SQUARINGS = 24
@@ -281,8 +264,9 @@ def _one_hot_taps(d, L):
         i + 1, L + 1)
 
 
-def _loop_matrix_traced(ops, n, m, L, Ls):
-    """:func:`delayed_loop_matrix` in ``jax.numpy`` with static history lengths."""
+def _loop_matrix(ops, n, m, L, Ls):
+    """The matrix of :func:`delayed_loop_matrix` in ``jax.numpy`` (concrete or traced
+    operands) with static history lengths ``L`` (commands) and ``Ls`` (states)."""
     Phi, K = ops["Phi"], ops["K"]
     B = Phi.shape[0]
     GE = ops["Gamma_u"] * ops["E"][:, None, :]

@@ -141,20 +141,6 @@ def test_checkpoint_dir_that_is_a_file(tmp_path):
     assert CALLS == [] and f.read_text() == "{}"
 
 
-@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0,
-                    reason="needs POSIX permissions and a non-root user")
-def test_checkpoint_dir_not_writable(tmp_path):
-    d = tmp_path / "ro"
-    d.mkdir()
-    d.chmod(0o500)
-    try:
-        with pytest.raises(PermissionError,
-                           match=re.escape(f"checkpoint_dir='{d}' is not writable")):
-            mc.run(**GOOD, checkpoint_dir=d)
-    finally:
-        d.chmod(0o700)
-
-
 def test_checkpoint_dir_not_writable_is_detected(tmp_path, monkeypatch):
     """The writability check itself (as root, permissions cannot make a directory
     read-only, so os.access is stubbed to deny writing to this one directory)."""

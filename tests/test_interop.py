@@ -14,10 +14,13 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 
-control = pytest.importorskip("control")
+# python-control and slycot are test dependencies (the "test" extra): a missing one must
+# fail the run, not skip the comparisons
+import control
+import slycot  # noqa: F401  (control.linfnorm needs it)
 
-from jaxsusp import interop, metrics, plants, presets  # noqa: E402
-from synthesis import analysis as an  # noqa: E402
+from jaxsusp import interop, metrics, plants, presets
+from synthesis import analysis as an
 
 SUSPENSION = [n for n, p in presets.PRESETS.items() if p.model != "bicycle_lateral"]
 LATERAL = [n for n, p in presets.PRESETS.items() if p.model == "bicycle_lateral"]
@@ -76,7 +79,6 @@ def case(request):
 
 
 def test_hinf_norm_matches_slycot_and_hamiltonian_bisection(case):
-    pytest.importorskip("slycot")
     name, plant, K = case
     eff = 0.8
     sys_ = interop.to_control(plant, K, effectiveness=eff)
@@ -100,7 +102,6 @@ def test_h2_norm_matches_gramian(case):
 @pytest.mark.parametrize("order", [3, 4, 5])
 def test_pade_hinf_norm_matches_exact_delay(case, order):
     """All-pass Pade: the gain is exact, only the phase errs, and only above the band."""
-    pytest.importorskip("slycot")
     name, plant, K = case
     r = arrays(plant)
     tau = 0.005
