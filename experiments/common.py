@@ -1,12 +1,17 @@
-"""What every experiment shares: configuration overrides, quick mode, results I/O."""
+"""What every experiment shares: configuration overrides, quick mode, results I/O, and the
+stage runner (:class:`Stage`, :func:`run_stages`) that times, reports and checkpoints an
+experiment's steps."""
 from __future__ import annotations
 
 import copy
+import dataclasses
+import inspect
 import json
 import math
 import os
+import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -207,3 +212,120 @@ def metrics_to_floats(m: dict) -> dict:
         a = np.asarray(v)
         out[k] = bool(a) if a.dtype == bool else (int(a) if a.dtype.kind in "iu" else float(a))
     return out
+
+
+# --------------------------------------------------------------------------------------
+# stages: an experiment is a list of small functions; one runner times and checkpoints them
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One step of an experiment (designs, verification, scenarios, Monte Carlo, figures...).
+
+    ``fn`` is called with keyword arguments chosen by its parameter names: ``cfg`` (the
+    experiment's settings), ``out_dir`` (a :class:`~pathlib.Path`), ``progress`` (a callable
+    ``progress(k=1)``, for stages that report their own steps) and the outputs of earlier
+    stages by their :attr:`name`. Its return value is this stage's output, best a frozen
+    dataclass of arrays and numbers (a typed record), so that it can be checkpointed.
+
+    Attributes:
+        name: key of the output and of its time in ``results["timings_s"]``.
+        fn: the stage's function.
+        units: progress steps the runner reports when the stage ends (an int, or
+            ``units(cfg) -> int``); a stage that takes ``progress`` reports its own.
+        timed: whether the stage's wall time goes into ``timings_s`` (the final assembly
+            stage is usually not worth a line).
+    """
+
+    name: str
+    fn: Callable[..., Any]
+    units: int | Callable[[dict], int] = 0
+    timed: bool = True
+
+    def n_units(self, cfg: dict) -> int:
+        return int(self.units(cfg) if callable(self.units) else self.units)
+
+
+def n_stage_units(stages: list[Stage], cfg: dict) -> int:
+    """Total progress steps of ``stages`` (an experiment's ``n_units``)."""
+    return sum(s.n_units(cfg) for s in stages)
+
+
+def _stage_args(stage: Stage, available: dict[str, Any]) -> dict[str, Any]:
+    params = inspect.signature(stage.fn).parameters
+    missing = [p for p, v in params.items() if p not in available
+               and v.default is inspect.Parameter.empty
+               and v.kind not in (v.VAR_POSITIONAL, v.VAR_KEYWORD)]
+    if missing:
+        raise TypeError(f"stage {stage.name!r} needs {missing}, which no earlier stage "
+                        f"produces; available: {sorted(available)}")
+    return {p: available[p] for p in params if p in available}
+
+
+def _checkpoint_key(cfg: dict, fn: Callable) -> str:
+    """A checkpoint is reused only for the same settings, package versions and the same
+    source file of the stage: any edit to the experiment invalidates it."""
+    import hashlib
+
+    try:
+        src = Path(inspect.getsourcefile(fn)).read_bytes()
+    except (TypeError, OSError):
+        src = b""
+    h = hashlib.sha256(json.dumps(to_jsonable(cfg), sort_keys=True, default=str).encode())
+    h.update(json.dumps(versions(), sort_keys=True).encode())
+    h.update(src)
+    return h.hexdigest()
+
+
+def run_stages(stages: list[Stage], cfg: dict, out_dir: str | Path | None, *,
+               progress: Callable | None = None, resume: bool = False
+               ) -> tuple[dict[str, Any], dict[str, float]]:
+    """Run ``stages`` in order; returns ``(outputs by stage name, timings_s)``.
+
+    Each stage's output is pickled to ``out_dir/.stages/<name>.pkl`` (atomically) when it
+    ends. With ``resume=True`` a stage whose checkpoint was written for the same settings,
+    versions and experiment source is loaded instead of run (its progress steps are still
+    reported), so an interrupted run restarts at the first unfinished stage. An output that
+    cannot be pickled (a closure) is simply not checkpointed: that stage runs again.
+    ``timings_s`` holds every timed stage's wall time and ``"total"``.
+    """
+    import pickle
+
+    progress = progress or (lambda k=1: None)
+    ck_dir = None if out_dir is None else Path(out_dir) / ".stages"
+    available: dict[str, Any] = {"cfg": cfg, "out_dir": None if out_dir is None
+                                 else Path(out_dir), "progress": progress}
+    outputs: dict[str, Any] = {}
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    for stage in stages:
+        if stage.name in available:
+            raise ValueError(f"stage name {stage.name!r} is used twice or shadows "
+                             f"{sorted(available)}")
+        key = _checkpoint_key(cfg, stage.fn) if ck_dir is not None else None
+        path = None if ck_dir is None else ck_dir / f"{stage.name}.pkl"
+        loaded = False
+        if resume and path is not None and path.exists():
+            with open(path, "rb") as f:
+                saved = pickle.load(f)
+            if saved.get("key") == key:
+                out, loaded = saved["output"], True
+                progress(stage.n_units(cfg))
+        if not loaded:
+            t0 = time.perf_counter()
+            out = stage.fn(**_stage_args(stage, available))
+            if stage.timed:
+                timings[stage.name] = time.perf_counter() - t0
+            if "progress" not in inspect.signature(stage.fn).parameters:
+                progress(stage.n_units(cfg))
+            if path is not None:
+                try:
+                    data = pickle.dumps({"key": key, "output": out})
+                except (pickle.PicklingError, TypeError, AttributeError):
+                    data = None
+                if data is not None:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    write_atomic(path, lambda f: f.write(data), binary=True)
+        available[stage.name] = outputs[stage.name] = out
+    timings["total"] = time.perf_counter() - t_start
+    return outputs, timings
