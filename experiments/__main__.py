@@ -2,6 +2,7 @@
 
     jaxsusp list
     jaxsusp run NAME... [--quick] [--out DIR] [--seed N] [--set key=value ...] [--debug]
+    jaxsusp run NAME... --resume           (reuse the stages an interrupted run finished)
     jaxsusp run SEED_EXPERIMENT... --tune  (tune_vs_lmi restricted to those seeds)
     jaxsusp run all [--quick] ...          (every experiment, then results/summary.md)
     jaxsusp bench [--quick] [--json FILE]
@@ -18,6 +19,7 @@ import difflib
 import json
 import importlib
 import importlib.util
+import inspect
 import sys
 import time
 import traceback
@@ -75,7 +77,9 @@ class _Parser(argparse.ArgumentParser):
         _fail(f"{message} (see {self.prog} --help)")
 
 
-def _module(name: str):
+def experiment_module(name: str):
+    """The module of experiment ``name`` (a key of :data:`EXPERIMENTS`); an unknown name
+    raises :class:`~jaxsusp.experiments.config.ConfigError` with the nearest valid one."""
     try:
         return importlib.import_module(EXPERIMENTS[name])
     except KeyError:
@@ -95,7 +99,7 @@ def prepare(names: list[str], *, quick: bool, seed: int, sets: dict,
     (:func:`~jaxsusp.experiments.config.spread_to_cases`); ``notes`` (when given) collects one line
     per such override naming the cases it changed."""
     config.refuse_runner_keys(sets)
-    mods = [_module(n) for n in names]
+    mods = [experiment_module(n) for n in names]
     out, used, valid = [], set(), set()
     for name, mod in zip(names, mods):
         try:
@@ -137,11 +141,25 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _resume_kw(mod, name: str, resume: bool) -> dict:
+    """``{"resume": True}`` for an experiment whose ``run`` takes it (one made of stages),
+    else ``{}`` (with a note when ``--resume`` was asked for: that one runs from the start)."""
+    if not resume:
+        return {}
+    if "resume" in inspect.signature(mod.run).parameters:
+        return {"resume": True}
+    print(f"jaxsusp: {name} has no stages to resume; it runs from the start", file=sys.stderr)
+    return {}
+
+
 def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
-                    sets: dict, collect: dict | None = None) -> list[dict]:
+                    sets: dict, collect: dict | None = None,
+                    resume: bool = False) -> list[dict]:
     """Run ``names`` in order, write each ``results.json``; return the summary rows (and put
     each results dict into ``collect[name]`` when given). Settings and ``out`` are checked
-    first (:func:`prepare`, :func:`common.check_out_dir`), raising ``ConfigError``."""
+    first (:func:`prepare`, :func:`common.check_out_dir`), raising ``ConfigError``.
+    ``resume``: each experiment reuses the stages an interrupted run with the same settings
+    finished (passed to ``run`` only when true, so a module without stages still runs)."""
     from tqdm.auto import tqdm
 
     notes: list[str] = []
@@ -164,7 +182,7 @@ def run_experiments(names: list[str], *, quick: bool, out: Path, seed: int,
             overall.update(k)
 
         try:
-            res = mod.run(cfg, out / name, progress=progress)
+            res = mod.run(cfg, out / name, progress=progress, **_resume_kw(mod, name, resume))
         except Exception:  # one broken experiment must not hide the others' results
             if len(mods) == 1:
                 raise
@@ -220,19 +238,8 @@ def _sweep(args, debug: bool) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Bad input (arguments, settings, ``--out``, or a single experiment's ``ValueError``)
-    ends in one ``jaxsusp: error:`` line on stderr and exit status 2 (:class:`CliError`);
-    ``--debug`` adds the traceback."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in argv
-    ap = _Parser(prog="jaxsusp", description=__doc__,
-                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--debug", action="store_true", help="show tracebacks of errors")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    # SUPPRESS: a subcommand's unset --debug must not hide `jaxsusp --debug run ...`
-    dbg = dict(action="store_true", default=argparse.SUPPRESS, help="show tracebacks of errors")
-    sub.add_parser("list", help="list the experiments")
+def _add_run_parsers(sub, dbg: dict) -> None:
+    """``run`` and ``all``: the experiments' shared options."""
     for cmd in ("run", "all"):
         p = sub.add_parser(cmd, help="run experiments" if cmd == "run" else "run everything")
         if cmd == "run":
@@ -245,11 +252,26 @@ def main(argv: list[str] | None = None) -> int:
                        help="override a setting, e.g. plant.ms=600 or road.speed=20 (typed "
                             "and range-checked; seed and quick: use --seed / --quick); in "
                             "passive, case.NAME.plant.ms=600 changes one plant case only")
+        p.add_argument("--resume", action="store_true",
+                       help="reuse the stages finished by an interrupted run with the same "
+                            "settings (checkpoints under OUT/NAME/.stages/)")
         p.add_argument("--debug", **dbg)
         if cmd == "run":
             p.add_argument("--tune", action="store_true",
                            help="refine the named seed experiments' LMI designs by gradient "
                                 "descent instead (runs tune_vs_lmi with seeds=NAMES)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``jaxsusp`` argument parser (subcommands list, run, all, sweep, bench)."""
+    ap = _Parser(prog="jaxsusp", description=__doc__,
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    # SUPPRESS: a subcommand's unset --debug must not hide `jaxsusp --debug run ...`
+    dbg = dict(action="store_true", default=argparse.SUPPRESS, help="show tracebacks of errors")
+    sub.add_parser("list", help="list the experiments")
+    _add_run_parsers(sub, dbg)
     sw = sub.add_parser("sweep", help="a Monte-Carlo study from one TOML file (docs/study.md)")
     sw.add_argument("study", help="the study file, e.g. examples/own_quarter_car.toml")
     sw.add_argument("--out", default=None,
@@ -261,45 +283,56 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--quick", action="store_true")
     b.add_argument("--json", default=None, help="write the records to this file")
     b.add_argument("--debug", **dbg)
-    args = ap.parse_args(argv)
+    return ap
 
-    if args.cmd == "list":
-        for name in EXPERIMENTS:
-            mod = _module(name)
-            print(f"{name:28s} {mod.PAPER}")
-        return 0
-    if args.cmd == "sweep":
-        return _sweep(args, debug)
-    if args.cmd == "bench":
-        from jaxsusp.experiments import bench
 
-        return bench.run_with_host_devices(quick=args.quick or common.quick_from_env(),
-                                           json_path=args.json)
+def _tune_names(names: list[str], sets: dict) -> tuple[list[str], dict]:
+    """``run SEED... --tune``: ``tune_vs_lmi`` with ``seeds = names``; raises
+    ``ConfigError`` for a name without an LMI design or a ``--set seeds``."""
+    from jaxsusp.experiments import tune_vs_lmi
 
+    bad = [n for n in names if n not in tune_vs_lmi.SEEDS]
+    if bad:
+        raise config.ConfigError(f"--tune: no LMI design to refine for {bad}; valid: "
+                                 f"{', '.join(tune_vs_lmi.SEEDS)}")
+    if "seeds" in sets:
+        raise config.ConfigError("--set seeds: --tune sets seeds from the names; "
+                                 "give the seed experiments as names instead")
+    return [tune_vs_lmi.NAME], {**sets, "seeds": list(names)}
+
+
+def _write_summary(out: Path, names: list[str], rows: list[dict], results: dict, *,
+                   quick: bool, seed: int, wall: float) -> None:
+    """``summary.json`` and ``summary.md`` of a multi-experiment run; prints the console
+    summary."""
+    common.write_json_atomic(out / "summary.json", {
+        "quick": quick, "seed": seed, "experiments": names, "rows": rows,
+        "wall_seconds": wall, "versions": common.versions()})
+    # read back what was written, so the summary is exactly the files' content
+    back = {n: json.loads((out / n / "results.json").read_text()) for n in results}
+    md = summary.markdown(back, rows, quick=quick, seed=seed, wall_s=wall)
+    tmp = out / ".summary.md.tmp"
+    tmp.write_text(md)
+    tmp.replace(out / "summary.md")
+    print(summary.console(back, wall_s=wall))
+
+
+def _run_command(args, debug: bool) -> int:
+    """``jaxsusp run`` / ``jaxsusp all``."""
     names = list(EXPERIMENTS) if args.cmd == "all" or args.names == ["all"] else args.names
     quick = args.quick or common.quick_from_env()
     out = Path(args.out)
     try:
         sets = config.parse_sets(args.set)
         if getattr(args, "tune", False):
-            from jaxsusp.experiments import tune_vs_lmi
-
-            bad = [n for n in names if n not in tune_vs_lmi.SEEDS]
-            if bad:
-                raise config.ConfigError(f"--tune: no LMI design to refine for {bad}; valid: "
-                                         f"{', '.join(tune_vs_lmi.SEEDS)}")
-            if "seeds" in sets:
-                raise config.ConfigError("--set seeds: --tune sets seeds from the names; "
-                                         "give the seed experiments as names instead")
-            sets = {**sets, "seeds": list(names)}
-            names = [tune_vs_lmi.NAME]
+            names, sets = _tune_names(names, sets)
     except config.ConfigError as e:
         _fail(_one_line(e), debug)
     t0 = time.perf_counter()
     results: dict = {}
     try:
         rows = run_experiments(names, quick=quick, out=out, seed=args.seed, sets=sets,
-                               collect=results)
+                               collect=results, resume=args.resume)
     except config.ConfigError as e:
         _fail(_one_line(e), debug)
     except ValueError as e:
@@ -312,19 +345,32 @@ def main(argv: list[str] | None = None) -> int:
     if len(names) == 1:
         print(format_table(rows))
     else:
-        wall = time.perf_counter() - t0
-        common.write_json_atomic(out / "summary.json", {
-            "quick": quick, "seed": args.seed, "experiments": names, "rows": rows,
-            "wall_seconds": wall, "versions": common.versions()})
-        # read back what was written, so the summary is exactly the files' content
-        back = {n: json.loads((out / n / "results.json").read_text()) for n in results}
-        md = summary.markdown(back, rows, quick=quick, seed=args.seed, wall_s=wall)
-        tmp = out / ".summary.md.tmp"
-        tmp.write_text(md)
-        tmp.replace(out / "summary.md")
-        print(summary.console(back, wall_s=wall))
+        _write_summary(out, names, rows, results, quick=quick, seed=args.seed,
+                       wall=time.perf_counter() - t0)
     print(f"\nwrote {out}/ in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return 1 if any("error" in r for r in rows) else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Bad input (arguments, settings, ``--out``, or a single experiment's ``ValueError``)
+    ends in one ``jaxsusp: error:`` line on stderr and exit status 2 (:class:`CliError`);
+    ``--debug`` adds the traceback."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    args = build_parser().parse_args(argv)
+    if args.cmd == "list":
+        for name in EXPERIMENTS:
+            mod = experiment_module(name)
+            print(f"{name:28s} {mod.PAPER}")
+        return 0
+    if args.cmd == "sweep":
+        return _sweep(args, debug)
+    if args.cmd == "bench":
+        from jaxsusp.experiments import bench
+
+        return bench.run_with_host_devices(quick=args.quick or common.quick_from_env(),
+                                           json_path=args.json)
+    return _run_command(args, debug)
 
 
 if __name__ == "__main__":

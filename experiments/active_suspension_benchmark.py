@@ -53,6 +53,7 @@ travel and the simulator's stability verdict.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -61,7 +62,7 @@ import numpy as np
 import scipy.linalg as sl
 
 from jaxsusp import comfort, controllers, delays, metrics, montecarlo, roads
-from jaxsusp.experiments import common, config
+from jaxsusp.experiments import common, config, records
 from jaxsusp.plants import LinearPlant
 from jaxsusp.simulate import simulate
 from jaxsusp.synthesis import analysis
@@ -139,10 +140,6 @@ def validate_config(cfg: dict) -> None:
                                  f"within sim.horizon = {cfg['sim']['horizon']:g} s")
     config.check_before(cfg, "mc.delay", "sim.horizon")
     config.check_order(cfg, "bode.omega_min", "bode.omega_max")
-
-
-def n_units(cfg) -> int:
-    return 2 * len(cfg["designs"]["betas"]) + 2
 
 
 # --------------------------------------------------------------------------------------
@@ -451,111 +448,128 @@ def _stats(x: np.ndarray, bad: np.ndarray) -> dict:
 
 
 # --------------------------------------------------------------------------------------
-# the experiment
+# the experiment, as stages (STAGES): designs -> bode -> bump -> monte_carlo -> figures
 
 
-def run(cfg: dict, out_dir, *, progress=None) -> dict:
-    tick = progress if progress is not None else (lambda k=1: None)
-    quick = bool(cfg.get("quick", False))
-    seed = int(cfg.get("seed", 0))
-    res = common.results_skeleton(NAME, PAPER, quick=quick, seed=seed)
-    names = list(DESIGNS)
-    betas = [float(b) for b in cfg["designs"]["betas"]]
-    dt = float(cfg["sim"]["dt"])
-    res["plant"] = {
-        "model": "quarter_car_actuator", "params": dict(PARAMS), "source": SOURCE_URL,
-        "output_names": list(SIM_OUTPUTS),
-        "state_names": ["defl", "body_vel", "tyre_defl", "wheel_vel", "fs"],
-        "units": "simulation: SI (m, m/s, N), road velocity input m/s; generalized plants: "
-                 "the example's (positions m, fs and u kN, road displacement r = 0.07 d1 m)",
-        "weights": {"Wroad": W_ROAD, "Wd2": W_D2, "Wd3": W_D3,
-                    "Wact": "8 (s + 50)/(s + 500) on u [kN]",
-                    "HandlingTarget": "0.04 (s/8 + 1)/(s/80 + 1)",
-                    "ComfortTarget": "0.4 (s/0.45 + 1)/(s/150 + 1)",
-                    "Wsd": "beta / HandlingTarget", "Wab": "(1 - beta) / ComfortTarget",
-                    "actuator": "1/(s/60 + 1)"},
-        "generalized_state_names": list(STATE_NAMES),
-    }
-    gammas = {}
-    for name, beta in zip(names, betas):
+@dataclasses.dataclass(frozen=True)
+class Design:
+    """One beta's design (:func:`lmi_design`, :func:`riccati_gamma`, :func:`closed_loop_norm`).
+
+    Attributes:
+        name, beta: the example's name and its trade-off ``beta`` in ``(0, 1)``.
+        g: the generalized plant's arrays (:func:`generalized_arrays`, physical realisation).
+        K: the controller ``(Ak (8, 8), Bk (8, 2), Ck (1, 8), Dk (1, 2))``, ``y`` -> ``u`` [kN].
+        gamma, gamma_min: the LMI's certified gamma and its stage-1 minimum [-].
+        solver: ``{"status", "seconds", "iterations"}`` of the LMI solve.
+        riccati: :func:`riccati_gamma`'s dict.
+        norm: ``||T_zw||_inf`` of the stored plant and controller (``inf``: not Hurwitz).
+    """
+
+    name: str
+    beta: float
+    g: dict
+    K: tuple
+    gamma: float
+    gamma_min: float
+    solver: dict
+    riccati: dict
+    norm: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Bode:
+    """``omega`` ``(n,)`` [rad/s]; ``mags[name]`` ``(2, n)``: ``|r -> ab|`` [1/s^2],
+    ``|r -> sd|`` [-] of the open loop and each design."""
+
+    omega: np.ndarray
+    mags: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class BumpRun:
+    """The example's bump: ``t`` ``(n_steps,)`` [s], the road velocity ``w`` ``(n_steps, 1)``
+    [m/s], its description, scalar metrics and output trajectories ``(n_steps, 4)`` per loop
+    (open loop first)."""
+
+    t: np.ndarray
+    w: np.ndarray
+    desc: dict
+    metrics: dict
+    traj: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarlo:
+    """The delay x body-mass sweep: delay range ``[lo, hi]`` [s], mass ``spread`` [-], ``n``
+    samples; ``per_sample`` arrays ``(n,)``, ``stats`` and ``metrics`` per design."""
+
+    delay: tuple
+    spread: float
+    n: int
+    per_sample: dict
+    stats: dict
+    metrics: dict
+
+
+def design_all(cfg: dict, progress) -> tuple[Design, ...]:
+    """Stage ``designs``: LMI and Riccati design per beta (two progress steps each)."""
+    out = []
+    for name, beta in zip(DESIGNS, (float(b) for b in cfg["designs"]["betas"])):
         g = generalized_arrays(beta)
         d, K = lmi_design(g)
-        tick(1)
+        progress(1)
         ric = riccati_gamma(g, float(cfg["hinfsyn"]["rtol"]),
                             bool(cfg["hinfsyn"].get("python_control", True)))
-        tick(1)
-        norm = closed_loop_norm(g, K)
-        rel = (None if ric["gamma"] is None else (d.gamma - ric["gamma"]) / ric["gamma"])
-        gammas[name] = {"lmi": d.gamma, "lmi_min": d.gamma_min, "riccati": ric["gamma"],
-                        "rel_diff": rel, "published": PUBLISHED_GAMMA[name]}
-        res["designs"].append({
-            "name": name, "beta": beta, "structure": "dynamic_output_feedback",
-            "gain": None, "rule_gains": None, "measured": ["sd", "ab"],
-            "plant": {"generalized": {**{k: v for k, v in g.items()}, "nmeas": 2, "ncon": 1,
-                                      "state_names": list(STATE_NAMES),
-                                      "disturbance_names": ["d1_road", "d2_sd_noise",
-                                                            "d3_ab_noise"],
-                                      "performance_names": ["e1_Wact_u", "e2_Wab_ab",
-                                                            "e3_Wsd_sd"],
-                                      "measurement_names": ["sd", "ab"],
-                                      "control_names": ["u_kN"]}},
-            "controller": {"A": K[0], "B": K[1], "C": K[2], "D": K[3],
-                           "units": "input (sd [m], ab [m/s^2]), output u [kN]"},
-            # a delay-free design: its bound holds at zero input delay only (the sweep's
-            # delays are outside what is certified)
-            "certified": {"hinf_gamma": d.gamma, "tau_bar": 0.0},
-            "verified": {"hinf_norm": norm, "hurwitz": bool(math.isfinite(norm)),
-                         "gamma_min_stage1": d.gamma_min},
-            "comparison": {"riccati_gamma": ric["gamma"], "lmi_minus_riccati_rel": rel,
-                           "within_1pct": None if rel is None else bool(abs(rel) <= GAMMA_RTOL),
-                           "hinfsyn_reported_gamma": ric["hinfsyn_reported"],
-                           "hinfsyn_reported_closed_loop_norm": ric["hinfsyn_closed_loop_norm"],
-                           "published_gamma": PUBLISHED_GAMMA[name], "note": ric["note"]},
-            "solver": {"name": "Clarabel", "status": str(d.info.get("status", "optimal")),
-                       "seconds": d.info.get("seconds"), "iterations": d.info.get("iterations")},
-            "_K": K, "_g": g,
-        })
-    res["reported"] = {"published_gamma": dict(PUBLISHED_GAMMA),
-                       "published_gamma_note": "not in the stored copies of the example page; "
-                       "see docs/reproduction.md", "gammas": gammas}
+        progress(1)
+        solver = {"status": str(d.info.get("status", "optimal")),
+                  "seconds": d.info.get("seconds"), "iterations": d.info.get("iterations")}
+        out.append(Design(name, beta, g, K, d.gamma, d.gamma_min, solver, ric,
+                          closed_loop_norm(g, K)))
+    return tuple(out)
 
-    # Bode magnitudes
-    omega = np.logspace(math.log10(cfg["bode"]["omega_min"]), math.log10(cfg["bode"]["omega_max"]),
-                        int(cfg["bode"]["n_points"]))
-    g0 = res["designs"][0]["_g"]
-    mags = {"open_loop": bode(g0, None, omega)}
-    for d in res["designs"]:
-        mags[d["name"]] = bode(d["_g"], d["_K"], omega)
 
-    # the example's bump
-    t = roads.time_grid(dt, float(cfg["sim"]["horizon"]))
-    prof = _bump(cfg, t)
-    w = jnp.asarray(prof.w)[:, None]
-    plant = sim_plant()
-    # open loop = a zero controller, so that one batched run (one compilation) does all four
-    nk = res["designs"][0]["_K"][0].shape[0]
-    # (Ak = -I: a stable controller state that never reaches u)
-    zero = (-np.eye(nk), np.zeros((nk, 2)), np.zeros((1, nk)), np.zeros((1, 2)))
-    Ks_bump = {"open_loop": zero, **{d["name"]: d["_K"] for d in res["designs"]}}
-    run_b = simulate(plant, sim_controller(_stacked(Ks_bump, 1), dt), w, dt=dt, save_every=1)
-    summ = metrics.summary(run_b)
-    bump_metrics, traj = {}, {}
-    for j, k in enumerate(Ks_bump):
-        bump_metrics[k] = common.metrics_to_floats({m_: v[j] for m_, v in summ.items()})
-        traj[k] = np.asarray(run_b.z)[j]
-    desc = {"kind": "bump", "height": float(cfg["sim"]["bump_height"]),
+def bode_all(cfg: dict, designs: tuple[Design, ...]) -> Bode:
+    """Stage ``bode``: magnitudes of the open loop and every design on a log grid."""
+    b = cfg["bode"]
+    omega = np.logspace(math.log10(b["omega_min"]), math.log10(b["omega_max"]),
+                        int(b["n_points"]))
+    mags = {"open_loop": bode(designs[0].g, None, omega)}
+    for d in designs:
+        mags[d.name] = bode(d.g, d.K, omega)
+    return Bode(omega, mags)
+
+
+def _bump_desc(cfg: dict) -> dict:
+    return {"kind": "bump", "height": float(cfg["sim"]["bump_height"]),
             "length": BUMP_SPEED * float(cfg["sim"]["bump_duration"]), "speed": BUMP_SPEED,
             "start": float(cfg["sim"]["bump_start"]),
             "profile": "r = (h/2)(1 - cos(2 pi v (t - start)/l)), the example's "
                        "0.025 (1 - cos 8 pi t) over 0.25 s; simulated input r' [m/s]"}
-    res["scenarios"].append({"name": "bump", "disturbance": desc, "dt": dt,
-                             "horizon": float(cfg["sim"]["horizon"]),
-                             "plant_params": dict(PARAMS),
-                             "delay": {"kind": "fixed", "seconds": 0.0}, "u_max": None,
-                             "actuator_effectiveness": 1.0, "metrics": bump_metrics})
-    tick(1)
 
-    # Monte-Carlo sweep
+
+def bump_all(cfg: dict, designs: tuple[Design, ...]) -> BumpRun:
+    """Stage ``bump``: open loop and every design over the example's bump, one batched run."""
+    dt = float(cfg["sim"]["dt"])
+    t = roads.time_grid(dt, float(cfg["sim"]["horizon"]))
+    w = jnp.asarray(_bump(cfg, t).w)[:, None]
+    # open loop = a zero controller, so that one batched run (one compilation) does all four
+    nk = designs[0].K[0].shape[0]
+    # (Ak = -I: a stable controller state that never reaches u)
+    zero = (-np.eye(nk), np.zeros((nk, 2)), np.zeros((1, nk)), np.zeros((1, 2)))
+    Ks = {"open_loop": zero, **{d.name: d.K for d in designs}}
+    run_b = simulate(sim_plant(), sim_controller(_stacked(Ks, 1), dt), w, dt=dt, save_every=1)
+    summ = metrics.summary(run_b)
+    bump_metrics, traj = {}, {}
+    for j, k in enumerate(Ks):
+        bump_metrics[k] = common.metrics_to_floats({m_: v[j] for m_, v in summ.items()})
+        traj[k] = np.asarray(run_b.z)[j]
+    return BumpRun(t, w, _bump_desc(cfg), bump_metrics, traj)
+
+
+def monte_carlo_all(cfg: dict, designs: tuple[Design, ...], bump: BumpRun) -> MonteCarlo:
+    """Stage ``monte_carlo``: delay ``U(lo, hi)`` x body mass ``U(1 -+ spread) mb`` samples
+    (seed = the run's), every design on the same samples over the bump."""
+    seed = int(cfg.get("seed", 0))
     lo, hi = (float(v) for v in cfg["mc"]["delay"])
     spread = float(cfg["mc"]["mass_spread"])
     n = int(cfg["mc"]["n_samples"])
@@ -563,8 +577,8 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     spec = {"delay": montecarlo.Uniform(lo, hi) if hi > lo else lo,
             "ms": montecarlo.Uniform(mb * (1 - spread), mb * (1 + spread)) if spread > 0 else mb}
     params = montecarlo.sample(seed, spec, n)
-    Ks = {d["name"]: d["_K"] for d in res["designs"]}
-    out = montecarlo.run(_mc_fn(Ks, cfg, w), params,
+    Ks = {d.name: d.K for d in designs}
+    out = montecarlo.run(_mc_fn(Ks, cfg, bump.w), params,
                          chunk_size=min(int(cfg["mc"]["chunk"]), n), key=seed)
     per_sample = {"delay": np.asarray(params["delay"]), "ms": np.asarray(params["ms"])}
     mc_metrics, stats = {}, {}
@@ -579,28 +593,136 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                             "rms_body_acc_Wk_mean": stats[name]["rms_body_acc_Wk"]["mean"],
                             "peak_defl_max": stats[name]["peak_defl"]["max"],
                             "unstable_fraction": stats[name]["unstable_fraction"]}
-    res["scenarios"].append({
-        "name": "mc_delay_mass", "disturbance": desc, "dt": dt,
+    return MonteCarlo((lo, hi), spread, n, per_sample, stats, mc_metrics)
+
+
+def figures_all(cfg: dict, out_dir, bode: Bode, bump: BumpRun) -> tuple[str, ...]:
+    """Stage ``figures``: the PNG files written (none with ``output.figures = false``)."""
+    if not cfg["output"]["figures"]:
+        return ()
+    return tuple(_figures(out_dir, bode.omega, bode.mags, bump.traj, bump.t))
+
+
+def _plant_entry() -> dict:
+    return {
+        "model": "quarter_car_actuator", "params": dict(PARAMS), "source": SOURCE_URL,
+        "output_names": list(SIM_OUTPUTS),
+        "state_names": ["defl", "body_vel", "tyre_defl", "wheel_vel", "fs"],
+        "units": "simulation: SI (m, m/s, N), road velocity input m/s; generalized plants: "
+                 "the example's (positions m, fs and u kN, road displacement r = 0.07 d1 m)",
+        "weights": {"Wroad": W_ROAD, "Wd2": W_D2, "Wd3": W_D3,
+                    "Wact": "8 (s + 50)/(s + 500) on u [kN]",
+                    "HandlingTarget": "0.04 (s/8 + 1)/(s/80 + 1)",
+                    "ComfortTarget": "0.4 (s/0.45 + 1)/(s/150 + 1)",
+                    "Wsd": "beta / HandlingTarget", "Wab": "(1 - beta) / ComfortTarget",
+                    "actuator": "1/(s/60 + 1)"},
+        "generalized_state_names": list(STATE_NAMES),
+    }
+
+
+def _rel_diff(d: Design):
+    """``(LMI - Riccati) / Riccati`` gamma, ``None`` without a Riccati gamma."""
+    ric = d.riccati["gamma"]
+    return None if ric is None else (d.gamma - ric) / ric
+
+
+def _design_entry(d: Design) -> records.DesignRecord:
+    """``designs[]`` entry (docs/results.md) of one design."""
+    ric, rel = d.riccati, _rel_diff(d)
+    return records.DesignRecord(
+        name=d.name, structure="dynamic_output_feedback", gain=None, rule_gains=None,
+        measured=["sd", "ab"],
+        plant={"generalized": {**{k: v for k, v in d.g.items()}, "nmeas": 2, "ncon": 1,
+                               "state_names": list(STATE_NAMES),
+                               "disturbance_names": ["d1_road", "d2_sd_noise",
+                                                     "d3_ab_noise"],
+                               "performance_names": ["e1_Wact_u", "e2_Wab_ab", "e3_Wsd_sd"],
+                               "measurement_names": ["sd", "ab"],
+                               "control_names": ["u_kN"]}},
+        controller={"A": d.K[0], "B": d.K[1], "C": d.K[2], "D": d.K[3],
+                    "units": "input (sd [m], ab [m/s^2]), output u [kN]"},
+        # a delay-free design: its bound holds at zero input delay only (the sweep's
+        # delays are outside what is certified)
+        certified={"hinf_gamma": d.gamma, "tau_bar": 0.0},
+        verified={"hinf_norm": d.norm, "hurwitz": bool(math.isfinite(d.norm)),
+                  "gamma_min_stage1": d.gamma_min},
+        solver={"name": "Clarabel", **d.solver},
+        extra={"beta": d.beta, "comparison": {
+            "riccati_gamma": ric["gamma"], "lmi_minus_riccati_rel": rel,
+            "within_1pct": None if rel is None else bool(abs(rel) <= GAMMA_RTOL),
+            "hinfsyn_reported_gamma": ric["hinfsyn_reported"],
+            "hinfsyn_reported_closed_loop_norm": ric["hinfsyn_closed_loop_norm"],
+            "published_gamma": PUBLISHED_GAMMA[d.name], "note": ric["note"]}},
+        key_order=("name", "beta", "structure", "gain", "rule_gains", "measured", "plant",
+                   "controller", "certified", "verified", "comparison", "solver"))
+
+
+def _mc_scenario(cfg: dict, bump: BumpRun, mc: MonteCarlo) -> dict:
+    """``scenarios[]`` entry of the delay x mass Monte Carlo."""
+    seed = int(cfg.get("seed", 0))
+    return {
+        "name": "mc_delay_mass", "disturbance": bump.desc, "dt": float(cfg["sim"]["dt"]),
         "horizon": float(cfg["sim"]["horizon"]), "plant_params": dict(PARAMS),
-        "delay": {"kind": "per_sample", "seconds": [lo, hi], "distribution": "uniform",
+        "delay": {"kind": "per_sample", "seconds": list(mc.delay), "distribution": "uniform",
                   "rounding": "nearest step"},
         "u_max": None, "actuator_effectiveness": 1.0,
-        "randomness": {"seed": seed, "n_samples": n,
+        "randomness": {"seed": seed, "n_samples": mc.n,
                        "draws": "montecarlo.sample(seed, {delay: Uniform(lo, hi) s, "
                                 "ms: Uniform((1 - spread) 300, (1 + spread) 300) kg}, n)",
-                       "mass_spread": spread},
-        "metrics": mc_metrics, "stats": stats,
+                       "mass_spread": mc.spread},
+        "metrics": mc.metrics, "stats": mc.stats,
         "stats_definition": "over the samples the simulator found stable: mean, median, "
                             "95th percentile, max; unstable_fraction over all samples",
-        "per_sample": per_sample})
-    tick(1)
+        "per_sample": mc.per_sample}
 
-    res["figures"] = _figures(out_dir, omega, mags, traj, t) if cfg["output"]["figures"] else []
-    res["bode"] = {"omega": omega, "units": "rad/s; |r->ab| 1/s^2, |r->sd| -",
-                   **{k: {"ab": v[0], "sd": v[1]} for k, v in mags.items()}}
-    for d in res["designs"]:
-        d.pop("_K"), d.pop("_g")
+
+def assemble(cfg: dict, designs: tuple[Design, ...], bode: Bode, bump: BumpRun,
+             monte_carlo: MonteCarlo, figures: tuple[str, ...]) -> dict:
+    """Stage ``results``: the results dict (docs/results.md)."""
+    res = common.results_skeleton(NAME, PAPER, quick=bool(cfg.get("quick", False)),
+                                  seed=int(cfg.get("seed", 0)))
+    res["plant"] = _plant_entry()
+    res["designs"] = records.design_entries(_design_entry(d) for d in designs)
+    gammas = {d.name: {"lmi": d.gamma, "lmi_min": d.gamma_min, "riccati": d.riccati["gamma"],
+                       "rel_diff": _rel_diff(d), "published": PUBLISHED_GAMMA[d.name]}
+              for d in designs}
+    res["reported"] = {"published_gamma": dict(PUBLISHED_GAMMA),
+                       "published_gamma_note": "not in the stored copies of the example page; "
+                       "see docs/reproduction.md", "gammas": gammas}
+    res["scenarios"].append({"name": "bump", "disturbance": bump.desc,
+                             "dt": float(cfg["sim"]["dt"]),
+                             "horizon": float(cfg["sim"]["horizon"]),
+                             "plant_params": dict(PARAMS),
+                             "delay": {"kind": "fixed", "seconds": 0.0}, "u_max": None,
+                             "actuator_effectiveness": 1.0, "metrics": bump.metrics})
+    res["scenarios"].append(_mc_scenario(cfg, bump, monte_carlo))
+    res["scenarios"] = records.scenario_entries(res["scenarios"])
+    res["figures"] = list(figures)
+    res["bode"] = {"omega": bode.omega, "units": "rad/s; |r->ab| 1/s^2, |r->sd| -",
+                   **{k: {"ab": v[0], "sd": v[1]} for k, v in bode.mags.items()}}
     return res
+
+
+STAGES = [
+    common.Stage("designs", design_all, units=lambda cfg: 2 * len(cfg["designs"]["betas"])),
+    common.Stage("bode", bode_all),
+    common.Stage("bump", bump_all, units=1),
+    common.Stage("monte_carlo", monte_carlo_all, units=1),
+    common.Stage("figures", figures_all),
+    common.Stage("results", assemble, timed=False),
+]
+
+
+def n_units(cfg) -> int:
+    return common.n_stage_units(STAGES, cfg)
+
+
+def run(cfg: dict, out_dir, *, progress=None, resume: bool = False) -> dict:
+    """The benchmark (:data:`STAGES`): three designs, Bode magnitudes, the example's bump
+    and the delay x mass Monte-Carlo sweep; ``resume`` reuses the stages an interrupted run
+    with the same settings finished (:func:`common.run_stages`)."""
+    return common.run_to_results(STAGES, cfg, out_dir, progress=progress, resume=resume,
+                                 timings_key=None)
 
 
 def _figures(out_dir, omega, mags, traj, t) -> list[str]:

@@ -202,47 +202,44 @@ def _slope(x, y):
     return float(np.polyfit(np.log(x), np.log(y), 1)[0])
 
 
-def main(*, quick: bool = False, json_path: str | None = None) -> int:
+def _record(records: list, impl, dtype, batch, st, rate, n_dev=1, **extra) -> dict:
+    """Append one throughput record (``rate`` in sample-steps/s) and print its line."""
+    r = dict(impl=impl, dtype=dtype, batch=batch, steps=st, devices=n_dev,
+             sample_steps_per_s=rate, **extra)
+    records.append(r)
+    print(f"{impl:8s} {dtype:8s} {batch:6d} {st:6d} {rate:15.3e}  devices={n_dev}"
+          + "".join(f" {k}={v}" for k, v in extra.items()))
+    return r
+
+
+def _throughput(records: list, batches, steps: int, base_steps: int, quick: bool,
+                kernel: bool) -> None:
+    """Forward throughput of every implementation at every batch size."""
     devices = jax.device_count()
-    steps = 2000 if quick else 10000
-    batches = [64, 1024] if quick else [64, 256, 1024, 4096, 16384]
-    base_steps = 200 if quick else 1000
-    records = []
-    kernel = fastsim.available()
-    print(f"jaxsusp bench: half car, per-sample matrices, 20 ms input delay, saturation, "
-          f"class-B road; {steps} steps of 1 ms; {devices} JAX device(s) "
-          f"({jax.devices()[0].platform}); {os.cpu_count()} CPU cores")
-    print(f"{'impl':8s} {'dtype':8s} {'batch':>6s} {'steps':>6s} {'sample-steps/s':>15s}")
-
-    def rec(impl, dtype, batch, st, rate, n_dev=1, **extra):
-        r = dict(impl=impl, dtype=dtype, batch=batch, steps=st, devices=n_dev,
-                 sample_steps_per_s=rate, **extra)
-        records.append(r)
-        print(f"{impl:8s} {dtype:8s} {batch:6d} {st:6d} {rate:15.3e}  devices={n_dev}"
-              + "".join(f" {k}={v}" for k, v in extra.items()))
-        return r
-
     for b in batches:
         for dt_name, dt in (("float32", jnp.float32), ("float64", jnp.float64)):
-            rec("jaxsusp", dt_name, b, steps, bench_jax(b, steps, dt), block_size=BLOCK)
+            _record(records, "jaxsusp", dt_name, b, steps, bench_jax(b, steps, dt),
+                    block_size=BLOCK)
         if devices > 1 and b % devices == 0:
-            rec("jaxsusp", "float32", b, steps, bench_jax(b, steps, jnp.float32, devices),
-                n_dev=devices, block_size=BLOCK)
+            _record(records, "jaxsusp", "float32", b, steps,
+                    bench_jax(b, steps, jnp.float32, devices), n_dev=devices, block_size=BLOCK)
         if kernel:
             for dt_name, dt in (("float32", jnp.float32), ("float64", jnp.float64)):
                 for nt in sorted({1, os.cpu_count() or 1}):
-                    rec("kernel", dt_name, b, steps, bench_kernel(b, steps, dt, nt),
-                        threads=nt)
-        rec("numpy", "float64", b, base_steps, bench_numpy(b, base_steps)[0])
+                    _record(records, "kernel", dt_name, b, steps,
+                            bench_kernel(b, steps, dt, nt), threads=nt)
+        _record(records, "numpy", "float64", b, base_steps, bench_numpy(b, base_steps)[0])
     # the cache-blocking effect, side by side
     bb = batches[-1]
-    rec("jaxsusp", "float32", bb, steps, bench_jax(bb, steps, jnp.float32, block_size=None),
-        block_size=0)
+    _record(records, "jaxsusp", "float32", bb, steps,
+            bench_jax(bb, steps, jnp.float32, block_size=None), block_size=0)
     sb = 4 if quick else 16
-    rec("scipy", "float64", sb, steps, bench_scipy(sb, steps)[0])
+    _record(records, "scipy", "float64", sb, steps, bench_scipy(sb, steps)[0])
 
-    # agreement of the three implementations on the same samples (a benchmark that compares
-    # different computations would be meaningless)
+
+def _agreement(kernel: bool) -> float:
+    """Largest relative difference of ``rms_body_acc`` between the implementations on the
+    same 8 samples (a benchmark that compares different computations would be meaningless)."""
     ms, w = _workload(8, 1000)
     rms_jax = np.asarray(jax.jit(_jax_fn(jnp.float64))(jnp.asarray(K_BENCH), jnp.asarray(ms),
                                                       jnp.asarray(w)))
@@ -256,7 +253,12 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
     else:
         print("(compiled kernel unavailable: no C++ compiler; its rows are skipped)")
     print(f"agreement of rms_body_acc across implementations: max rel. difference {agree:.1e}")
+    return agree
 
+
+def _print_ratios(records: list, batches) -> None:
+    """jaxsusp's throughput over each baseline's, per batch size."""
+    devices = jax.device_count()
     print("\nratios (jaxsusp / baseline, same batch):")
     for b in batches:
         jr = {r["dtype"]: r["sample_steps_per_s"] for r in records
@@ -279,6 +281,9 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
                   f"f32/f64 {kr['float32', nt] / kr['float64', nt]:.2f}  kernel {nt} threads/1 "
                   f"{kr['float32', nt] / kr['float32', 1]:.2f}")
 
+
+def _gradients(records: list, steps: int, quick: bool, kernel: bool) -> None:
+    """Gradient cost (time and temporary memory) over three horizons, lax.scan and kernel."""
     gb = 256 if quick else 1024
     print(f"\ngradient (value_and_grad of mean rms_body_acc wrt K, remat), batch {gb}:")
     horizons = [steps // 4, steps // 2, steps]
@@ -287,7 +292,7 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
         g = bench_grad(gb, st, jnp.float32)
         g_times.append(g["t_grad"])
         g_mem.append(g["grad_temp_bytes"])
-        rec("jaxsusp_grad", "float32", gb, st, gb * st / g["t_grad"], **g)
+        _record(records, "jaxsusp_grad", "float32", gb, st, gb * st / g["t_grad"], **g)
         print(f"    steps {st}: grad/forward {g['grad_over_forward']:.2f}, temp memory forward "
               f"{g['forward_temp_bytes'] / 1e6:.1f} MB, grad {g['grad_temp_bytes'] / 1e6:.1f} MB")
     print(f"  scaling exponents: grad time ~ steps^{_slope(horizons, g_times):.2f}, grad memory ~ "
@@ -296,10 +301,28 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
         print(f"gradient through the compiled kernel (adjoint kernel), batch {gb}:")
         for st in horizons:
             g = bench_kernel_grad(gb, st, jnp.float32)
-            rec("kernel_grad", "float32", gb, st, gb * st / g["t_grad"], **g)
+            _record(records, "kernel_grad", "float32", gb, st, gb * st / g["t_grad"], **g)
             print(f"    steps {st}: grad/forward {g['grad_over_forward']:.2f} (its own forward); "
                   f"vs the lax.scan gradient above: "
                   f"{g_times[horizons.index(st)] / g['t_grad']:.1f}x faster")
+
+
+def main(*, quick: bool = False, json_path: str | None = None) -> int:
+    """Run the benchmark, print its table and ratios; write the records to ``json_path``."""
+    devices = jax.device_count()
+    steps = 2000 if quick else 10000
+    batches = [64, 1024] if quick else [64, 256, 1024, 4096, 16384]
+    base_steps = 200 if quick else 1000
+    records = []
+    kernel = fastsim.available()
+    print(f"jaxsusp bench: half car, per-sample matrices, 20 ms input delay, saturation, "
+          f"class-B road; {steps} steps of 1 ms; {devices} JAX device(s) "
+          f"({jax.devices()[0].platform}); {os.cpu_count()} CPU cores")
+    print(f"{'impl':8s} {'dtype':8s} {'batch':>6s} {'steps':>6s} {'sample-steps/s':>15s}")
+    _throughput(records, batches, steps, base_steps, quick, kernel)
+    agree = _agreement(kernel)
+    _print_ratios(records, batches)
+    _gradients(records, steps, quick, kernel)
     f32 = [(r["batch"], r["batch"] * r["steps"] / r["sample_steps_per_s"]) for r in records
            if r["impl"] == "jaxsusp" and r["dtype"] == "float32" and r["devices"] == 1
            and r.get("block_size") == BLOCK]

@@ -329,3 +329,17 @@ def run_stages(stages: list[Stage], cfg: dict, out_dir: str | Path | None, *,
         available[stage.name] = outputs[stage.name] = out
     timings["total"] = time.perf_counter() - t_start
     return outputs, timings
+
+
+def run_to_results(stages: list[Stage], cfg: dict, out_dir: str | Path | None, *,
+                   progress: Callable | None = None, resume: bool = False,
+                   timings_key: str | None = "timings_s") -> dict:
+    """An experiment's ``run``: :func:`run_stages`, then the dict of its final stage
+    (named ``"results"``). The runner's wall times [s] (per timed stage and ``"total"``) are
+    merged into ``results[timings_key]`` (over any the experiment wrote there);
+    ``timings_key=None`` leaves them out."""
+    out, timings = run_stages(stages, cfg, out_dir, progress=progress, resume=resume)
+    res = out["results"]
+    if timings_key is not None:
+        res[timings_key] = {**res.get(timings_key, {}), **timings}
+    return res

@@ -20,6 +20,8 @@ What runs (``default_config``; ``--set plant.kr=16000`` gives variant P2):
 """
 from __future__ import annotations
 
+import copy
+import dataclasses
 import time
 import warnings
 
@@ -27,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsusp.experiments import common, config
+from jaxsusp.experiments import common, config, records
 from jaxsusp import controllers, metrics, plants, presets, roads
 from jaxsusp.simulate import simulate
 from jaxsusp.synthesis import analysis as an
@@ -108,8 +110,7 @@ def validate_config(cfg: dict) -> None:
 
 
 def n_units(cfg) -> int:
-    d = cfg["design"]
-    return 2 + len(d["min_gamma_methods"]) + int(bool(d["tau_search"])) + 4
+    return common.n_stage_units(STAGES, cfg)
 
 
 # --------------------------------------------------------------------------------------
@@ -146,17 +147,16 @@ def _design_entry(name, res, d, cfg, *, search=None):
     ver["min_damping_tau0"] = float(np.min(-ev.real / np.abs(ev)))
     certified = dict(des.certified)
     certified["hinf_gamma_min_fixed_gain"] = gmin
-    return {
-        "name": name, "structure": "state_feedback", "gain": des.gain.tolist(),
-        "rule_gains": None, "certified": certified, "verified": ver,
-        "solver": {"name": "CLARABEL", "status": des.certificate.status,
-                   "seconds": res.seconds, "iterations": des.certificate.iterations,
-                   "method": res.method, "ccl_iterations": res.iterations if res.method == "ccl"
-                   else None, "eta_evaluations": res.iterations if res.method == "eta" else None,
-                   "eta": des.info.get("eta"), "max_lmi_solve_seconds": res.max_lmi_seconds,
-                   "history": res.history},
-        "search": search,
-    }
+    return records.DesignRecord(
+        name=name, structure="state_feedback", gain=des.gain.tolist(), rule_gains=None,
+        certified=certified, verified=ver,
+        solver={"name": "CLARABEL", "status": des.certificate.status,
+                "seconds": res.seconds, "iterations": des.certificate.iterations,
+                "method": res.method, "ccl_iterations": res.iterations if res.method == "ccl"
+                else None, "eta_evaluations": res.iterations if res.method == "eta" else None,
+                "eta": des.info.get("eta"), "max_lmi_solve_seconds": res.max_lmi_seconds,
+                "history": res.history},
+        extra={"search": search}).to_json()
 
 
 def _designs(cfg, progress):
@@ -354,14 +354,12 @@ def _road_desc(cfg):
             "rear_lag_s": (p["a"] + p["b"]) / rc["speed"]}
 
 
-def _road(cfg, gains):
-    """Class-B road, tau grid x sampled masses, for the passive car and every gain in
-    ``gains`` (name -> K ``(2, 8)``). Per gain one batched run of ``2 n_tau n_mass`` samples,
-    ``[u_max saturated | linear] x tau x ms`` (tau-major); a saturated loop around this
-    open-loop-stable plant stays bounded past its delay margin (a limit cycle), so divergence
-    is read from the linear half. Same batch shape for every gain: one compilation."""
+def _road_runner(cfg, taus, ms, w):
+    """``run(K) -> (metrics, seconds)``: one batched run of ``2 n_tau n_mass`` samples,
+    ``[u_max saturated | linear] x tau x ms`` (tau-major), for gain ``K`` ``(2, 8)``; every
+    gain gets the same batch shape (one compilation). ``metrics`` are ``(2 n_tau n_mass,)``
+    arrays of :func:`jaxsusp.metrics.summary`, ``seconds`` the wall time of the run."""
     rc, sc = cfg["road"], cfg["sim"]
-    taus, ms, w = _road_inputs(cfg)
     n_tau, n_mass = taus.size, ms.size
     half = n_tau * n_mass
     ms_b = np.tile(ms, 2 * n_tau)
@@ -376,6 +374,78 @@ def _road(cfg, gains):
         m = metrics.summary(_batch(cfg, K_b, ms_b, tau_b, um_b, w_b, block_size=bs))
         return {k: np.asarray(v) for k, v in m.items()}, time.perf_counter() - t0
 
+    return run
+
+
+def _ratio_summary(taus, ratios, div):
+    """Per half (``""`` saturated, ``"_linear"``): mean and worst RMS ratio over the masses
+    per delay (``inf`` where any sample diverged: unstable, not averaged), where they cross
+    1, the diverged fraction and the first delay with a diverged sample [s]."""
+    summ = {}
+    for lab, h in (("", 0), ("_linear", 1)):
+        anyd = div[h].any(axis=1)
+        mean = {o: np.where(anyd, np.inf, np.mean(np.where(div[h], 0.0, r[h]), axis=1))
+                for o, r in ratios.items()}
+        worst = {o: np.where(anyd, np.inf, np.max(np.where(div[h], 0.0, r[h]), axis=1))
+                 for o, r in ratios.items()}
+        summ[f"rms_ratio_mean{lab}"] = {o: v.tolist() for o, v in mean.items()}
+        summ[f"rms_ratio_max{lab}"] = {o: v.tolist() for o, v in worst.items()}
+        summ[f"ratio_mean_crosses_1_at_tau{lab}"] = {o: _crossing(taus, v)
+                                                      for o, v in mean.items()}
+        summ[f"ratio_max_crosses_1_at_tau{lab}"] = {o: _crossing(taus, v)
+                                                     for o, v in worst.items()}
+        summ[f"diverged_fraction{lab}"] = div[h].mean(axis=1).tolist()
+        first = np.where(anyd)[0]
+        summ[f"first_divergence_tau{lab}"] = float(taus[first[0]]) if first.size else None
+    return summ
+
+
+def _exact_margins(cfg, K):
+    """Exact delay margin [s] of gain ``K`` at each of the three masses (``"454.5"``...):
+    the first imaginary-axis crossing, 0 if unstable already at tau = 0. Not the simulator's
+    ``|x| > bound`` flag, which misses slow growth within the horizon."""
+    margins = {}
+    for mm in _masses(cfg):
+        mat = dm.physical_matrices({**cfg["plant"], "ms": float(mm)}, uncertain_output=False)
+        try:
+            margins[f"{mm:.1f}"] = float(an.delay_margin(mat["A"], mat["B2"], K))
+        except ValueError:  # unstable already at tau = 0
+            margins[f"{mm:.1f}"] = 0.0
+    return margins
+
+
+def _road_scenario(cfg, name, taus, ms, summ, J0, secs):
+    """``scenarios[]`` entry of gain ``name``'s random-road sweep."""
+    rc, sc = cfg["road"], cfg["sim"]
+    return {
+        "name": f"random_road_tau_sweep_{name}", "design": name,
+        "disturbance": _road_desc(cfg), "dt": sc["dt"], "horizon": rc["horizon"],
+        "plant_params": cfg["plant"],
+        "sampled": {"ms": {"dist": "uniform", "range": [float(_masses(cfg)[0]),
+                                                         float(_masses(cfg)[2])],
+                           "n": int(ms.size), "rng": "numpy default_rng(seed).uniform",
+                           "values": ms.tolist()}},
+        "delay": {"kind": "per_sample", "seconds": taus.tolist(),
+                  "grid_seconds": taus.tolist(), "rounding": "whole steps of dt",
+                  "note": "fixed within each run (simulate input_delay array)"},
+        "u_max": sc["u_max"], "n_samples": int(2 * taus.size * ms.size), "sim_seconds": secs,
+        "batch": "[u_max saturated | linear] x tau grid x sampled ms, one simulate call; "
+                 "ratios J_i(tau)/J_i^o against the passive car on the same road and mass",
+        # results.json metrics are scalars; the per-output / per-tau curves go to "sweep"
+        "metrics": {"passive": {f"rms_{o}": float(np.mean(J0[o])) for o in OUTPUTS},
+                    name: {k: v for k, v in summ.items() if not isinstance(v, (dict, list))}},
+        "sweep": {name: {k: v for k, v in summ.items() if isinstance(v, (dict, list))}}}
+
+
+def _road(cfg, gains):
+    """Class-B road, tau grid x sampled masses, for the passive car and every gain in
+    ``gains`` (name -> K ``(2, 8)``). Per gain one batched run of ``2 n_tau n_mass`` samples,
+    ``[u_max saturated | linear] x tau x ms`` (tau-major); a saturated loop around this
+    open-loop-stable plant stays bounded past its delay margin (a limit cycle), so divergence
+    is read from the linear half. Same batch shape for every gain: one compilation."""
+    taus, ms, w = _road_inputs(cfg)
+    n_tau, n_mass = taus.size, ms.size
+    run = _road_runner(cfg, taus, ms, w)
     mp, sp = run(np.zeros((2, 8)))
     J0 = {o: mp[f"rms_{o}"][:n_mass] for o in OUTPUTS}  # passive, per mass sample
     out = {"taus": taus, "ms": ms, "ratios": {}, "diverged": {}, "margins": {},
@@ -388,33 +458,8 @@ def _road(cfg, gains):
                   for o in OUTPUTS}
         div = m["diverged"].reshape(2, n_tau, n_mass)
         out["ratios"][name], out["diverged"][name] = ratios, div
-        summ = {}
-        for lab, h in (("", 0), ("_linear", 1)):
-            anyd = div[h].any(axis=1)
-            # a delay with any diverged sample has no mean: reported unstable (None), not averaged
-            mean = {o: np.where(anyd, np.inf, np.mean(np.where(div[h], 0.0, r[h]), axis=1))
-                    for o, r in ratios.items()}
-            worst = {o: np.where(anyd, np.inf, np.max(np.where(div[h], 0.0, r[h]), axis=1))
-                     for o, r in ratios.items()}
-            summ[f"rms_ratio_mean{lab}"] = {o: v.tolist() for o, v in mean.items()}
-            summ[f"rms_ratio_max{lab}"] = {o: v.tolist() for o, v in worst.items()}
-            summ[f"ratio_mean_crosses_1_at_tau{lab}"] = {o: _crossing(taus, v)
-                                                          for o, v in mean.items()}
-            summ[f"ratio_max_crosses_1_at_tau{lab}"] = {o: _crossing(taus, v)
-                                                         for o, v in worst.items()}
-            summ[f"diverged_fraction{lab}"] = div[h].mean(axis=1).tolist()
-            first = np.where(anyd)[0]
-            summ[f"first_divergence_tau{lab}"] = float(taus[first[0]]) if first.size else None
-        # exact stability (not the simulator's |x| > bound flag, which misses slow growth
-        # within the horizon): the first imaginary-axis crossing at the three masses
-        margins = {}
-        for mm in _masses(cfg):
-            mat = dm.physical_matrices({**cfg["plant"], "ms": float(mm)},
-                                       uncertain_output=False)
-            try:
-                margins[f"{mm:.1f}"] = float(an.delay_margin(mat["A"], mat["B2"], K))
-            except ValueError:  # unstable already at tau = 0
-                margins[f"{mm:.1f}"] = 0.0
+        summ = _ratio_summary(taus, ratios, div)
+        margins = _exact_margins(cfg, K)
         mmin = min(margins.values())
         summ["delay_margin_exact_by_mass"] = margins
         out["margins"][name] = mmin
@@ -425,24 +470,7 @@ def _road(cfg, gains):
             np.all(ratios[o][0][sel] < 1.0) for o in OUTPUTS))
         summ["outputs_not_below_1_at_tau_le_20ms"] = [
             o for o in OUTPUTS if not np.all(ratios[o][0][sel] < 1.0)]
-        scen.append({
-            "name": f"random_road_tau_sweep_{name}", "design": name,
-            "disturbance": _road_desc(cfg), "dt": sc["dt"], "horizon": rc["horizon"],
-            "plant_params": cfg["plant"],
-            "sampled": {"ms": {"dist": "uniform", "range": [float(_masses(cfg)[0]),
-                                                             float(_masses(cfg)[2])],
-                               "n": int(n_mass), "rng": "numpy default_rng(seed).uniform",
-                               "values": ms.tolist()}},
-            "delay": {"kind": "per_sample", "seconds": taus.tolist(),
-                      "grid_seconds": taus.tolist(), "rounding": "whole steps of dt",
-                      "note": "fixed within each run (simulate input_delay array)"},
-            "u_max": sc["u_max"], "n_samples": int(2 * half), "sim_seconds": secs,
-            "batch": "[u_max saturated | linear] x tau grid x sampled ms, one simulate call; "
-                     "ratios J_i(tau)/J_i^o against the passive car on the same road and mass",
-            # results.json metrics are scalars; the per-output / per-tau curves go to "sweep"
-            "metrics": {"passive": {f"rms_{o}": float(np.mean(J0[o])) for o in OUTPUTS},
-                        name: {k: v for k, v in summ.items() if not isinstance(v, (dict, list))}},
-            "sweep": {name: {k: v for k, v in summ.items() if isinstance(v, (dict, list))}}})
+        scen.append(_road_scenario(cfg, name, taus, ms, summ, J0, secs))
     return scen, out
 
 
@@ -581,74 +609,188 @@ def _fig_road(road, cfg, out_dir):
 # --------------------------------------------------------------------------------------
 
 
-def run(cfg: dict, out_dir, *, progress=None) -> dict:
-    from pathlib import Path
+# the experiment, as stages (STAGES): plant -> designs -> bump -> road -> figures -> results;
+# each timed stage's output carries its CPU seconds for ``timing_seconds`` ([wall, cpu])
 
-    progress = progress or (lambda k=1: None)
-    out_dir = Path(out_dir)
-    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-    t_all = time.perf_counter()
-    res = common.results_skeleton(NAME, PAPER, quick=cfg.get("quick", False),
-                                  seed=cfg.get("seed", 0))
+
+@dataclasses.dataclass(frozen=True)
+class PlantInfo:
+    """``results["plant"]``: the half car, its 1/ms uncertainty and the passive car's
+    largest H-inf norm over the three masses."""
+
+    entry: dict
+    cpu_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Designs:
+    """Every certified design (``designs[]`` entries, before the bump checks are added),
+    the paper-point method comparison, the largest-tau_bar search (``None`` when off) and
+    the index of the main design (the smallest minimum gamma)."""
+
+    entries: tuple
+    comparison: dict
+    tau_info: dict | None
+    main_index: int
+    cpu_s: float
+
+    @property
+    def main(self) -> dict:
+        return self.entries[self.main_index]
+
+
+@dataclasses.dataclass(frozen=True)
+class BumpRuns:
+    """Bump scenarios (one per configured delay), the traces of the passive car and the
+    main design for Figs. 3-4, and per design the gen.-H2 bump check's ``verified`` keys."""
+
+    scenarios: tuple
+    traces: dict
+    verified: dict
+    cpu_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class RoadSweep:
+    """Random-road scenarios (one per gain) and the sweep arrays of :func:`_road`."""
+
+    scenarios: tuple
+    sweep: dict
+    cpu_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Figures:
+    names: tuple
+    cpu_s: float
+
+
+def plant_info(cfg) -> PlantInfo:
+    """Stage ``plant``."""
+    c0 = time.process_time()
     pl = _plant(cfg)
     mss = _masses(cfg)
-    res["plant"] = {"model": "half_car", "params": cfg["plant"],
-                    "output_names": list(pl.output_names),
-                    "bounds": np.asarray(pl.bounds).tolist(),
-                    "uncertainty": {"kind": "norm-bounded 1/ms", **cfg["uncertainty"],
-                                    "ms_range": [mss[0], mss[2]]},
-                    "passive_hinf_norm_max_over_ms": dm.robust_passive_norm(cfg["plant"],
-                                                                            masses=mss)}
-    timing = {}  # [wall, cpu] seconds per stage
-    t0, c0 = time.perf_counter(), time.process_time()
+    entry = {"model": "half_car", "params": cfg["plant"],
+             "output_names": list(pl.output_names), "bounds": np.asarray(pl.bounds).tolist(),
+             "uncertainty": {"kind": "norm-bounded 1/ms", **cfg["uncertainty"],
+                             "ms_range": [mss[0], mss[2]]},
+             "passive_hinf_norm_max_over_ms": dm.robust_passive_norm(cfg["plant"], masses=mss)}
+    return PlantInfo(entry, time.process_time() - c0)
+
+
+def design_all(cfg, progress) -> Designs:
+    """Stage ``designs`` (:func:`_designs`; it reports its own progress steps)."""
+    c0 = time.process_time()
     entries, comparison, tau_info, main = _designs(cfg, progress)
-    timing["designs"] = [time.perf_counter() - t0, time.process_time() - c0]
-    res["designs"] = entries
-    res["method_comparison"] = comparison
-    res["max_tau_bar"] = tau_info
-    t0, c0 = time.perf_counter(), time.process_time()
-    scen, traces = _bump(cfg, entries, main)
-    timing["bump"] = [time.perf_counter() - t0, time.process_time() - c0]
-    progress(1)
-    # road sweep: every design (the main one first) and, as a reference only, the paper's
-    # printed |K| read as all entries negative (docs/reproduction.md)
-    gains = {main["name"]: main["gain"], **{e["name"]: e["gain"] for e in entries},
+    i = next(k for k, e in enumerate(entries) if e is main)
+    return Designs(tuple(entries), comparison, tau_info, i, time.process_time() - c0)
+
+
+def bump_all(cfg, designs: Designs) -> BumpRuns:
+    """Stage ``bump`` (:func:`_bump` on copies of the designs: the ``verified`` keys it adds
+    are returned, the designs stage's output stays as it was checkpointed)."""
+    c0 = time.process_time()
+    entries = copy.deepcopy(list(designs.entries))
+    scen, traces = _bump(cfg, entries, entries[designs.main_index])
+    added = {e["name"]: {k: v for k, v in e["verified"].items() if k not in e0["verified"]}
+             for e, e0 in zip(entries, designs.entries)}
+    return BumpRuns(tuple(scen), traces, added, time.process_time() - c0)
+
+
+def road_all(cfg, designs: Designs) -> RoadSweep:
+    """Stage ``road``: every design (the main one first) and, as a reference only, the
+    paper's printed |K| read as all entries negative (docs/reproduction.md)."""
+    c0 = time.process_time()
+    main = designs.main
+    gains = {main["name"]: main["gain"], **{e["name"]: e["gain"] for e in designs.entries},
              "printed_K_all_negative": -PAPER_ABS_K}
-    t0, c0 = time.perf_counter(), time.process_time()
-    road_scen, road = _road(cfg, gains)
-    timing["road"] = [time.perf_counter() - t0, time.process_time() - c0]
-    progress(1)
-    res["scenarios"] = scen + road_scen
-    Kneg = -PAPER_ABS_K
+    scen, road = _road(cfg, gains)
+    return RoadSweep(tuple(scen), road, time.process_time() - c0)
+
+
+def figures_all(cfg, out_dir, designs: Designs, bump: BumpRuns, road: RoadSweep) -> Figures:
+    """Stage ``figures``: Fig. 2 (frequency response), Figs. 3-4 (bump), Figs. 5-8 (road)."""
+    from pathlib import Path
+
+    c0 = time.process_time()
+    out_dir = Path(out_dir)
+    names = (_fig_freq(cfg, designs.main, out_dir), _fig_bump(bump.traces, cfg, out_dir),
+             _fig_road(road.sweep, cfg, out_dir))
+    return Figures(names, time.process_time() - c0)
+
+
+def _printed_gain_margins(cfg) -> dict:
+    """Delay margin [s] of the printed |K| read as all-negative, on P1 and P2 (kr = 16 kN/m);
+    ``None`` where that loop is unstable at tau = 0."""
     pp = {}
     for label, params in (("P1", cfg["plant"]), ("P2", {**cfg["plant"], "kr": 16000.0})):
         m = dm.physical_matrices(params, uncertain_output=False)
         try:
-            pp[label] = float(an.delay_margin(m["A"], m["B2"], Kneg))
+            pp[label] = float(an.delay_margin(m["A"], m["B2"], -PAPER_ABS_K))
         except ValueError:
             pp[label] = None
-    res["reported"] = {
+    return pp
+
+
+def _reported(cfg) -> dict:
+    """The paper's numbers, also under the names of the designs made at its point."""
+    rep = {
         "rsfc_paper_point": {"hinf_gamma": 28.2843, "gamma2": 26.4537, "tau_bar": 0.02,
                              "abs_gain": PAPER_ABS_K.tolist(),
                              "gain_note": "printed |K| (signs lost in the scrape), SI",
                              "instability_near_tau": 0.12,
                              "rms_ratios_below_1_for_tau_below": 0.12},
-        "printed_gain_all_negative_delay_margin": pp,
+        "printed_gain_all_negative_delay_margin": _printed_gain_margins(cfg),
     }
-    # the same paper numbers under the names of the designs made at the paper's point
     for m in ("ccl", "eta"):
-        res["reported"][f"rsfc_paper_point_{m}"] = res["reported"]["rsfc_paper_point"]
-    t0, c0 = time.perf_counter(), time.process_time()
-    figs = [_fig_freq(cfg, main, out_dir), _fig_bump(traces, cfg, out_dir),
-            _fig_road(road, cfg, out_dir)]
-    timing["figures"] = [time.perf_counter() - t0, time.process_time() - c0]
-    progress(1)
-    res["figures"] = figs
-    res["main_design"] = main["name"]
+        rep[f"rsfc_paper_point_{m}"] = rep["rsfc_paper_point"]
+    return rep
+
+
+def assemble(cfg, plant: PlantInfo, designs: Designs, bump: BumpRuns, road: RoadSweep,
+             figures: Figures) -> dict:
+    """Stage ``results``: the results dict (docs/results.md); ``timing_seconds`` and
+    ``run_seconds`` are filled in by :func:`run`."""
+    res = common.results_skeleton(NAME, PAPER, quick=cfg.get("quick", False),
+                                  seed=cfg.get("seed", 0))
+    res["plant"] = plant.entry
+    entries = copy.deepcopy(list(designs.entries))
+    for e in entries:
+        e["verified"].update(bump.verified[e["name"]])
+    res["designs"] = records.design_entries(entries)
+    res["method_comparison"] = designs.comparison
+    res["max_tau_bar"] = designs.tau_info
+    res["scenarios"] = records.scenario_entries(list(bump.scenarios) + list(road.scenarios))
+    res["reported"] = _reported(cfg)
+    res["figures"] = list(figures.names)
+    res["main_design"] = designs.main["name"]
     res["targets"] = _targets(res)
-    res["timing_seconds"] = timing
-    res["run_seconds"] = time.perf_counter() - t_all
-    progress(1)
+    res["timing_seconds"] = {}
+    res["run_seconds"] = None
+    return res
+
+
+STAGES = [
+    common.Stage("plant", plant_info),
+    common.Stage("designs", design_all, units=lambda cfg: (
+        2 + len(cfg["design"]["min_gamma_methods"]) + int(bool(cfg["design"]["tau_search"])))),
+    common.Stage("bump", bump_all, units=1),
+    common.Stage("road", road_all, units=1),
+    common.Stage("figures", figures_all, units=1),
+    common.Stage("results", assemble, units=1, timed=False),
+]
+TIMED = ("designs", "bump", "road", "figures")  # the stages in timing_seconds
+
+
+def run(cfg: dict, out_dir, *, progress=None, resume: bool = False) -> dict:
+    """Seed 000 (:data:`STAGES`); ``resume`` reuses the stages an interrupted run with the
+    same settings finished (:func:`common.run_stages`). ``timing_seconds`` holds ``[wall,
+    cpu]`` seconds of each stage of :data:`TIMED` that ran (not those reused)."""
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+    out, timings = common.run_stages(STAGES, cfg, out_dir, progress=progress, resume=resume)
+    res = out["results"]
+    res["timing_seconds"] = {k: [timings[k], out[k].cpu_s] for k in TIMED if k in timings}
+    res["run_seconds"] = timings["total"]
     return res
 
 
@@ -689,3 +831,66 @@ def summary_rows(res: dict) -> list[dict]:
                      "delay_margin": e["verified"]["delay_margin"],
                      "hinf_ok": e["verified"]["hinf_below_certified"]})
     return rows
+
+
+# ---- refinement case (tune_vs_lmi)
+# Seed 000's case for jaxsusp.experiments.tune_vs_lmi: the Theorem-1 gain by CCL (tau_bar =
+# 20 ms, gamma = 12 below the passive norm 14.5, so the control acts) refined on sampled
+# masses, input delays and roads.
+
+
+def _refinement_lmi_design(settings):
+    """``delay_mixed.synthesize`` by CCL at ``settings["halfcar_tau_bar"]`` [s],
+    ``settings["halfcar_gamma"]`` and the paper's ``gamma2``; raises if infeasible."""
+    from jaxsusp.synthesis import delay_mixed as _dm
+
+    r = _dm.synthesize(tau_bar=settings["halfcar_tau_bar"], gamma=settings["halfcar_gamma"],
+                       gamma2=_dm.PAPER["gamma2"], method="ccl",
+                       max_iter=int(settings["halfcar_max_iter"]))
+    if not r.feasible:
+        raise RuntimeError(f"seed 000 LMI design failed at gamma = "
+                           f"{settings['halfcar_gamma']}: {r.status}")
+    return r.design
+
+
+def _refinement_verify(cfg, K, design) -> dict:
+    """Delayed-loop H-inf norm, delay margin [s] and the gamma2 check of gain ``K``
+    (``delay_mixed.verify`` at the certified ``tau_bar``, ``cfg["verify"]`` grid sizes)."""
+    import numpy as _np
+
+    from jaxsusp.synthesis import delay_mixed as _dm
+
+    c = design.certified
+    v = _dm.verify(None, _np.asarray(K, float), tau_bar=c["tau_bar"], gamma=c["hinf_gamma"],
+                   gamma2=c["gamma2"], n_tau=int(cfg["verify"]["n_tau"]),
+                   n_omega=int(cfg["verify"]["n_omega"]))
+    return {"hinf_norm": v["delayed_hinf_norm"], "delay_margin": v["delay_margin"],
+            "energy_to_peak_tau0": v["energy_to_peak_tau0"],
+            "certified_gamma": c["hinf_gamma"], "certified_gamma2": c["gamma2"],
+            "certified_gamma_holds": bool(v["hinf_ok"] and v["gamma2_ok_tau0"]),
+            "note": "max over ms in {454.5, 500, 555.6} kg and tau in [0, tau_bar] of the "
+                    "delayed-loop H-inf norm [z_c'', phi''] <- road velocities (frequency "
+                    "sweep); gamma2 checked at tau = 0 (energy-to-peak gramian); delay "
+                    "margin: min over the three masses"}
+
+
+def _refinement_case():
+    from jaxsusp.experiments.refinement_case import RefinementCase
+
+    return RefinementCase(
+        name="halfcar_mixed_delay",
+        data={"seed_id": "000", "preset": "halfcar_liu2020", "lmi": "rsfc_ccl",
+              "paper": "Liu, Pang, Yao (Processes 2020), seed 000",
+              "ms": [500 / 1.1, 500 / 0.9], "delay": [0.0, 0.02],
+              "bump": {"height": [0.03, 0.06], "length": 5.0, "speed": [8.0, 12.0]},
+              "roads": [["B", [10.0, 20.0]], ["C", [5.0, 10.0]]],
+              # pitch enters too: body acceleration alone traded +40 % RMS pitch acceleration
+              "weights": {"body_acc": 1.0, "pitch_acc": 0.5},
+              "constraints": ["defl_front", "defl_rear", "tyre_load_front", "tyre_load_rear",
+                              "force_front", "force_rear"],
+              "paper_bump": "halfcar_mixed_delay"},
+        lmi_design=_refinement_lmi_design, verify=_refinement_verify)
+
+
+REFINEMENT_CASE = _refinement_case()
+"""Seed 000's :class:`jaxsusp.experiments.refinement_case.RefinementCase`."""

@@ -46,6 +46,7 @@ intensity runs without saturation (its commanded force is about 11 kN RMS).
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 import warnings
@@ -55,8 +56,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsusp.experiments import common, config
-from jaxsusp import controllers, metrics, presets, roads
+from jaxsusp.experiments import common, config, records
+from jaxsusp import controllers, metrics, montecarlo, presets, roads
 from jaxsusp.simulate import simulate
 from jaxsusp.synthesis import analysis as an
 from jaxsusp.synthesis import hinf
@@ -166,7 +167,8 @@ def validate_config(cfg: dict) -> None:
 
 
 def n_units(cfg) -> int:
-    return 8
+    """Progress steps of :func:`run` (the CLI's bar): one per stage that reports one."""
+    return common.n_stage_units(STAGES, cfg)
 
 
 # --------------------------------------------------------------------------------------
@@ -214,10 +216,21 @@ class Controller:
 FULL_PEAKS = ("defl", "motor_force", "tyre_load", "force")  # every finite plant bound
 
 
+def _timed(fn, *args, **kwargs):
+    """``(fn(*args, **kwargs), its wall time [s])``."""
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - t0
+
+
 def _designs(cfg):
+    """Our six LMI designs, then the printed gains: ``(name -> Controller, name -> solve wall
+    time [s] with setup)``."""
     dc, rng = cfg["design"], tuple(cfg["ms_range"])
     rules = _plant(cfg, np.asarray(rng))
     nom = hinf.mass_memberships(cfg["plant"]["ms"], rng)
+    fuzzy = {"relaxation": dc["relaxation"], "nominal_memberships": nom}
+    reliable = {"effectiveness": tuple(dc["effectiveness"]), "fault_model": dc["fault_model"]}
     t, ds = {}, []
     # full constraint set (all four peak rows, the plant's finite bounds), then the paper's
     # apparent set; an inactive row is recorded in certified["peak_active"], not warned about
@@ -226,22 +239,16 @@ def _designs(cfg):
         for suffix, rho, peaks in (("", float(dc["rho"]), list(FULL_PEAKS)),
                                    (NT, float(dc["no_tyre"]["rho"]),
                                     list(dc["no_tyre"]["peak_outputs"]))):
-            common_kw = {"rho": rho, "peak_outputs": peaks}
-            t0 = time.perf_counter()
-            ds.append(hinf.hinf_state_feedback(_plant(cfg), name="conventional_hinf" + suffix,
-                                               **common_kw))
-            t["conventional_hinf" + suffix] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            ds.append(hinf.fuzzy_hinf_state_feedback(rules, relaxation=dc["relaxation"],
-                                                     nominal_memberships=nom,
-                                                     name="fuzzy_hinf" + suffix, **common_kw))
-            t["fuzzy_hinf" + suffix] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            ds.append(hinf.reliable_fuzzy_hinf_state_feedback(
-                rules, effectiveness=tuple(dc["effectiveness"]), relaxation=dc["relaxation"],
-                fault_model=dc["fault_model"], nominal_memberships=nom,
-                name="reliable_fuzzy_hinf" + suffix, **common_kw))
-            t["reliable_fuzzy_hinf" + suffix] = time.perf_counter() - t0
+            kw = {"rho": rho, "peak_outputs": peaks}
+            for name, solve in (
+                    ("conventional_hinf", lambda n: hinf.hinf_state_feedback(
+                        _plant(cfg), name=n, **kw)),
+                    ("fuzzy_hinf", lambda n: hinf.fuzzy_hinf_state_feedback(
+                        rules, name=n, **fuzzy, **kw)),
+                    ("reliable_fuzzy_hinf", lambda n: hinf.reliable_fuzzy_hinf_state_feedback(
+                        rules, name=n, **reliable, **fuzzy, **kw))):
+                d, t[name + suffix] = _timed(solve, name + suffix)
+                ds.append(d)
     ctrls = {d.name: Controller(d.name, d, ms_range=rng) for d in ds}
     ctrls["paper_Kc"] = Controller("paper_Kc", gain=PAPER_KC)
     ctrls["paper_Kf"] = Controller("paper_Kf", gain=PAPER_KF)
@@ -331,6 +338,7 @@ def _verify(cfg, c: Controller, wall_s=None) -> dict:
 
 
 def _design_entry(cfg, c: Controller, ver: dict) -> dict:
+    """``designs[]`` entry (docs/results.md) of ``c`` with its verification ``ver``."""
     rng = cfg["ms_range"]
     if c.design is None:
         e = {"name": c.name, "structure": "state_feedback", "gain": c.fixed.tolist(),
@@ -342,7 +350,7 @@ def _design_entry(cfg, c: Controller, ver: dict) -> dict:
             e["note"] = ("the paper prints the effective gains M_a K at 0/30/60/90 % loss; "
                          "the controller is K (0 % loss), the actuator delivers M_a K x")
         e["verified"] = ver
-        return e
+        return records.DesignRecord.of(e).to_json()
     d = c.design
     e = d.to_dict()
     e["certified"] = dict(d.certified)
@@ -366,7 +374,7 @@ def _design_entry(cfg, c: Controller, ver: dict) -> dict:
     else:
         e["certified"]["ms"] = cfg["plant"]["ms"]
     e["verified"] = ver
-    return e
+    return records.DesignRecord.of(e).to_json()
 
 
 # --------------------------------------------------------------------------------------
@@ -385,38 +393,48 @@ def _sim_jit(ms, K, eff, umax, w, *, plant_params, dt, save_every):
 
 
 def _sim(cfg, ms, K, eff, umax, w, *, save=False):
-    """Simulate ``N`` samples in chunks of one static size (one compilation per horizon).
+    """Simulate ``N`` samples with :func:`jaxsusp.montecarlo.run`, in chunks of
+    ``cfg["sim"]["chunk"]`` (the last one padded by repeating its last sample, so one
+    compilation per horizon; every sample is deterministic, so no keys).
 
-    ``ms`` ``(N,)``, ``K`` ``(N, 1, 6)``, ``eff`` ``(N,)``, ``umax`` ``(N,)`` (``inf``: no
-    saturation), ``w`` ``(N, n_steps)`` or ``(n_steps,)``. Returns the metrics dict of numpy
-    arrays ``(N,)`` and, with ``save``, ``z`` ``(N, T, 6)``.
+    ``ms`` ``(N,)`` [kg], ``K`` ``(N, 1, 6)`` [SI, u = K x], ``eff`` ``(N,)`` [-], ``umax``
+    ``(N,)`` [N] (``inf``: no saturation), ``w`` road velocity ``(N, n_steps)`` or
+    ``(n_steps,)`` [m/s]. Returns the :func:`jaxsusp.metrics.summary` dict of NumPy arrays
+    ``(N,)`` and, with ``save``, also the outputs ``z`` ``(N, T, 6)`` and their times ``t``
+    ``(T,)`` [s].
     """
     sc = cfg["sim"]
-    C = int(sc["chunk"])
     N = len(ms)
     w = np.asarray(w, float)
     if w.ndim == 1:
         w = np.broadcast_to(w, (N,) + w.shape)
-    out, zs = [], []
     pp = tuple(sorted((k, float(v)) for k, v in cfg["plant"].items() if k != "ms"))
-    for a in range(0, N, C):
-        sl = slice(a, min(a + C, N))
-        pad = C - (sl.stop - sl.start)
+    every = int(sc["save_every"]) if save else 0
 
-        def P(x):
-            x = np.asarray(x)[sl]
-            return np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]) if pad else x
+    def chunk(p, _key):
+        res = _sim_jit(jnp.asarray(p["ms"]), jnp.asarray(p["K"]), jnp.asarray(p["eff"]),
+                       jnp.asarray(p["umax"]), jnp.asarray(p["w"]), plant_params=pp,
+                       dt=float(sc["dt"]), save_every=every)
+        # the summary runs op by op outside the simulation's jit, as it always has: fusing
+        # it into one program could move the last bit of the RMS values
+        out = dict(metrics.summary(res))
+        if save:  # montecarlo.run wants a leading sample axis on every output
+            out["z"] = res.z
+            out["t"] = jnp.broadcast_to(res.t, (p["ms"].shape[0],) + res.t.shape)
+        return out
 
-        res = _sim_jit(jnp.asarray(P(ms)), jnp.asarray(P(K)), jnp.asarray(P(eff)),
-                       jnp.asarray(P(umax)), jnp.asarray(P(w)), plant_params=pp,
-                       dt=float(sc["dt"]), save_every=int(sc["save_every"]) if save else 0)
-        m = {k: np.asarray(v)[:C - pad] for k, v in metrics.summary(res).items()}
-        out.append(m)
-        if save:
-            zs.append(np.asarray(res.z)[:C - pad])
-            t = np.asarray(res.t)
-    m = {k: np.concatenate([o[k] for o in out]) for k in out[0]}
-    return (m, np.concatenate(zs), t) if save else m
+    C = int(sc["chunk"])
+    # montecarlo.run shrinks the chunk to N when N < C; the batch shape moves the last bits
+    # of the results (XLA's kernels), so a short batch is padded to C as it always was
+    idx = np.minimum(np.arange(max(N, C)), N - 1)
+    params = {k: np.asarray(v)[idx] for k, v in
+              (("ms", ms), ("K", K), ("eff", eff), ("umax", umax), ("w", w))}
+    m = montecarlo.run(chunk, params, chunk_size=C, jit=False)
+    m = {k: v[:N] for k, v in m.items()}
+    if not save:
+        return m
+    z, t = m.pop("z"), m.pop("t")[0]
+    return m, z, t
 
 
 def _pick(m, i):
@@ -612,9 +630,18 @@ def _random_road(cfg, ctrls):
     return scen, traces, ts
 
 
-def _mc(cfg, ctrls):
-    mc, sc = cfg["mc"], cfg["sim"]
-    dt, N = sc["dt"], int(mc["n"])
+def _mc_draws(cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The Monte-Carlo samples: sprung mass ``ms`` ``(N,)`` [kg] and actuator effectiveness
+    ``eff`` ``(N,)`` [-], both uniform, class ``mc.road_class`` road velocity ``w_iso``
+    ``(N, n_steps)`` [m/s] (one wheel) and the bump's road velocity ``w_bump`` ``(n_steps,)``
+    [m/s] starting at ``mc.bump_start``.
+
+    Drawn here rather than by :func:`jaxsusp.montecarlo.sample`: these draws come from
+    ``split(fold_in(key(seed), 3), 3)`` and per-sample road keys ``split(k_road, N)``, which
+    that layer's keys (``fold_in(key, crc32(name))``, ``fold_in(key, i)``) cannot reproduce,
+    and the published numbers must not move.
+    """
+    mc, dt, N = cfg["mc"], cfg["sim"]["dt"], int(cfg["mc"]["n"])
     seed = int(cfg.get("seed", 0))
     k_ms, k_eff, k_road = jax.random.split(jax.random.fold_in(jax.random.key(seed), 3), 3)
     rng, er = cfg["ms_range"], cfg["design"]["effectiveness"]
@@ -625,7 +652,40 @@ def _mc(cfg, ctrls):
     w_iso, _ = roads.iso_road(keys, dt, len(t), mc["speed"], mc["road_class"],
                               method=mc["method"], init=mc["init"])
     w_iso = np.asarray(w_iso)[..., 0]  # (N, n_steps): one wheel
-    w_b = _bump_w(cfg, t, start=mc["bump_start"])
+    return ms, eff, w_iso, _bump_w(cfg, t, start=mc["bump_start"])
+
+
+def _mc_stats(m: dict, ms: np.ndarray, eff: np.ndarray | None) -> tuple[dict, np.ndarray]:
+    """One design's Monte-Carlo record from its metrics ``m`` (``(N,)`` arrays of
+    :func:`_sim`) at masses ``ms`` ``(N,)`` [kg] and effectiveness ``eff`` ``(N,)`` (``None``:
+    passive, no actuator); also the hard peak ratios ``(4, N)`` in :data:`HARD` order."""
+    ratios = {o: m[f"peak_{o}_ratio"] for o in HARD}
+    # every sample (a diverged one has inf ratios): worst case and per-output fractions
+    raw = montecarlo.constraint_stats(ratios)["per_constraint"]
+    # within every bound, a diverged sample counting as a violation
+    held = montecarlo.constraint_stats(ratios, m["diverged"])
+    rat = np.stack(list(ratios.values()))  # (4, N)
+    worst = int(np.argmax(np.max(np.where(np.isfinite(rat), rat, np.inf), axis=0)))
+    return {
+        "worst_peak_ratio": {o: raw[o]["worst_ratio"] for o in HARD},
+        "fraction_within_each": {o: raw[o]["fraction_satisfied"] for o in HARD},
+        "fraction_within_all_hard": held["fraction_satisfied"],
+        "n_diverged": held["n_diverged"],
+        "worst_sample": {"ms": float(ms[worst]), "actuator_effectiveness":
+                         float(eff[worst]) if eff is not None else 1.0, "index": worst},
+        "rms_body_acc_mean": float(np.mean(m["rms_body_acc"])),
+        "rms_body_acc_max": float(np.max(m["rms_body_acc"])),
+    }, rat
+
+
+def _mc(cfg, ctrls):
+    """Step 6: every design on the sampled (ms, M_a, road) batch, road alone and road plus
+    bump. Returns ``(record, ms (N,) [kg], eff (N,), {(variant, design): (4, N) ratios})``."""
+    mc, sc = cfg["mc"], cfg["sim"]
+    dt, N = sc["dt"], int(mc["n"])
+    seed = int(cfg.get("seed", 0))
+    rng, er = cfg["ms_range"], cfg["design"]["effectiveness"]
+    ms, eff, w_iso, w_b = _mc_draws(cfg)
     res = {"n_samples": N, "seed": seed,
            "sampling": {"ms": {"dist": "uniform", "range": list(rng)},
                         "actuator_effectiveness": {"dist": "uniform", "range": list(er)},
@@ -648,21 +708,7 @@ def _mc(cfg, ctrls):
             K = np.zeros((N, 1, 6)) if nm == "passive" else ctrls[nm].gains(ms)
             m = _sim(cfg, ms, K, eff if nm != "passive" else np.ones(N),
                      np.full(N, sc["u_max"]), w)
-            rat = np.stack([m[f"peak_{o}_ratio"] for o in HARD])  # (4, N)
-            ok = np.all(rat <= 1.0, axis=0) & ~m["diverged"]
-            worst = int(np.argmax(np.max(np.where(np.isfinite(rat), rat, np.inf), axis=0)))
-            per[nm] = {
-                "worst_peak_ratio": {o: float(np.max(r)) for o, r in zip(HARD, rat)},
-                "fraction_within_each": {o: float(np.mean(r <= 1.0)) for o, r in zip(HARD, rat)},
-                "fraction_within_all_hard": float(np.mean(ok)),
-                "n_diverged": int(np.sum(m["diverged"])),
-                "worst_sample": {"ms": float(ms[worst]), "actuator_effectiveness":
-                                 float(eff[worst]) if nm != "passive" else 1.0,
-                                 "index": worst},
-                "rms_body_acc_mean": float(np.mean(m["rms_body_acc"])),
-                "rms_body_acc_max": float(np.max(m["rms_body_acc"])),
-            }
-            arrays[(variant, nm)] = rat
+            per[nm], arrays[(variant, nm)] = _mc_stats(m, ms, None if nm == "passive" else eff)
         res["variants"][variant] = per
     return res, ms, eff, arrays
 
@@ -948,55 +994,202 @@ def _side_by_side(res, ctrls):
     return sbs
 
 
-def run(cfg: dict, out_dir, *, progress=None) -> dict:
-    progress = progress or (lambda k=1: None)
-    out_dir = Path(out_dir)
-    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-    t_all = time.perf_counter()
-    timings = {}
-    res = common.results_skeleton(NAME, PAPER, quick=cfg.get("quick", False),
-                                  seed=cfg.get("seed", 0))
-    pl = _plant(cfg)
-    res["plant"] = {"model": "damper_motor_quarter_car", "params": dict(cfg["plant"]),
-                    "ms_range": list(cfg["ms_range"]), "output_names": list(pl.output_names),
-                    "bounds": np.asarray(pl.bounds).tolist(),
-                    "state_names": list(pl.state_names),
-                    "bounds_note": "tyre_load bound (ms + mu + md) g depends on ms; the fuzzy "
-                                   "designs use its value at ms_min (3021 N)"}
-    t0 = time.perf_counter()
-    ctrls, synth_s = _designs(cfg)
-    timings["synthesis"] = time.perf_counter() - t0
-    progress(1)
-    t0 = time.perf_counter()
-    res["designs"] = [_design_entry(cfg, c, _verify(cfg, c, time.perf_counter()))
-                      for c in ctrls.values()]
-    for d in res["designs"]:
+# --------------------------------------------------------------------------------------
+# stages: what each step of run() hands on (typed, picklable records)
+
+
+@dataclasses.dataclass(frozen=True)
+class Synthesis:
+    """Step 1, the designs.
+
+    Attributes:
+        controllers: design name -> :class:`Controller`: our six LMI designs (three with all
+            four peak rows, three ``*_no_tyre``), then the paper's printed ``paper_Kc``,
+            ``paper_Kf``, ``paper_Krf``; results.json lists them in this order.
+        solve_seconds: design name -> wall time [s] of its LMI solve with the problem's
+            setup (our designs only).
+    """
+
+    controllers: dict
+    solve_seconds: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class Verification:
+    """Step 2: ``entries``, one results.json design entry per controller (gains,
+    certificate, the independent verification of :func:`_verify`), in
+    ``Synthesis.controllers`` order."""
+
+    entries: tuple
+
+
+@dataclasses.dataclass(frozen=True)
+class Runs:
+    """Time-domain runs on one road (steps 3 and 4).
+
+    Attributes:
+        scenarios: results.json scenario entries (metrics per design), in run order.
+        traces: ``(design, ms [kg], effectiveness M_a [-]) -> (T, 6)`` saved outputs
+            (``plant.output_names`` order, SI units), for the figures.
+        t: ``(T,)`` times [s] of the saved samples.
+    """
+
+    scenarios: tuple
+    traces: dict
+    t: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class Frequency:
+    """Step 5.
+
+    Attributes:
+        fig9: results.json ``fig9``: closed-loop H-inf norm of body acceleration <- road
+            velocity [(m/s^2)/(m/s)] over ``ms`` per design and thrust loss, with its
+            Hamiltonian cross-check.
+        response: Fig. 5's data: ``omega`` ``(F,)`` [rad/s], ``outputs`` (3 names) and
+            ``mag`` ``{(design, ms [kg]): (F, 3)}`` magnitudes per unit road velocity.
+        peaks: results.json ``frequency_response_peaks``: ``"design@ms" -> {output: peak}``.
+    """
+
+    fig9: dict
+    response: dict
+    peaks: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarlo:
+    """Step 6.
+
+    Attributes:
+        record: results.json ``monte_carlo`` (sampling, road, per-variant design statistics).
+        ms: ``(N,)`` sampled sprung masses [kg].
+        effectiveness: ``(N,)`` sampled actuator effectiveness M_a [-].
+        ratios: ``(variant, design) -> (4, N)`` hard peak ratios [-] in :data:`HARD` order.
+    """
+
+    record: dict
+    ms: np.ndarray
+    effectiveness: np.ndarray
+    ratios: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class CertificateScope:
+    """``record``: results.json ``bump_certificate_scope`` (see :func:`_bump_scope`)."""
+
+    record: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class Figures:
+    """``names``: file names of the figures written to ``out_dir``, in results order."""
+
+    names: tuple
+
+
+def _synthesis_stage(cfg) -> Synthesis:
+    """The paper's designs by LMI and its printed gains (:func:`_designs`)."""
+    ctrls, seconds = _designs(cfg)
+    return Synthesis(ctrls, seconds)
+
+
+def _verify_stage(cfg, synthesis: Synthesis) -> Verification:
+    """Every design's results.json entry with its independent verification."""
+    entries = [_design_entry(cfg, c, _verify(cfg, c, time.perf_counter()))
+               for c in synthesis.controllers.values()]
+    for d in entries:
         if d["solver"] is not None:
-            d["solver"]["wall_seconds_with_setup"] = synth_s[d["name"]]
-    timings["verify"] = time.perf_counter() - t0
-    progress(1)
-    t0 = time.perf_counter()
-    bump_scen, traces, ts = _bump(cfg, ctrls)
-    timings["bump"] = time.perf_counter() - t0
-    progress(1)
-    t0 = time.perf_counter()
-    rr_scen, rr_traces, rr_ts = _random_road(cfg, ctrls)
-    timings["random_road"] = time.perf_counter() - t0
-    progress(1)
-    res["scenarios"] = bump_scen + rr_scen
-    t0 = time.perf_counter()
-    res["fig9"] = _fig9(cfg, ctrls)
-    fr, peaks = _freq(cfg, ctrls)
-    res["frequency_response_peaks"] = peaks
-    timings["frequency"] = time.perf_counter() - t0
-    progress(1)
-    t0 = time.perf_counter()
-    res["monte_carlo"], mc_ms, mc_eff, mc_arr = _mc(cfg, ctrls)
-    timings["monte_carlo"] = time.perf_counter() - t0
-    progress(1)
-    # hard constraints on the bump: reliable design, both mass extremes, all faults
+            d["solver"]["wall_seconds_with_setup"] = synthesis.solve_seconds[d["name"]]
+    return Verification(tuple(entries))
+
+
+def _bump_stage(cfg, synthesis: Synthesis) -> Runs:
+    """The bump at every mass and fault level (:func:`_bump`)."""
+    return Runs(*_as_runs(_bump(cfg, synthesis.controllers)))
+
+
+def _random_road_stage(cfg, synthesis: Synthesis) -> Runs:
+    """The white-noise road at the nominal mass (:func:`_random_road`)."""
+    return Runs(*_as_runs(_random_road(cfg, synthesis.controllers)))
+
+
+def _as_runs(out) -> tuple:
+    scen, traces, t = out
+    return tuple(scen), traces, t
+
+
+def _frequency_stage(cfg, synthesis: Synthesis) -> Frequency:
+    """Fig. 9 (H-inf norm versus mass and loss) and Fig. 5 (frequency responses)."""
+    fig9 = _fig9(cfg, synthesis.controllers)
+    fr, peaks = _freq(cfg, synthesis.controllers)
+    return Frequency(fig9, fr, peaks)
+
+
+def _monte_carlo_stage(cfg, synthesis: Synthesis) -> MonteCarlo:
+    """The Monte Carlo over sampled (ms, M_a, road) (:func:`_mc`)."""
+    return MonteCarlo(*_mc(cfg, synthesis.controllers))
+
+
+def _bump_scope_stage(cfg, synthesis: Synthesis, bump: Runs) -> CertificateScope:
+    """What the peak certificates say about the bump (one more LMI solve at large rho)."""
+    return CertificateScope(_bump_scope(cfg, synthesis.controllers, list(bump.scenarios)))
+
+
+def _figures_stage(cfg, out_dir, bump: Runs, random_road: Runs, frequency: Frequency,
+                   monte_carlo: MonteCarlo) -> Figures:
+    """The paper's Figs. 5-9, 11-14 and the Monte-Carlo scatter, written to ``out_dir``."""
+    out_dir = Path(out_dir)
+    tr, ts = bump.traces, bump.t
+    figs = []
+    nominal = list(FREQ_DESIGNS)
+    for ms in cfg["bump"]["masses"]:
+        figs.append(_fig_bump(cfg, tr, ts, nominal, [1.0], ms,
+                              out_dir / f"bump_designs_ms{ms:g}.png",
+                              f"Bump (a = 0.1 m, l = 2 m, 30 km/h), ms = {ms:g} kg, "
+                              "healthy actuator"))
+    for ms in cfg["ms_range"]:
+        figs.append(_fig_bump(cfg, tr, ts, ["passive", "fuzzy_hinf", "reliable_fuzzy_hinf"],
+                              list(cfg["faults"]), ms, out_dir / f"bump_faults_ms{ms:g}.png",
+                              f"Bump, ms = {ms:g} kg: Kf vs reliable Krf at 0/30/60/90 % "
+                              "thrust loss (line style)"))
+        figs.append(_fig_bump(cfg, tr, ts, ["passive", "paper_Kf", "paper_Krf"],
+                              list(cfg["faults"]), ms,
+                              out_dir / f"bump_faults_paper_gains_ms{ms:g}.png",
+                              f"Bump, ms = {ms:g} kg: paper's printed Kf vs Krf at "
+                              "0/30/60/90 % thrust loss"))
+    rr, tr, ts = cfg["random_road"], random_road.traces, random_road.t
+    rr_title = (f"Random road (white-noise road velocity, one-sided PSD {rr['psd_paper']:g} "
+                f"(m/s)$^2$/Hz, u_max = {cfg['sim']['u_max']:g} N), ms = {rr['ms']:g} kg")
+    figs.append(_fig_bump(cfg, tr, ts, nominal, [1.0], rr["ms"],
+                          out_dir / "random_road_designs.png",
+                          rr_title + ", healthy actuator (Figs. 12-13)",
+                          xlim=(0, min(ts[-1], 5.0))))
+    figs.append(_fig_bump(cfg, tr, ts, ["passive", "fuzzy_hinf", "reliable_fuzzy_hinf"],
+                          list(cfg["faults"]), rr["ms"], out_dir / "random_road_faults.png",
+                          rr_title + ":\nKf vs reliable Krf at 0/30/60/90 % thrust loss "
+                          "(Fig. 14)", xlim=(0, min(ts[-1], 3.0))))
+    figs.append(_fig_fig9(cfg, frequency.fig9, out_dir / "fig9_hinf_vs_ms.png"))
+    figs.append(_fig_freq(cfg, frequency.response, out_dir / "freq_response.png"))
+    figs.append(_fig_mc(cfg, monte_carlo.ms, monte_carlo.effectiveness, monte_carlo.ratios,
+                        out_dir / "monte_carlo_worst_ratio.png"))
+    return Figures(tuple(figs))
+
+
+def _plant_record(cfg) -> dict:
+    """results.json ``plant``: the damper-motor quarter car, its outputs and bounds."""
+    pl = _plant(cfg)
+    return {"model": "damper_motor_quarter_car", "params": dict(cfg["plant"]),
+            "ms_range": list(cfg["ms_range"]), "output_names": list(pl.output_names),
+            "bounds": np.asarray(pl.bounds).tolist(), "state_names": list(pl.state_names),
+            "bounds_note": "tyre_load bound (ms + mu + md) g depends on ms; the fuzzy "
+                           "designs use its value at ms_min (3021 N)"}
+
+
+def _bump_hard_constraints(cfg, names, bump_scen) -> dict:
+    """Every hard peak ratio on the bump at both mass extremes and all faults, per design."""
     hc = {}
-    for nm in ["passive"] + list(ctrls):
+    for nm in names:
         cases = {}
         for s in bump_scen:
             if s["plant_params"]["ms"] in cfg["ms_range"]:
@@ -1004,46 +1197,13 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
                 cases[s["name"]] = {"ok": _hard_ok(mm), **{
                     f"peak_{o}_ratio": mm[f"peak_{o}_ratio"] for o in HARD}}
         hc[nm] = {"all_ok": all(c["ok"] for c in cases.values()), "cases": cases}
-    res["bump_hard_constraints"] = hc
-    res["bump_certificate_scope"] = _bump_scope(cfg, ctrls, bump_scen)
-    res["reported"] = _reported()
-    res["paper_vs_ours"] = _side_by_side(res, ctrls)
-    t0 = time.perf_counter()
-    figs = []
-    nominal = list(FREQ_DESIGNS)
-    for ms in cfg["bump"]["masses"]:
-        figs.append(_fig_bump(cfg, traces, ts, nominal, [1.0], ms,
-                              out_dir / f"bump_designs_ms{ms:g}.png",
-                              f"Bump (a = 0.1 m, l = 2 m, 30 km/h), ms = {ms:g} kg, "
-                              "healthy actuator"))
-    for ms in cfg["ms_range"]:
-        figs.append(_fig_bump(cfg, traces, ts, ["passive", "fuzzy_hinf", "reliable_fuzzy_hinf"],
-                              list(cfg["faults"]), ms, out_dir / f"bump_faults_ms{ms:g}.png",
-                              f"Bump, ms = {ms:g} kg: Kf vs reliable Krf at 0/30/60/90 % "
-                              "thrust loss (line style)"))
-        figs.append(_fig_bump(cfg, traces, ts, ["passive", "paper_Kf", "paper_Krf"],
-                              list(cfg["faults"]), ms,
-                              out_dir / f"bump_faults_paper_gains_ms{ms:g}.png",
-                              f"Bump, ms = {ms:g} kg: paper's printed Kf vs Krf at "
-                              "0/30/60/90 % thrust loss"))
-    rr = cfg["random_road"]
-    rr_title = (f"Random road (white-noise road velocity, one-sided PSD {rr['psd_paper']:g} "
-                f"(m/s)$^2$/Hz, u_max = {cfg['sim']['u_max']:g} N), ms = {rr['ms']:g} kg")
-    figs.append(_fig_bump(cfg, rr_traces, rr_ts, nominal, [1.0], rr["ms"],
-                          out_dir / "random_road_designs.png",
-                          rr_title + ", healthy actuator (Figs. 12-13)",
-                          xlim=(0, min(rr_ts[-1], 5.0))))
-    figs.append(_fig_bump(cfg, rr_traces, rr_ts, ["passive", "fuzzy_hinf", "reliable_fuzzy_hinf"],
-                          list(cfg["faults"]), rr["ms"], out_dir / "random_road_faults.png",
-                          rr_title + ":\nKf vs reliable Krf at 0/30/60/90 % thrust loss "
-                          "(Fig. 14)", xlim=(0, min(rr_ts[-1], 3.0))))
-    figs.append(_fig_fig9(cfg, res["fig9"], out_dir / "fig9_hinf_vs_ms.png"))
-    figs.append(_fig_freq(cfg, fr, out_dir / "freq_response.png"))
-    figs.append(_fig_mc(cfg, mc_ms, mc_eff, mc_arr, out_dir / "monte_carlo_worst_ratio.png"))
-    res["figures"] = figs
-    timings["figures"] = time.perf_counter() - t0
-    progress(1)
-    res["targets"] = {
+    return hc
+
+
+def _targets(res: dict) -> dict:
+    """results.json ``targets``: the checks the reproduction is held to."""
+    scope = res["bump_certificate_scope"]["designs"].values()
+    return {
         "conventional_gamma_within_5pct_of_paper": bool(abs(
             res["paper_vs_ours"]["conventional_hinf"]["hinf_gamma"]["ours"] / 8.875 - 1) < 0.05),
         "every_certified_gamma_above_verified_norm": all(
@@ -1051,16 +1211,71 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
         "max_lmi_solve_seconds": max(d["solver"]["seconds"] for d in res["designs"]
                                      if d["solver"]),
         "reliable_bump_hard_constraints_hold_at_mass_extremes_all_faults":
-            hc["reliable_fuzzy_hinf"]["all_ok"],
+            res["bump_hard_constraints"]["reliable_fuzzy_hinf"]["all_ok"],
         "bump_within_certified_energy_of_any_design": any(
-            d["bump_covered_by_certificate"]
-            for d in res["bump_certificate_scope"]["designs"].values()),
-        "certified_peak_bounds_hold_on_bump": all(
-            d["bound_holds"] for d in res["bump_certificate_scope"]["designs"].values()),
+            d["bump_covered_by_certificate"] for d in scope),
+        "certified_peak_bounds_hold_on_bump": all(d["bound_holds"] for d in scope),
     }
-    res["timings"] = timings
-    res["run_seconds"] = time.perf_counter() - t_all
-    progress(1)
+
+
+def _results(cfg, synthesis: Synthesis, verify: Verification, bump: Runs, random_road: Runs,
+             frequency: Frequency, monte_carlo: MonteCarlo, bump_scope: CertificateScope,
+             figures: Figures) -> dict:
+    """results.json, keys in their published order; ``timings`` and ``run_seconds`` are
+    filled in by :func:`run` from the stage runner's clock."""
+    ctrls = synthesis.controllers
+    res = common.results_skeleton(NAME, PAPER, quick=cfg.get("quick", False),
+                                  seed=cfg.get("seed", 0))
+    res["plant"] = _plant_record(cfg)
+    res["designs"] = records.design_entries(verify.entries)
+    res["scenarios"] = records.scenario_entries(list(bump.scenarios)
+                                                + list(random_road.scenarios))
+    res["fig9"] = frequency.fig9
+    res["frequency_response_peaks"] = frequency.peaks
+    res["monte_carlo"] = monte_carlo.record
+    res["bump_hard_constraints"] = _bump_hard_constraints(cfg, ["passive"] + list(ctrls),
+                                                          bump.scenarios)
+    res["bump_certificate_scope"] = bump_scope.record
+    res["reported"] = _reported()
+    res["paper_vs_ours"] = _side_by_side(res, ctrls)
+    res["figures"] = list(figures.names)
+    res["targets"] = _targets(res)
+    res["timings"], res["run_seconds"] = {}, None
+    return res
+
+
+STAGES = [
+    common.Stage("synthesis", _synthesis_stage, units=1),
+    common.Stage("verify", _verify_stage, units=1),
+    common.Stage("bump", _bump_stage, units=1),
+    common.Stage("random_road", _random_road_stage, units=1),
+    common.Stage("frequency", _frequency_stage, units=1),
+    common.Stage("monte_carlo", _monte_carlo_stage, units=1),
+    # untimed: its LMI solve was never in `timings` (only in `run_seconds`)
+    common.Stage("bump_scope", _bump_scope_stage, timed=False),
+    common.Stage("figures", _figures_stage, units=1),
+    common.Stage("results", _results, units=1, timed=False),
+]
+
+
+def run(cfg: dict, out_dir, *, progress=None, resume=False) -> dict:
+    """Run the seed-002 reproduction (:data:`STAGES`) and return results.json's dict.
+
+    Args:
+        cfg: settings from :func:`default_config` (plus overrides).
+        out_dir: folder for the figures (and the stage checkpoints under ``.stages/``).
+        progress: optional ``progress(k=1)``, called :func:`n_units` times in all.
+        resume: reuse the checkpoints of an interrupted run with the same settings.
+
+    ``timings`` holds each timed stage's wall time [s] (``None`` for a stage loaded from a
+    checkpoint), ``run_seconds`` the whole run's.
+    """
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+    out, timings = common.run_stages(STAGES, cfg, Path(out_dir), progress=progress,
+                                     resume=resume)
+    res = out["results"]
+    res["timings"] = {s.name: timings.get(s.name) for s in STAGES if s.timed}
+    res["run_seconds"] = timings["total"]
     return res
 
 
@@ -1077,3 +1292,81 @@ def summary_rows(res: dict) -> list[dict]:
                      "mc_frac_ok_iso_C": mc["iso_C"][nm]["fraction_within_all_hard"],
                      "mc_frac_ok_bump": mc["iso_C_plus_bump"][nm]["fraction_within_all_hard"]})
     return rows
+
+
+# ---- refinement case (tune_vs_lmi)
+# Seed 002's case for jaxsusp.experiments.tune_vs_lmi: the conventional H-inf state feedback
+# (Corollary 3, all four peak constraints) refined on sampled masses, input delays and roads.
+
+
+def _refinement_lmi_design(settings):
+    """``hinf.hinf_state_feedback`` on ``iwm_shao2016`` at ``rho = settings["iwm_rho"]``
+    with every peak constraint (``defl``, ``motor_force``, ``tyre_load``, ``force``)."""
+    import warnings as _w
+
+    from jaxsusp import presets as _presets
+    from jaxsusp.synthesis import hinf as _hinf
+
+    with _w.catch_warnings():  # slack rows: in certified["peak_active"]
+        _w.simplefilter("ignore", _hinf.InactivePeakConstraintWarning)
+        return _hinf.hinf_state_feedback(_presets.build("iwm_shao2016"),
+                                         rho=settings["iwm_rho"], name="conventional_hinf",
+                                         peak_outputs=["defl", "motor_force", "tyre_load",
+                                                       "force"])
+
+
+def _refinement_verify(cfg, K, design) -> dict:
+    """H-inf norm body_acc <- road velocity and delay margin [s] at the nominal plant
+    (ms = 340 kg, no delay); the certificate holds when the norm stays below the certified
+    gamma and each constrained output's energy-to-peak gain within its LMI bound."""
+    import math as _math
+
+    import numpy as _np
+
+    from jaxsusp import presets as _presets
+    from jaxsusp.synthesis import analysis as _an
+    from jaxsusp.synthesis import hinf as _hinf
+
+    K = _np.asarray(K, float)
+    cons = REFINEMENT_CASE.data["constraints"]
+    plant = _presets.build("iwm_shao2016")
+    p = _hinf.plant_arrays(plant)
+    A, C = p["A"] + p["B_u"] @ K, p["C_z"] + p["D_zu"] @ K
+    names = list(plant.output_names)
+    out = {"hinf_norm": _math.inf, "delay_margin": 0.0}
+    if _an.is_hurwitz(A):
+        out["hinf_norm"] = float(_an.hinf_norm(A, p["B_w"], C[[names.index("body_acc")]]))
+        out["delay_margin"] = float(_an.delay_margin(p["A"], p["B_u"], K))
+        # the peak LMIs bound the energy-to-peak gain of each constrained output
+        e2p = _an.energy_to_peak(A, p["B_w"], C[[names.index(o) for o in cons]])
+        bound = [design.certified["energy_to_peak_bound"][o] for o in cons]
+        out["energy_to_peak"] = dict(zip(cons, e2p.tolist()))
+        out["energy_to_peak_within_certified"] = bool(_np.all(e2p <= _np.asarray(bound)))
+    gamma = design.certified["hinf_gamma"]
+    out["certified_gamma"] = gamma
+    out["certified_gamma_holds"] = bool(out["hinf_norm"] < gamma and
+                                        out.get("energy_to_peak_within_certified", False))
+    out["note"] = ("nominal ms = 340 kg, no delay; hinf_norm of body_acc <- road velocity "
+                   "(Hamiltonian bisection); certificate = H-inf gamma and the "
+                   "energy-to-peak bounds of the peak LMIs")
+    return out
+
+
+def _refinement_case():
+    from jaxsusp.experiments.refinement_case import RefinementCase
+
+    return RefinementCase(
+        name="iwm_reliable_fuzzy",
+        data={"seed_id": "002", "preset": "iwm_shao2016", "lmi": "conventional_hinf",
+              "paper": "Shao, Naghdy, Du (MSSP 2016), seed 002",
+              "ms": [238.0, 442.0], "delay": [0.0, 0.005],
+              "bump": {"height": [0.03, 0.06], "length": 2.0, "speed": [5.0, 8.0]},
+              "roads": [["B", [10.0, 25.0]], ["C", [5.0, 10.0]]],
+              "weights": {"body_acc": 1.0},
+              "constraints": ["defl", "motor_force", "tyre_load", "force"],
+              "paper_bump": "iwm_reliable_fuzzy"},
+        lmi_design=_refinement_lmi_design, verify=_refinement_verify)
+
+
+REFINEMENT_CASE = _refinement_case()
+"""Seed 002's :class:`jaxsusp.experiments.refinement_case.RefinementCase`."""

@@ -6,10 +6,12 @@ described disturbance and the RMS / peak metrics.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsusp.experiments import common, config
+from jaxsusp.experiments import common, config, records
 from jaxsusp import controllers, metrics, presets, roads
 from jaxsusp.simulate import simulate
 
@@ -131,37 +133,58 @@ def run_case(name: str, cfg: dict) -> dict:
     out["plant"] = {"model": preset.model, "params": params,
                     "output_names": list(plant.output_names),
                     "bounds": np.asarray(plant.bounds).tolist()}
-    out["designs"] = [{"name": "passive", "structure": "passive", "gain": None,
-                       "rule_gains": None, "certified": {}, "verified": {}, "solver": None}]
-    out["scenarios"] = [{
-        "name": kind,
-        "disturbance": desc,
-        "dt": dt,
-        "horizon": horizon,
-        "plant_params": params,
-        "delay": ({"kind": "state", "seconds": state_delay} if state_delay
-                  else {"kind": "fixed", "seconds": 0.0}),
-        "u_max": None,
-        "actuator_effectiveness": 1.0,
-        "metrics": {"passive": m},
-    }]
+    out["designs"] = records.design_entries([records.passive_design()])
+    out["scenarios"] = records.scenario_entries([records.ScenarioRecord(
+        name=kind, disturbance=desc, dt=dt, horizon=horizon, plant_params=params,
+        delay=({"kind": "state", "seconds": state_delay} if state_delay
+               else {"kind": "fixed", "seconds": 0.0}),
+        u_max=None, actuator_effectiveness=1.0, metrics={"passive": m},
+        key_order=("name", "disturbance", "dt", "horizon", "plant_params", "delay", "u_max",
+                   "actuator_effectiveness", "metrics"))])
     return out
 
 
-def run(cfg: dict, out_dir, *, progress=None) -> dict:
+@dataclasses.dataclass(frozen=True)
+class CaseResults:
+    """Every case's results (one dict per preset of :data:`CASES`, in that order, each
+    shaped like a single experiment's results: ``plant``, ``designs``, ``scenarios``)."""
+
+    cases: tuple[dict, ...]
+
+
+def simulate_cases(cfg: dict, progress) -> CaseResults:
+    """Stage ``cases``: each preset's passive response to its paper input (one progress
+    step per case)."""
     cases = []
     for name in CASES:
         cases.append(run_case(name, cfg))
-        if progress is not None:
-            progress(1)
+        progress(1)
+    return CaseResults(tuple(cases))
+
+
+def assemble(cfg: dict, cases: CaseResults) -> dict:
+    """Stage ``results``: the results dict, one entry per preset under ``cases``."""
     res = common.results_skeleton(NAME, PAPER, quick=cfg.get("quick", False),
                                   seed=cfg.get("seed", 0))
-    res["cases"] = cases
+    res["cases"] = list(cases.cases)
     return res
 
 
+STAGES = [
+    common.Stage("cases", simulate_cases, units=lambda cfg: len(CASES)),
+    common.Stage("results", assemble, timed=False),
+]
+
+
+def run(cfg: dict, out_dir, *, progress=None, resume: bool = False) -> dict:
+    """Every preset's passive response (:data:`STAGES`); ``resume`` reuses the stages an
+    interrupted run with the same settings finished (:func:`common.run_stages`)."""
+    return common.run_to_results(STAGES, cfg, out_dir, progress=progress, resume=resume,
+                                 timings_key=None)
+
+
 def n_units(cfg) -> int:
-    return len(CASES)
+    return common.n_stage_units(STAGES, cfg)
 
 
 def summary_rows(res: dict) -> list[dict]:

@@ -27,6 +27,7 @@ certified gain is ``tune_vs_lmi``'s seed-001 case.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 from pathlib import Path
@@ -35,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsusp.experiments import common, config
+from jaxsusp.experiments import common, config, records
 from jaxsusp import controllers, delays, metrics, presets, roads
 from jaxsusp.simulate import simulate
 from jaxsusp.synthesis import analysis
@@ -132,7 +133,8 @@ def validate_config(cfg: dict) -> None:
 
 
 def n_units(cfg) -> int:
-    return 5
+    """Progress steps of :func:`run` (the CLI's bar): one per stage that reports one."""
+    return common.n_stage_units(STAGES, cfg)
 
 
 def _full_gain(structure, K):
@@ -188,7 +190,7 @@ def synthesize_designs(cfg) -> dict:
               rel_margin=s["rel_margin"],
               solver_options={k: s["solver_tol"] for k in ("tol_feas", "tol_gap_abs",
                                                            "tol_gap_rel")})
-    sf = nf._solve(rules, structure="state", name="ours_sf", **kw)
+    sf = nf.synthesize(rules, structure="state", name="ours_sf", **kw)
     out = {"ours_sf": sf.design}
     if s["output_feedback"]:
         C = nf.measurement_matrix(4, ROWS)
@@ -196,7 +198,7 @@ def synthesize_designs(cfg) -> dict:
         Sn = sl.null_space(C)
         P = sf.P_scaled
         L = np.linalg.pinv(Sn) @ P @ C.T @ np.linalg.inv(C @ P @ C.T)
-        out["ours_of"] = nf._solve(rules, structure="output", name="ours_of", L=L, **kw).design
+        out["ours_of"] = nf.synthesize(rules, structure="output", name="ours_of", L=L, **kw).design
     return out
 
 
@@ -437,14 +439,17 @@ def rig_study(cfg, key) -> tuple[list, dict, dict]:
     passive = simulate(plant, controllers.Passive(1), jnp.asarray(w), dt=dt)
     mets["passive"] = common.metrics_to_floats(metrics.summary(passive))
     for i, (name, (structure, K)) in enumerate(RIG_GAINS.items()):
-        entries.append({"name": name, "structure": structure, "gain": K.tolist(),
-                        "rule_gains": None, "plant": RIG_PRESET,
-                        "measured": ([STATE_NAMES[j] for j in ROWS]
-                                     if structure == "output_feedback" else None),
-                        "measured_rows": ROWS if structure == "output_feedback" else None,
-                        "certified": {}, "solver": None, "source": "paper (printed, Table 8)",
-                        "verified": _stability(A, B, _full_gain(structure, K), cfg,
-                                               with_ms=True)})
+        of = structure == "output_feedback"
+        entries.append(records.DesignRecord(
+            name=name, structure=structure, gain=K.tolist(), rule_gains=None,
+            plant=RIG_PRESET, measured=[STATE_NAMES[j] for j in ROWS] if of else None,
+            certified={}, solver=None,
+            verified=_stability(A, B, _full_gain(structure, K), cfg, with_ms=True),
+            extra={"measured_rows": ROWS if of else None,
+                   "source": "paper (printed, Table 8)"},
+            key_order=("name", "structure", "gain", "rule_gains", "plant", "measured",
+                       "measured_rows", "certified", "solver", "source",
+                       "verified")).to_json())
         mets[name] = _mc_metrics(plant, _controller(structure, K), w, cfg,
                                  jax.random.fold_in(key, i), cfg["delay"]["beta"],
                                  (int(cfg["mc"]["n_delay"]),))
@@ -500,54 +505,189 @@ def _our_findings(res, ours, provenance, w, cfg) -> dict:
     return out
 
 
-def run(cfg: dict, out_dir, *, progress=None) -> dict:
-    key = jax.random.PRNGKey(int(cfg.get("seed", 0)))
-    p0 = dict(presets.PRESETS[PRESET].params)
-    plant0 = presets.build(PRESET)
-    A, B = np.asarray(plant0.A), np.asarray(plant0.B_u)
-    t, w, desc = _bump(cfg)
-    res = common.results_skeleton(NAME, PAPER, quick=cfg["quick"], seed=cfg.get("seed", 0))
-    res["plant"] = {"model": "quarter_car", "params": p0,
-                    "ranges": {k: list(v) for k, v in presets.RANGES[PRESET].items()}}
+# --------------------------------------------------------------------------------------
+# stages: what each step of run() hands on (typed, picklable records)
+
+
+@dataclasses.dataclass(frozen=True)
+class BumpRoad:
+    """The paper's bump (eq. 35) on the nominal quarter car's record.
+
+    Attributes:
+        t: ``(T,)`` sample times [s].
+        w: ``(T, 1)`` road velocity ``w = z_r'`` [m/s], held over each step of ``dt``.
+        desc: results.json ``disturbance`` of the bump scenarios.
+    """
+
+    t: np.ndarray
+    w: np.ndarray
+    desc: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class Designs:
+    """The gains compared.
+
+    Attributes:
+        gains: name -> ``(structure, K)``: the printed :data:`PAPER_GAINS`, then ours; ``K``
+            is ``(1, 3)`` on ``y = [x1, x2, x4]`` for ``"output_feedback"``, ``(1, 4)`` on
+            the state for ``"state_feedback"`` [N per SI unit of the signal], Case 1 (x 1).
+        ours: name -> :class:`jaxsusp.synthesis.lmi.Design` of our certified designs
+            (empty with ``design_source = "none"``).
+        provenance: where ours came from (``source``, cache file, largest LMI eigenvalue).
+    """
+
+    gains: dict
+    ours: dict
+    provenance: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class DesignTable:
+    """``entries``: results.json design entries of ``Designs.gains`` (stability numbers of
+    :func:`_stability`, certificates of ours), in that order."""
+
+    entries: tuple
+
+
+@dataclasses.dataclass(frozen=True)
+class BumpCases:
+    """The bump under the Bernoulli delay for Table-4's Cases 1-4 (and ours at phi_u).
+
+    Attributes:
+        scenarios: results.json scenario entries, ``bump_case1..4`` then
+            ``bump_fixed_delay_phi_u_case1`` (with our designs only).
+        passive: passive metrics on the bump (floats; RMS [m/s^2], peak ratios [-]).
+        key: PRNG key after this stage's splits (the next stage splits it on).
+    """
+
+    scenarios: tuple
+    passive: dict
+    key: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class DelaySweep:
+    """The gains on the bump at the fixed delays ``cfg["delay_sweep_s"]``.
+
+    Attributes:
+        scenarios: results.json scenario entries, one per delay.
+        table: design -> ``{"<delay> ms": RMS reduction vs passive [-] or None (diverged)}``.
+    """
+
+    scenarios: tuple
+    table: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class FrequencyResponse:
+    """``record``: results.json ``frequency_response`` (Figs. 4-6, see
+    :func:`frequency_responses`)."""
+
+    record: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class Rig:
+    """The Table-7 rig with the eq.-36 sine road (:func:`rig_study`).
+
+    Attributes:
+        entries: results.json design entries of :data:`RIG_GAINS` on the rig plant.
+        scenario: results.json scenario ``rig_sine_bernoulli_delay``.
+        w: ``(T, 1)`` the sine road's velocity [m/s].
+        key: PRNG key after this stage's split.
+    """
+
+    entries: tuple
+    scenario: dict
+    w: np.ndarray
+    key: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SampledPlants:
+    """``scenarios``: results.json ``bump_sampled_plants_beta_<beta>`` entries, one per
+    ``cfg["delay"]["betas"]``: sampled (ms, mu), one delay draw each, Case 1 gains."""
+
+    scenarios: tuple
+
+
+@dataclasses.dataclass(frozen=True)
+class Figures:
+    """``names``: file names of the figures written to ``out_dir``, in results order."""
+
+    names: tuple
+
+
+def _bernoulli_delay_desc(cfg) -> dict:
+    """results.json ``delay`` of the Bernoulli two-interval network delay at ``delay.beta``."""
+    d = cfg["delay"]
+    return {"kind": "bernoulli_two_interval", "seconds": [0.0, d["phi_u"]],
+            "beta": d["beta"], "phi_l": d["phi_l"], "phi_u": d["phi_u"],
+            "update_every_steps": 1, "rounding": "nearest step",
+            "reads": "u_cmd(t - phi), u_cmd = K x (equivalently K x(t - phi))"}
+
+
+def _road_stage(cfg) -> BumpRoad:
+    """The bump road (:func:`_bump`)."""
+    return BumpRoad(*_bump(cfg))
+
+
+def _designs_stage(cfg, out_dir) -> Designs:
+    """The printed gains and ours (loaded from the cache, solved, or none); a solve writes
+    ``seed001_designs.json`` to ``out_dir``."""
     ours, provenance = _our_designs(cfg)
     if cfg.get("design_source") == "solve" and ours:
         write_design_cache(ours, cfg, Path(out_dir) / "seed001_designs.json")
-    designs = {k: v for k, v in PAPER_GAINS.items()}
+    gains = dict(PAPER_GAINS)
     for k, dsn in ours.items():
-        designs[k] = (dsn.structure, dsn.gain)
-    if progress:
-        progress(1)
-    # --- stability table and design entries
-    for name, (structure, K) in designs.items():
-        Kf = _full_gain(structure, K)
-        entry = {"name": name, "structure": structure, "gain": np.asarray(K).tolist(),
-                 "rule_gains": None, "measured": ([STATE_NAMES[i] for i in ROWS] if structure == "output_feedback" else None),
-                 "measured_rows": ROWS if structure == "output_feedback" else None,
-                 "certified": {},
-                 "verified": _stability(A, B, Kf, cfg, with_ms=not cfg["quick"] or name in ours
-                                        or name == "paper_K"), "solver": None,
-                 "source": "paper (printed)" if name.startswith("paper") else "ours"}
-        if name in ours:
-            dd = ours[name].to_dict()
-            entry.update({"certified": dd["certified"], "solver": dd["solver"],
-                          "design_source": provenance["source"]})
-            entry["verified"]["max_lmi_eig"] = ours[name].certificate.max_lmi_eig
-            entry["verified"]["lmi_blocks"] = len(ours[name].certificate.blocks)
-        res["designs"].append(entry)
-    if progress:
-        progress(1)
-    # --- bump: nominal plant, Monte Carlo over delay draws, Table-4 factors
-    d = cfg["delay"]
-    nd, npl = int(cfg["mc"]["n_delay"]), int(cfg["mc"]["n_plants"])
-    delay_desc = {"kind": "bernoulli_two_interval", "seconds": [0.0, d["phi_u"]],
-                  "beta": d["beta"], "phi_l": d["phi_l"], "phi_u": d["phi_u"], "update_every_steps": 1, "rounding": "nearest step",
-                  "reads": "u_cmd(t - phi), u_cmd = K x (equivalently K x(t - phi))"}
-    passive = simulate(plant0, controllers.Passive(1), jnp.asarray(w), dt=cfg["sim"]["dt"])
+        gains[k] = (dsn.structure, dsn.gain)
+    return Designs(gains, ours, provenance)
+
+
+def _design_row(cfg, name, structure, K, A, B, designs: Designs) -> dict:
+    """One results.json design entry: gain, measured rows, stability numbers on the nominal
+    plant ``(A (4, 4), B (4, 1))``, and for ours the certificate."""
+    ours = designs.ours
+    out = structure == "output_feedback"
+    entry = {"name": name, "structure": structure, "gain": np.asarray(K).tolist(),
+             "rule_gains": None, "measured": [STATE_NAMES[i] for i in ROWS] if out else None,
+             "measured_rows": ROWS if out else None,
+             "certified": {},
+             "verified": _stability(A, B, _full_gain(structure, K), cfg,
+                                    with_ms=not cfg["quick"] or name in ours
+                                    or name == "paper_K"), "solver": None,
+             "source": "paper (printed)" if name.startswith("paper") else "ours"}
+    if name in ours:
+        dd = ours[name].to_dict()
+        entry.update({"certified": dd["certified"], "solver": dd["solver"],
+                      "design_source": designs.provenance["source"]})
+        entry["verified"]["max_lmi_eig"] = ours[name].certificate.max_lmi_eig
+        entry["verified"]["lmi_blocks"] = len(ours[name].certificate.blocks)
+    return records.DesignRecord.of(entry).to_json()
+
+
+def _stability_stage(cfg, designs: Designs) -> DesignTable:
+    """Stability table of every gain on the nominal plant."""
+    plant0 = presets.build(PRESET)
+    A, B = np.asarray(plant0.A), np.asarray(plant0.B_u)
+    return DesignTable(tuple(_design_row(cfg, name, structure, K, A, B, designs)
+                             for name, (structure, K) in designs.gains.items()))
+
+
+def _bump_cases_stage(cfg, road: BumpRoad, designs: Designs) -> BumpCases:
+    """Bump on the nominal plant: Monte Carlo over delay draws for each Table-4 gain factor,
+    then our designs at the fixed worst delay phi_u (Case 1)."""
+    key = jax.random.PRNGKey(int(cfg.get("seed", 0)))
+    plant0, p0 = presets.build(PRESET), dict(presets.PRESETS[PRESET].params)
+    d, dt, w = cfg["delay"], cfg["sim"]["dt"], road.w
+    nd = int(cfg["mc"]["n_delay"])
+    passive = simulate(plant0, controllers.Passive(1), jnp.asarray(w), dt=dt)
     pm = common.metrics_to_floats(metrics.summary(passive))
     scen = []
     for case, he in TABLE_CASES.items():
         mets = {"passive": pm}
-        for name, (structure, K) in designs.items():
+        for name, (structure, K) in designs.gains.items():
             Kc = (1.0 + he) * np.asarray(K)
             key, sub = jax.random.split(key)
             mets[name] = _mc_metrics(plant0, _controller(structure, Kc), w, cfg, sub, d["beta"],
@@ -555,95 +695,81 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
             r = mets[name]["rms_body_acc"]
             mets[name]["reduction_vs_passive"] = (1 - r / pm["rms_body_acc"]
                                                   if np.isfinite(r) else None)
-        scen.append({"name": f"bump_case{case}", "disturbance": desc, "dt": cfg["sim"]["dt"],
-                     "horizon": cfg["sim"]["horizon"], "plant_params": p0, "delay": delay_desc,
-                     "gain_factor": 1.0 + he, "u_max": None, "actuator_effectiveness": 1.0,
-                     "metrics": mets})
-    # --- deterministic worst delay phi_u (the paper's delay upper bound), our designs, Case 1
-    if ours:
+        scen.append({"name": f"bump_case{case}", "disturbance": road.desc, "dt": dt,
+                     "horizon": cfg["sim"]["horizon"], "plant_params": p0,
+                     "delay": _bernoulli_delay_desc(cfg), "gain_factor": 1.0 + he,
+                     "u_max": None, "actuator_effectiveness": 1.0, "metrics": mets})
+    if designs.ours:  # the paper's delay upper bound phi_u as a fixed delay
         mets = {"passive": pm}
-        for name in ours:
-            structure, K = designs[name]
-            r = simulate(plant0, _controller(structure, K), jnp.asarray(w), dt=cfg["sim"]["dt"],
+        for name in designs.ours:
+            structure, K = designs.gains[name]
+            r = simulate(plant0, _controller(structure, K), jnp.asarray(w), dt=dt,
                          input_delay=float(d["phi_u"]))
             mets[name] = common.metrics_to_floats(metrics.summary(r))
             mets[name]["reduction_vs_passive"] = 1 - mets[name]["rms_body_acc"] / pm["rms_body_acc"]
-        scen.append({"name": "bump_fixed_delay_phi_u_case1", "disturbance": desc,
-                     "dt": cfg["sim"]["dt"], "horizon": cfg["sim"]["horizon"], "plant_params": p0,
+        scen.append({"name": "bump_fixed_delay_phi_u_case1", "disturbance": road.desc,
+                     "dt": dt, "horizon": cfg["sim"]["horizon"], "plant_params": p0,
                      "delay": {"kind": "fixed", "seconds": float(d["phi_u"])},
                      "gain_factor": 1.0, "u_max": None, "actuator_effectiveness": 1.0,
                      "metrics": mets})
-    if progress:
-        progress(1)
-    # --- the printed gains (and ours) at small fixed delays
-    sweep, sweep_table = _delay_sweep(plant0, designs, w, desc, pm, p0, cfg)
-    scen += sweep
-    # --- Figs. 4-6 (numbers; figures below)
-    fr = frequency_responses(plant0, designs, cfg)
-    # --- Table 7 rig with the sine road
-    key, sub = jax.random.split(key)
-    rig_entries, rig_scen, rig_sig = rig_study(cfg, sub)
-    res["designs"] += rig_entries
-    scen.append(rig_scen)
-    if progress:
-        progress(1)
-    # --- sampled (ms, mu), one delay draw each, Case 1 gains, and beta sensitivity
-    rng = np.random.default_rng(int(cfg.get("seed", 0)))
-    ms = rng.uniform(*presets.RANGES[PRESET]["ms"], npl)
-    mu = rng.uniform(*presets.RANGES[PRESET]["mu"], npl)
+    return BumpCases(tuple(scen), pm, key)
+
+
+def _delay_sweep_stage(cfg, road: BumpRoad, designs: Designs, bump_cases: BumpCases
+                       ) -> DelaySweep:
+    """The printed gains (and ours) at small fixed delays (:func:`_delay_sweep`)."""
+    scen, table = _delay_sweep(presets.build(PRESET), designs.gains, road.w, road.desc,
+                               bump_cases.passive, dict(presets.PRESETS[PRESET].params), cfg)
+    return DelaySweep(tuple(scen), table)
+
+
+def _frequency_stage(cfg, designs: Designs) -> FrequencyResponse:
+    """Figs. 4-6's numbers (:func:`frequency_responses`)."""
+    return FrequencyResponse(frequency_responses(presets.build(PRESET), designs.gains, cfg))
+
+
+def _rig_stage(cfg, bump_cases: BumpCases) -> Rig:
+    """The Table-7 rig study (:func:`rig_study`) on the next key of the chain."""
+    key, sub = jax.random.split(bump_cases.key)
+    entries, scen, sig = rig_study(cfg, sub)
+    return Rig(tuple(entries), scen, sig["w"], key)
+
+
+def _sampled_plants_stage(cfg, road: BumpRoad, designs: Designs, rig: Rig) -> SampledPlants:
+    """Sampled (ms, mu) (NumPy ``default_rng(seed)``), one delay draw each, Case 1 gains,
+    at every ``delay.betas``."""
+    d, seed, key = cfg["delay"], int(cfg.get("seed", 0)), rig.key
+    npl, rngs = int(cfg["mc"]["n_plants"]), presets.RANGES[PRESET]
+    rng = np.random.default_rng(seed)
+    ms = rng.uniform(*rngs["ms"], npl)
+    mu = rng.uniform(*rngs["mu"], npl)
     plants = presets.build(PRESET, ms=ms, mu=mu)
+    p0 = dict(presets.PRESETS[PRESET].params)
+    scen = []
     for beta in d["betas"]:
         mets = {}
-        for name, (structure, K) in designs.items():
+        for name, (structure, K) in designs.gains.items():
             key, sub = jax.random.split(key)
-            mets[name] = _mc_metrics(plants, _controller(structure, K), w, cfg, sub, beta, ())
-        scen.append({"name": f"bump_sampled_plants_beta_{beta}", "disturbance": desc,
+            mets[name] = _mc_metrics(plants, _controller(structure, K), road.w, cfg, sub, beta,
+                                     ())
+        scen.append({"name": f"bump_sampled_plants_beta_{beta}", "disturbance": road.desc,
                      "dt": cfg["sim"]["dt"], "horizon": cfg["sim"]["horizon"],
-                     "plant_params": {**p0, "ms": {"uniform": list(presets.RANGES[PRESET]["ms"]),
-                                                   "n": npl},
-                                      "mu": {"uniform": list(presets.RANGES[PRESET]["mu"]),
-                                             "n": npl}, "rng_seed": int(cfg.get("seed", 0))},
-                     "delay": {**delay_desc, "beta": beta}, "u_max": None,
+                     "plant_params": {**p0, "ms": {"uniform": list(rngs["ms"]), "n": npl},
+                                      "mu": {"uniform": list(rngs["mu"]), "n": npl},
+                                      "rng_seed": seed},
+                     "delay": {**_bernoulli_delay_desc(cfg), "beta": beta}, "u_max": None,
                      "actuator_effectiveness": 1.0, "metrics": mets})
-    res["scenarios"] = scen
-    res["reported"] = REPORTED
-    res["findings"] = {
-        "paper_K_unstable_35ms": res["designs"][0]["verified"]["spectral_radius_fixed_phi_l"] > 1,
-        "horizon_and_mass_of_rms": f"{cfg['sim']['horizon']} s from t = 0 (bump at "
-                                   f"{cfg['sim']['bump_start']} s), nominal ms = {p0['ms']} kg, "
-                                   f"mu = {p0['mu']} kg; RMS averaged over delay draws",
-    }
-    res["findings"]["our_design"] = _our_findings(res, ours, provenance, w, cfg)
-    paper_red = {"paper_K": 0.8638, "paper_K1": 0.5731, "paper_K2": 0.4411}  # Table 5 text
-    res["findings"]["printed_gains_vs_fixed_delay"] = {
-        "reduction_vs_passive": sweep_table, "paper_reduction_case1": paper_red,
-        "closest_delay": {k: min((abs(v - paper_red[k]), d) for d, v in sweep_table[k].items()
-                                 if v is not None)[1] if any(
-                              v is not None for v in sweep_table[k].values()) else None
-                          for k in paper_red},
-        "note": "bump (eq. 35), nominal plant, Case 1, fixed input delay; None = diverged"}
-    res["frequency_response"] = fr
-    res["findings"]["rig"] = {
-        "plant": RIG_PRESET, "road": "eq. 36, 2 Hz",
-        "stable_fixed_phi_l": {e["name"]: e["verified"]["spectral_radius_fixed_phi_l"] < 1
-                               for e in rig_entries},
-        "stable_fixed_phi_u": {e["name"]: e["verified"]["spectral_radius_fixed_phi_u"] < 1
-                               for e in rig_entries},
-        "mean_square_stable": {e["name"]: e["verified"][f"ms_radius_beta_{d['beta']}"] < 1
-                               for e in rig_entries},
-        "reduction_vs_passive": {k: m.get("reduction_vs_passive")
-                                 for k, m in rig_scen["metrics"].items() if k != "passive"}}
-    if progress:
-        progress(1)
-    # --- figure: bump response, one delay draw, Case 1
-    import matplotlib
-    matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
+    return SampledPlants(tuple(scen))
+
+
+def _bump_response_figure(plant0, designs: dict, w, cfg, proc, out_dir) -> str:
+    """Body acceleration and actuator force on the bump, one Bernoulli delay draw (key 7),
+    Case 1, the stable designs (the printed K and K2 diverge)."""
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    proc = delays.BernoulliTwoInterval(d["beta"], d["phi_l"], d["phi_u"])
     show = {"passive": ("state_feedback", np.zeros((1, 4)))}
-    show.update({k: v for k, v in designs.items() if k in ("paper_K1", "ours_of", "ours_sf")})  # stable ones; K, K2 diverge
+    show.update({k: v for k, v in designs.items() if k in ("paper_K1", "ours_of", "ours_sf")})
     for i, (name, (structure, K)) in enumerate(show.items()):
         r = simulate(plant0, _controller(structure, K), jnp.asarray(w), dt=cfg["sim"]["dt"],
                      input_delay=proc, key=jax.random.PRNGKey(7), save_every=1,
@@ -656,26 +782,132 @@ def run(cfg: dict, out_dir, *, progress=None) -> dict:
     ax[1].set_xlabel("time [s]")
     ax[0].legend()
     ax[0].set_title("bump (eq. 35), Bernoulli delay draw, beta = 0.8")
-    out_dir = Path(out_dir)
-    res["figures"].append(common.save_figure(fig, out_dir / "bump_response.png"))
+    name = common.save_figure(fig, Path(out_dir) / "bump_response.png")
     plt.close(fig)
-    res["figures"] += _frequency_figures(fr, out_dir)
-    res["figures"] += _bump_case_figures(plant0, designs, w, cfg, proc, out_dir)
+    return name
+
+
+def _rig_figure(w, cfg, proc, out_dir) -> str:
+    """Body acceleration on the Table-7 rig, sine road ``w`` ``(T, 1)`` [m/s], one Bernoulli
+    delay draw (key 7), passive and every :data:`RIG_GAINS` entry."""
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(7, 3.4))
     for i, (name, (structure, K)) in enumerate({"passive": ("state_feedback", np.zeros((1, 4))),
                                                 **RIG_GAINS}.items()):
-        r = simulate(presets.build(RIG_PRESET), _controller(structure, K),
-                     jnp.asarray(rig_sig["w"]), dt=cfg["sim"]["dt"], input_delay=proc,
-                     delay_rounding="nearest",
+        r = simulate(presets.build(RIG_PRESET), _controller(structure, K), jnp.asarray(w),
+                     dt=cfg["sim"]["dt"], input_delay=proc, delay_rounding="nearest",
                      key=jax.random.PRNGKey(7), save_every=1)
         ax.plot(np.asarray(r.t), np.asarray(r.z)[:, 0], label=name, color=f"C{i}", lw=0.8)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("body acceleration [m/s$^2$]")
     ax.set_title("Table 7 rig, eq. 36 sine road, Bernoulli delay draw (beta = 0.8)")
     ax.legend(fontsize=7)
-    res["figures"].append(common.save_figure(fig, out_dir / "rig_sine.png"))
+    name = common.save_figure(fig, Path(out_dir) / "rig_sine.png")
     plt.close(fig)
+    return name
+
+
+def _figures_stage(cfg, out_dir, road: BumpRoad, designs: Designs,
+                   frequency: FrequencyResponse, rig: Rig) -> Figures:
+    """Bump response, Figs. 4-6 (frequency), Figs. 7-9 (bump per case), the rig's sine road."""
+    import matplotlib
+    matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
+
+    d = cfg["delay"]
+    plant0 = presets.build(PRESET)
+    proc = delays.BernoulliTwoInterval(d["beta"], d["phi_l"], d["phi_u"])
+    figs = [_bump_response_figure(plant0, designs.gains, road.w, cfg, proc, out_dir)]
+    figs += _frequency_figures(frequency.record, out_dir)
+    figs += _bump_case_figures(plant0, designs.gains, road.w, cfg, proc, out_dir)
+    figs.append(_rig_figure(rig.w, cfg, proc, out_dir))
+    return Figures(tuple(figs))
+
+
+def _printed_vs_delay(table: dict) -> dict:
+    """results.json ``findings.printed_gains_vs_fixed_delay``: the fixed delay at which each
+    printed gain comes closest to its Table-5 reduction."""
+    paper_red = {"paper_K": 0.8638, "paper_K1": 0.5731, "paper_K2": 0.4411}  # Table 5 text
+    return {
+        "reduction_vs_passive": table, "paper_reduction_case1": paper_red,
+        "closest_delay": {k: min((abs(v - paper_red[k]), d) for d, v in table[k].items()
+                                 if v is not None)[1] if any(
+                              v is not None for v in table[k].values()) else None
+                          for k in paper_red},
+        "note": "bump (eq. 35), nominal plant, Case 1, fixed input delay; None = diverged"}
+
+
+def _rig_findings(cfg, rig: Rig) -> dict:
+    """results.json ``findings.rig``: stability and RMS reduction of the Table-8 gains."""
+    beta = cfg["delay"]["beta"]
+    return {
+        "plant": RIG_PRESET, "road": "eq. 36, 2 Hz",
+        "stable_fixed_phi_l": {e["name"]: e["verified"]["spectral_radius_fixed_phi_l"] < 1
+                               for e in rig.entries},
+        "stable_fixed_phi_u": {e["name"]: e["verified"]["spectral_radius_fixed_phi_u"] < 1
+                               for e in rig.entries},
+        "mean_square_stable": {e["name"]: e["verified"][f"ms_radius_beta_{beta}"] < 1
+                               for e in rig.entries},
+        "reduction_vs_passive": {k: m.get("reduction_vs_passive")
+                                 for k, m in rig.scenario["metrics"].items() if k != "passive"}}
+
+
+def _results(cfg, road: BumpRoad, designs: Designs, stability: DesignTable,
+             bump_cases: BumpCases, delay_sweep: DelaySweep, frequency: FrequencyResponse,
+             rig: Rig, sampled_plants: SampledPlants, figures: Figures) -> dict:
+    """results.json, keys in their published order."""
+    p0 = dict(presets.PRESETS[PRESET].params)
+    res = common.results_skeleton(NAME, PAPER, quick=cfg["quick"], seed=cfg.get("seed", 0))
+    res["plant"] = {"model": "quarter_car", "params": p0,
+                    "ranges": {k: list(v) for k, v in presets.RANGES[PRESET].items()}}
+    res["designs"] = records.design_entries([*stability.entries, *rig.entries])
+    res["scenarios"] = records.scenario_entries([*bump_cases.scenarios,
+                                                 *delay_sweep.scenarios, rig.scenario,
+                                                 *sampled_plants.scenarios])
+    res["reported"] = REPORTED
+    res["figures"] = list(figures.names)
+    res["findings"] = {
+        "paper_K_unstable_35ms": res["designs"][0]["verified"]["spectral_radius_fixed_phi_l"] > 1,
+        "horizon_and_mass_of_rms": f"{cfg['sim']['horizon']} s from t = 0 (bump at "
+                                   f"{cfg['sim']['bump_start']} s), nominal ms = {p0['ms']} kg, "
+                                   f"mu = {p0['mu']} kg; RMS averaged over delay draws",
+    }
+    res["findings"]["our_design"] = _our_findings(res, designs.ours, designs.provenance, road.w,
+                                                  cfg)
+    res["findings"]["printed_gains_vs_fixed_delay"] = _printed_vs_delay(delay_sweep.table)
+    res["frequency_response"] = frequency.record
+    res["findings"]["rig"] = _rig_findings(cfg, rig)
     return res
+
+
+STAGES = [
+    common.Stage("road", _road_stage),
+    common.Stage("designs", _designs_stage, units=1),
+    common.Stage("stability", _stability_stage, units=1),
+    common.Stage("bump_cases", _bump_cases_stage, units=1),
+    common.Stage("delay_sweep", _delay_sweep_stage),
+    common.Stage("frequency", _frequency_stage),
+    common.Stage("rig", _rig_stage, units=1),
+    common.Stage("sampled_plants", _sampled_plants_stage, units=1),
+    common.Stage("figures", _figures_stage),
+    common.Stage("results", _results, timed=False),
+]
+
+
+def run(cfg: dict, out_dir, *, progress=None, resume=False) -> dict:
+    """Run the seed-001 reproduction (:data:`STAGES`) and return results.json's dict.
+
+    Args:
+        cfg: settings from :func:`default_config` (plus overrides).
+        out_dir: folder for the figures, a solved design cache and the stage checkpoints
+            (``.stages/``).
+        progress: optional ``progress(k=1)``, called :func:`n_units` times in all.
+        resume: reuse the checkpoints of an interrupted run with the same settings.
+
+    The results carry no timings (they never did; the CLI adds ``wall_seconds``).
+    """
+    return common.run_to_results(STAGES, cfg, out_dir, progress=progress, resume=resume,
+                                 timings_key=None)
 
 
 def summary_rows(res: dict) -> list[dict]:
@@ -690,3 +922,162 @@ def summary_rows(res: dict) -> list[dict]:
                                                     m.get("peak_tyre_load_ratio", 0),
                                                     m.get("peak_force_ratio", 0)) <= 1)})
     return rows
+
+
+# ---- refinement case (tune_vs_lmi)
+# Seed 001's case for jaxsusp.experiments.tune_vs_lmi: our certified output-feedback design
+# (Algorithm 1, this module's stored record, re-verified on load) on y = [defl, body_vel,
+# wheel_vel]; training and test batches draw (ms, mu) over the IT-2 ranges, the Table-4 gain
+# perturbation as an actuator effectiveness in [0.6, 1.4] (u = f K y: Delta K = -0.4 K ...
+# 0.4 K, the HE = 0.4 the LMI covers) and one Bernoulli two-interval delay history per sample
+# (beta = 0.8, 35/95 ms).
+
+
+def _refinement_lmi_design(settings):
+    """Our output feedback ``ours_of`` from the design cache (full-mode settings)."""
+    return load_design_cache(default_config(False))["ours_of"]
+
+
+def _refinement_verify(cfg, K, design) -> dict:
+    """At the nominal plant (ms = 320, mu = 40 kg): delay-free eigenvalues, the lifted loop's
+    spectral radius at the fixed delays phi_l, phi_u, the mean-square radius under the
+    Bernoulli process (exact second moment,
+    :func:`jaxsusp.synthesis.nonfragile.ms_spectral_radius`), the continuous delay margin [s]
+    and the delay-free H-inf norm body_acc <- road velocity. The LMI certificate (Theorem 3
+    at the stored point) belongs to the LMI gain; a refined gain would need the same LMIs
+    re-solved with the gain fixed (~10 min): not re-checked."""
+    import math as _math
+
+    import numpy as _np
+
+    from jaxsusp import presets as _presets
+    from jaxsusp.synthesis import analysis as _an
+    from jaxsusp.synthesis import hinf as _hinf
+
+    K = _np.asarray(K, float)
+    qc = default_config(bool(cfg.get("quick", False)))
+    plant = _presets.build(REFINEMENT_CASE.data["preset"])
+    A, B = _np.asarray(plant.A, float), _np.asarray(plant.B_u, float)
+    Kf = _full_gain(REFINEMENT_CASE.data["structure"], K)
+    out = _stability(A, B, Kf, qc, with_ms=True)
+    stable = _an.is_hurwitz(A + B @ Kf)
+    out["delay_margin"] = float(_an.delay_margin(A, B, Kf)) if stable else 0.0
+    out["delay_independent_stable"] = bool(_np.isinf(out["delay_margin"]))
+    Acl, Bcl, Ccl, Dcl = _hinf.closed_loop(plant, Kf, outputs=["body_acc"])
+    out["hinf_norm"] = float(_an.hinf_norm(Acl, Bcl, Ccl, Dcl)) if stable else _math.inf
+    is_lmi = _np.array_equal(_np.asarray(design.gain, float), K)
+    out["certified_gamma"] = float(design.certified["hinf_gamma"])
+    out["certified_gamma_holds"] = True if is_lmi else None
+    out["note"] = ("nominal ms = 320 kg, mu = 40 kg; ms_radius_* under the Bernoulli delay "
+                   "(beta as named, phi_l = 35 ms, phi_u = 95 ms); hinf_norm delay-free. " +
+                   ("Certificate: every Theorem-3 LMI block re-verified at the stored point."
+                    if is_lmi else "Certificate not re-checked for this gain (the Theorem-3 "
+                    "LMIs with the gain fixed are a ~10 min solve); null, not false."))
+    return out
+
+
+def _refinement_delay_process():
+    """The case's Bernoulli two-interval network delay (:mod:`jaxsusp.delays`)."""
+    from jaxsusp import delays as _delays
+
+    d = REFINEMENT_CASE.data["delay_process"]
+    return _delays.BernoulliTwoInterval(d["beta"], d["phi_l"], d["phi_u"],
+                                        d["update_every_steps"])
+
+
+def _refinement_batch(key, cfg, which, n, dt, horizon):
+    """The bump + ISO road batch over (ms, mu, effectiveness), then one network-delay
+    history per sample (key ``fold_in(key, 2)``)."""
+    import jax as _jax
+
+    from jaxsusp import tune as _tune
+    from jaxsusp.experiments import refinement_case as _rc
+
+    b = _rc.bump_road_batch(key, REFINEMENT_CASE.data, cfg, which, n, dt, horizon)
+    return _tune.with_delay_history(b, _refinement_delay_process(), _jax.random.fold_in(key, 2))
+
+
+def _refinement_describe_batch(cfg, which) -> dict:
+    """The batch's description (sampling table, effectiveness role, delay process)."""
+    from jaxsusp.experiments import refinement_case as _rc
+
+    d = REFINEMENT_CASE.data
+    n, dt, horizon = _rc.split_size(cfg, which)
+    sc, wts = _rc.scenario_mix(d, cfg, which)
+    return {"n": n, "horizon": horizon, "dt": dt,
+            "sampling": {k: {"dist": "uniform", "range": list(v)}
+                         for k, v in d["sampling"].items()},
+            "effectiveness_role": "u_applied = f u_cmd, u_cmd = K y: the Table-4 gain "
+                                  "perturbation Delta K = (f - 1) K",
+            "delay_process": {**d["delay_process"], "rounding": "nearest step",
+                              "draw": "one history per sample, jaxsusp.delays."
+                                      "BernoulliTwoInterval.offsets with key "
+                                      "fold_in(batch key, 2)"},
+            "scenario_mix": [dict(s.describe(), share=w) for s, w in zip(sc, wts)],
+            "rng": _rc.rng_text(d["seed_id"], which, "tune.make_batch")}
+
+
+def _refinement_bump_under_delay(cfg, ctrls) -> list[dict]:
+    """The Table-5 scenario as this module runs it: the paper's bump on the nominal plant,
+    averaged over Bernoulli delay draws (``_mc_metrics``), Case 1, for every controller of
+    ``ctrls`` (name -> controller; ``passive`` first)."""
+    import jax as _jax
+    import numpy as _np
+
+    from jaxsusp import presets as _presets
+
+    preset = REFINEMENT_CASE.data["preset"]
+    qc = default_config(bool(cfg.get("quick", False)))
+    _, w, desc = _bump(qc)
+    plant0 = _presets.build(preset)
+    d = qc["delay"]
+    key = _jax.random.PRNGKey(int(cfg.get("seed", 0)))
+    mets = {nm: _mc_metrics(plant0, c, w, qc, _jax.random.fold_in(key, i), d["beta"],
+                            (int(qc["mc"]["n_delay"]),))
+            for i, (nm, c) in enumerate(ctrls.items())}
+    p = mets["passive"]["rms_body_acc"]
+    for m in mets.values():
+        r = m["rms_body_acc"]
+        m["reduction_vs_passive"] = 1 - r / p if _np.isfinite(r) else None
+    return [{"name": "paper_bump_bernoulli_delay", "disturbance": desc, "dt": qc["sim"]["dt"],
+             "horizon": qc["sim"]["horizon"],
+             "plant_params": dict(_presets.PRESETS[preset].params),
+             "delay": {"kind": "bernoulli_two_interval", "seconds": [0.0, d["phi_u"]],
+                       "beta": d["beta"], "phi_l": d["phi_l"], "phi_u": d["phi_u"],
+                       "realisations": int(qc["mc"]["n_delay"]),
+                       "key": "jax.random.fold_in(PRNGKey(seed), design index)"},
+             "u_max": None, "actuator_effectiveness": 1.0, "metrics": mets}]
+
+
+def _refinement_case():
+    from jaxsusp.experiments.refinement_case import RefinementCase
+
+    return RefinementCase(
+        name="quarter_it2_nonfragile",
+        data={"seed_id": "001", "preset": "quarter_it2_nonfragile", "lmi": "ours_of",
+              "paper": "Non-fragile robust output feedback control of uncertain active "
+                       "suspension systems with stochastic network-induced delay (IT-2 "
+                       "fuzzy), seed 001",
+              "structure": "output_feedback", "rows": [0, 1, 3],
+              "measured": [1, 4, 5],  # output names of the rows' states: defl, body_vel, wheel_vel
+              # the certified gain is small (|K| ~ 100): steps relative to it need a larger
+              # rate to reach skyhook-sized gains within the step budget
+              "opt": {"lr": 0.3, "margin": 0.05},
+              "sampling": {"ms": [256.0, 384.0], "mu": [35.0, 45.0],
+                           "effectiveness": [0.6, 1.4]},
+              "delay_process": {"kind": "bernoulli_two_interval", "beta": 0.8,
+                                "phi_l": 0.035, "phi_u": 0.095, "update_every_steps": 1},
+              "bump": {"height": [0.03, 0.05], "length": 3.0, "speed": [10.0, 15.0]},
+              # class C above ~12 m/s lifts the tyre load past its bound even for passive
+              # (wheel hop)
+              "roads": [["B", [10.0, 25.0]], ["C", [5.0, 8.0]]],
+              "weights": {"body_acc": 1.0},
+              "constraints": ["defl", "tyre_load", "force"],
+              "paper_bump": "quarter_it2_nonfragile"},
+        lmi_design=_refinement_lmi_design, verify=_refinement_verify,
+        make_batch=_refinement_batch, describe_batch=_refinement_describe_batch,
+        extra_scenarios=_refinement_bump_under_delay)
+
+
+REFINEMENT_CASE = _refinement_case()
+"""Seed 001's :class:`jaxsusp.experiments.refinement_case.RefinementCase`."""

@@ -12,11 +12,12 @@ import math
 import re
 from pathlib import Path
 
-_CERT_KEYS = ("hinf_gamma", "gamma", "gamma2", "cost_bound", "guaranteed_cost", "tau_bar", "rho",
-              "actuator_effectiveness", "vx")
-_VER_KEYS = ("hinf_norm", "delayed_hinf_norm", "hinf_norm_max", "max_hinf_norm",
-             "max_analysed_norm", "delay_margin", "max_lmi_eig", "max_cost_ratio_delayed",
-             "bound_holds", "hinf_below_certified")
+from jaxsusp.experiments.records import CERTIFIED_KEYS, VERIFIED_KEYS, DesignRecord
+
+# the canonical quantities (one key each, docs/results.md) come first in a cell, then the
+# design's other scalar keys fill it up
+CERTIFIED_SHOWN = tuple(CERTIFIED_KEYS)
+VERIFIED_SHOWN = tuple(VERIFIED_KEYS)
 
 
 def fmt(v) -> str:
@@ -67,11 +68,13 @@ def design_rows(results: dict[str, dict]) -> list[list]:
     for name, res in results.items():
         for case, r in _cases(res):
             reported = r.get("reported") or {}
-            for d in r.get("designs") or []:
+            for d in map(DesignRecord.from_json, r.get("designs") or []):
+                cert, ver = d.get("certified"), d.get("verified")
                 rows.append([f"{name}{'/' + case if case else ''}", d.get("name", "?"),
-                             d.get("structure", "-"), _pick(d.get("certified"), _CERT_KEYS),
-                             _pick(d.get("verified"), _VER_KEYS),
-                             _pick(reported.get(d.get("name")), _CERT_KEYS)])
+                             d.get("structure", "-"),
+                             _pick(cert if isinstance(cert, dict) else None, CERTIFIED_SHOWN),
+                             _pick(ver if isinstance(ver, dict) else None, VERIFIED_SHOWN),
+                             _pick(reported.get(d.get("name")), CERTIFIED_SHOWN)])
     return rows
 
 

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxsusp.experiments import common, config
+from jaxsusp.experiments import common, config, records
 from jaxsusp.experiments.config import ConfigError, Key, S, Spec
 
 NAME = "sweep"
@@ -246,17 +246,20 @@ def load(path: str | Path, *, quick: bool = False) -> Study:
         raise StudyError(f"{path.name}: {e}") from None
 
 
-def _load(path, raw, quick, mc, presets) -> Study:
+def _sections(raw: dict) -> dict[str, dict]:
+    """Every section of the study (``{}`` where absent); an unknown one raises."""
     for sec in raw:
         if sec not in SECTIONS:
             near = difflib.get_close_matches(sec, SECTIONS, n=1, cutoff=0.6)
             hint = f"; did you mean [{near[0]}]?" if near else ""
             raise StudyError(f"[{sec}]: unknown section{hint} valid: "
                              f"{', '.join(f'[{s}]' for s in SECTIONS)}")
-    sec = {s: _table(f"[{s}]", raw.get(s, {})) for s in SECTIONS}
+    return {s: _table(f"[{s}]", raw.get(s, {})) for s in SECTIONS}
 
-    # [run] first: the horizon and step bound the delays and road events
-    runt = sec["run"]
+
+def _load_run(runt: dict, path: Path) -> dict:
+    """``[run]``: sizes, seed, horizon and step [s], dtype, checkpoint (a relative
+    directory is taken from the study file's folder)."""
     _keys("[run]", runt, _RUN_DEFAULTS)
     run = dict(_RUN_DEFAULTS)
     for k in ("n", "chunk", "seed"):
@@ -281,9 +284,12 @@ def _load(path, raw, quick, mc, presets) -> Study:
         raise StudyError(f"[run].dt = {dt:g} s gives {horizon / dt:.3g} steps over [run].horizon "
                          f"= {horizon:g} s; allowed (0, {horizon / MIN_STEPS:g}] s (at least "
                          f"{MIN_STEPS} steps)")
+    return run
 
-    # [plant]
-    pt = sec["plant"]
+
+def _load_model(pt: dict, presets) -> tuple[str, str | None, list[str], list[str], dict]:
+    """``[plant]``: ``(model, preset or None, parameter names, required names, fixed
+    parameters)`` (a preset's own values, then the section's)."""
     if "model" not in pt:
         raise StudyError(f"[plant].model is missing; give a constructor "
                          f"({', '.join(CONSTRUCTORS)}) or a preset ({', '.join(_presets())})")
@@ -306,9 +312,38 @@ def _load(path, raw, quick, mc, presets) -> Study:
         if k not in names:
             raise _unknown("[plant]", k, names)
         fixed[k] = _number(f"[plant].{k}", v, _param_spec(k))
+    return model, preset, names, required, fixed
 
-    # [sample]
-    st = sec["sample"]
+
+def _load_distribution(where: str, k: str, d, mc):
+    """One ``[sample]`` entry: ``(distribution, its nominal value)``."""
+    if not isinstance(d, dict) or len(d) != 1:
+        raise StudyError(f"{where} must be one distribution, {{uniform = [lo, hi]}}, "
+                         f"{{normal = [mean, std]}} or {{values = [...]}}, got {_show(d)}")
+    (kind, arg), = d.items()
+    if kind not in DISTRIBUTIONS:
+        raise _unknown(where, kind, DISTRIBUTIONS)
+    ps = _param_spec(k)
+    unit = f" {ps.unit}" if ps and ps.unit else ""
+    if kind == "uniform":
+        lo, hi = _pair(f"{where}.uniform", arg, ps)
+        return mc.Uniform(lo, hi), 0.5 * (lo + hi)
+    if kind == "normal":
+        if not isinstance(arg, list) or len(arg) != 2:
+            raise StudyError(f"{where}.normal must be [mean, std]{unit}, got {_show(arg)}")
+        mean = _number(f"{where}.normal[0]", arg[0], ps)
+        std = _number(f"{where}.normal[1]", arg[1], S("(0, 1e9]", ps.unit if ps else "",
+                                                      "standard deviation"))
+        return mc.Normal(mean, std), mean
+    if not isinstance(arg, list) or not arg:
+        raise StudyError(f"{where}.values must be a non-empty list of numbers{unit}, "
+                         f"got {_show(arg)}")
+    vals = [_number(f"{where}.values[{i}]", x, ps) for i, x in enumerate(arg)]
+    return mc.Grid(vals), float(np.mean(vals))
+
+
+def _load_sample(st: dict, pt: dict, names: list[str], mc) -> tuple[dict, dict, dict]:
+    """``[sample]``: ``(sampled as written, distributions, nominal values)`` by name."""
     sampled, spec, nominal_s = {}, {}, {}
     for k, d in st.items():
         where = f"[sample].{k}"
@@ -317,61 +352,25 @@ def _load(path, raw, quick, mc, presets) -> Study:
         if k in pt:
             raise StudyError(f"{where}: also fixed in [plant] ({k} = {_show(pt[k])}); give a "
                              f"parameter in one of the two sections")
-        if not isinstance(d, dict) or len(d) != 1:
-            raise StudyError(f"{where} must be one distribution, {{uniform = [lo, hi]}}, "
-                             f"{{normal = [mean, std]}} or {{values = [...]}}, got {_show(d)}")
-        (kind, arg), = d.items()
-        if kind not in DISTRIBUTIONS:
-            raise _unknown(where, kind, DISTRIBUTIONS)
-        ps = _param_spec(k)
-        unit = f" {ps.unit}" if ps and ps.unit else ""
-        if kind == "uniform":
-            lo, hi = _pair(f"{where}.uniform", arg, ps)
-            spec[k], nominal_s[k] = mc.Uniform(lo, hi), 0.5 * (lo + hi)
-        elif kind == "normal":
-            if not isinstance(arg, list) or len(arg) != 2:
-                raise StudyError(f"{where}.normal must be [mean, std]{unit}, got {_show(arg)}")
-            mean = _number(f"{where}.normal[0]", arg[0], ps)
-            std = _number(f"{where}.normal[1]", arg[1], S("(0, 1e9]", ps.unit if ps else "",
-                                                          "standard deviation"))
-            spec[k], nominal_s[k] = mc.Normal(mean, std), mean
-        else:
-            if not isinstance(arg, list) or not arg:
-                raise StudyError(f"{where}.values must be a non-empty list of numbers{unit}, "
-                                 f"got {_show(arg)}")
-            vals = [_number(f"{where}.values[{i}]", x, ps) for i, x in enumerate(arg)]
-            spec[k], nominal_s[k] = mc.Grid(vals), float(np.mean(vals))
-        sampled[k] = {kind: arg}
-    missing = [r for r in required if r not in fixed and r not in sampled]
-    if missing:
-        raise StudyError(f"[plant]: {model} needs {', '.join(missing)} (in [plant] or "
-                         f"[sample]); its parameters: {', '.join(names)}")
-    nominal = {**fixed, **nominal_s}
-    try:
-        plant0 = build_plant(model, fixed, nominal_s)
-    except (ValueError, TypeError, KeyError) as e:
-        raise StudyError(f"[plant] (nominal {model}): {_first_line(e)}") from None
+        spec[k], nominal_s[k] = _load_distribution(where, k, d, mc)
+        sampled[k] = dict(d)  # {kind: arg}
+    return sampled, spec, nominal_s
 
-    # [constraints]
-    ct = sec["constraints"]
+
+def _load_constraints(ct: dict, plant0) -> tuple[dict, Any]:
+    """``[constraints]``: ``(bounds by output, the nominal plant with them)``."""
     constraints = {}
     for k, v in ct.items():
         if k not in plant0.output_names:
             raise _unknown("[constraints]", k, plant0.output_names)
         constraints[k] = _number(f"[constraints].{k}", v, S("(0, 1e9]", _output_unit(k),
                                                             f"bound of |{k}|"))
-    plant0 = _with_bounds(plant0, constraints)
+    return constraints, _with_bounds(plant0, constraints)
 
-    # [delay]
-    delay = _load_delay(sec["delay"], run, spec, mc)
 
-    # [road] (the half car's rear wheel meets the bump (a + b) / v later)
-    road = _load_road(sec["road"], run, model, nominal, spec)
-
-    # [controller]
-    controller = _load_controller(sec["controller"], plant0)
-
-    # grid size, then quick mode
+def _sizes(run: dict, spec: dict, road: dict, delay: dict, quick: bool, mc) -> dict:
+    """Check ``[run].n`` against the values grid and apply quick mode to ``run`` (in
+    place); returns the full-size ``{"n", "horizon"}``."""
     grid = math.prod(len(d.values) for d in spec.values() if isinstance(d, mc.Grid))
     if run["n"] % grid:
         raise StudyError(f"[run].n = {run['n']} must be a multiple of {grid}, the size of the "
@@ -382,8 +381,12 @@ def _load(path, raw, quick, mc, presets) -> Study:
         last = max(road["last_event_s"], delay["max_seconds"])
         run["horizon"] = min(run["horizon"], max(QUICK_HORIZON, last + QUICK_TAIL))
     run["chunk"] = min(run["chunk"], run["n"])
+    return full_run
 
-    # the draws (cheap; before any simulation): a normal can leave the physical range
+
+def _draw(run: dict, spec: dict, sampled: dict, mc) -> dict:
+    """The sampled parameters ``(n,)`` each (cheap; before any simulation): a normal can
+    leave the physical range, which raises."""
     try:
         drawn = mc.sample(run["seed"], spec, run["n"], dtype=run["dtype"]) if spec else {}
     except (ValueError, TypeError) as e:
@@ -401,15 +404,48 @@ def _load(path, raw, quick, mc, presets) -> Study:
                     f"[sample].{k}.{kind} = {_show(sampled[k][kind])} draws {k} = {bad[0]:g} "
                     f"{ps.unit} ({len(bad)} of {run['n']} samples), outside the allowed range "
                     f"{ps.range} {ps.unit}; narrow the distribution")
-    if model == "half_car" and road["kind"] == "bump":
-        lag = (np.asarray(params.get("a", nominal["a"])) + np.asarray(params.get("b", nominal["b"]))
-               ) / road["speed"]
-        rear = road["start"] + float(np.max(lag))
-        if rear >= run["horizon"]:
-            raise StudyError(f"[road].start = {road['start']:g} s: the rear wheel meets the bump "
-                             f"at {rear:g} s ((a + b) / speed later), after the end of the record; "
-                             f"allowed start < {run['horizon'] - float(np.max(lag)):g} s "
-                             f"([run].horizon = {run['horizon']:g} s)")
+    return params
+
+
+def _check_rear_bump(model: str, road: dict, params: dict, nominal: dict, run: dict) -> None:
+    """The half car's rear wheel meets the bump ``(a + b) / speed`` later: within the
+    record for every sample."""
+    if not (model == "half_car" and road["kind"] == "bump"):
+        return
+    lag = (np.asarray(params.get("a", nominal["a"])) + np.asarray(params.get("b", nominal["b"]))
+           ) / road["speed"]
+    rear = road["start"] + float(np.max(lag))
+    if rear >= run["horizon"]:
+        raise StudyError(f"[road].start = {road['start']:g} s: the rear wheel meets the bump "
+                         f"at {rear:g} s ((a + b) / speed later), after the end of the record; "
+                         f"allowed start < {run['horizon'] - float(np.max(lag)):g} s "
+                         f"([run].horizon = {run['horizon']:g} s)")
+
+
+def _load(path, raw, quick, mc, presets) -> Study:
+    """The checked :class:`Study` of the parsed TOML ``raw`` (sections in the order their
+    checks need: [run] bounds the delays and road events)."""
+    sec = _sections(raw)
+    run = _load_run(sec["run"], path)
+    pt = sec["plant"]
+    model, preset, names, required, fixed = _load_model(pt, presets)
+    sampled, spec, nominal_s = _load_sample(sec["sample"], pt, names, mc)
+    missing = [r for r in required if r not in fixed and r not in sampled]
+    if missing:
+        raise StudyError(f"[plant]: {model} needs {', '.join(missing)} (in [plant] or "
+                         f"[sample]); its parameters: {', '.join(names)}")
+    nominal = {**fixed, **nominal_s}
+    try:
+        plant0 = build_plant(model, fixed, nominal_s)
+    except (ValueError, TypeError, KeyError) as e:
+        raise StudyError(f"[plant] (nominal {model}): {_first_line(e)}") from None
+    constraints, plant0 = _load_constraints(sec["constraints"], plant0)
+    delay = _load_delay(sec["delay"], run, spec, mc)
+    road = _load_road(sec["road"], run, model, nominal, spec)
+    controller = _load_controller(sec["controller"], plant0)
+    full_run = _sizes(run, spec, road, delay, quick, mc)
+    params = _draw(run, spec, sampled, mc)
+    _check_rear_bump(model, road, params, nominal, run)
     return Study(path=path, quick=quick, raw=raw, model=model, preset=preset, fixed=fixed,
                  sampled=sampled, spec=spec, nominal=nominal, params=params, plant=plant0,
                  constraints=constraints, delay=delay, road=road, controller=controller,
@@ -736,8 +772,7 @@ def _design(study: Study) -> tuple[dict, Any]:
 
     c, plant = study.controller, study.plant
     if c["kind"] == "passive":
-        return {"name": "passive", "structure": "passive", "gain": None, "rule_gains": None,
-                "certified": {}, "verified": {}, "solver": None}, None
+        return records.passive_design().to_json(), None
     if c["kind"] == "gain":
         K = np.asarray(c["gain"], float)
         entry = {"name": c["name"], "structure": "state_feedback", "gain": K.tolist(),
@@ -782,7 +817,7 @@ def _design(study: Study) -> tuple[dict, Any]:
             float(peak) <= entry["certified"]["hinf_gamma"] * (1 + 1e-6))
         ver["max_lmi_eig"] = d.certificate.max_lmi_eig
     entry["verified"] = ver
-    return entry, K
+    return records.DesignRecord.of(entry).to_json(), K
 
 
 _STATS = ("mean", "p5", "p50", "p95")
@@ -811,50 +846,35 @@ def _save_every(n_steps: int) -> int:
     return next(d for d in range(target, 0, -1) if n_steps % d == 0)
 
 
-def run(study: Study, out_dir: str | Path, *, progress: bool = True) -> dict:
-    """Design, sweep, write ``results.json``, ``summary.md`` and the figures; return the
-    results dict. ``out_dir`` must have been checked (:func:`common.check_out_dir`)."""
-    from jaxsusp.experiments import schema
-    from jaxsusp import metrics, montecarlo
+def _sweep_samples(study: Study, fn, out_dir: Path, progress: bool) -> dict:
+    """:func:`jaxsusp.montecarlo.run` of ``fn(params, keys) -> metrics`` over the study's
+    samples, chunked and checkpointed as ``[run]`` says; per-sample arrays ``(n,)``."""
+    from jaxsusp import montecarlo
 
-    t0 = time.perf_counter()
-    out_dir = Path(out_dir)
     runc = study.run
-    entry, gain = _design(study)
-    t_design = time.perf_counter() - t0
-    sim = make_simulator(study, gain)
-
-    def fn(p, keys):
-        return metrics.summary(sim(p, keys))
-
     ck = runc["checkpoint"]
     ck_dir = None if ck is False else (out_dir / "checkpoint" if ck is True else Path(ck))
     tag = hashlib.sha256(json.dumps(common.to_jsonable(study.describe()["effective"]),
                                     sort_keys=True, default=str).encode()).hexdigest()
-    params = mc_params(study)
-    t1 = time.perf_counter()
     try:
-        out = montecarlo.run(fn, params, chunk_size=runc["chunk"], key=_run_key(runc["seed"]),
-                             progress=progress, checkpoint_dir=ck_dir, tag=tag)
+        return montecarlo.run(fn, mc_params(study), chunk_size=runc["chunk"],
+                              key=_run_key(runc["seed"]), progress=progress,
+                              checkpoint_dir=ck_dir, tag=tag)
     except montecarlo.CheckpointMismatchError as e:
         raise StudyError(f"{study.path.name}: [run].checkpoint = {str(ck_dir)!r} holds another "
                          f"run ({_first_line(e).split(' | ')[0]}); delete it or choose another "
                          f"directory") from None
-    t_sweep = time.perf_counter() - t1
-    stats = montecarlo.summarize(out)
-    ratios = montecarlo.peak_ratios(out)
-    cstats = montecarlo.constraint_stats({**ratios, "diverged": out["diverged"],
-                                          "unstable": out["unstable"]}) if ratios else None
-    failed = np.asarray(out["unstable"], bool) | np.asarray(out["diverged"], bool)
-    ok = ~failed
-    names = [k for k in _stat_metrics(study.plant) if k in out]
-    main = main_metric(study.plant)
 
-    def sample_params(i):
-        return {k: float(v[i]) for k, v in study.params.items()}
 
+def _sample_params(study: Study, i: int) -> dict:
+    return {k: float(v[i]) for k, v in study.params.items()}
+
+
+def _metric_stats(study: Study, out: dict, stats: dict, ok: np.ndarray) -> tuple[dict, dict]:
+    """``(flat, per_metric)``: the scalar metrics of ``results.json`` (mean, percentiles and
+    worst of each metric, failures) and each metric's full statistics with its worst sample."""
     flat, per_metric = {}, {}
-    for k in names:
+    for k in (k for k in _stat_metrics(study.plant) if k in out):
         s = stats["metrics"][k]
         iw = _worst(np.asarray(out[k], float), ok)
         for st in _STATS:
@@ -863,51 +883,65 @@ def run(study: Study, out_dir: str | Path, *, progress: bool = True) -> dict:
         per_metric[k] = {**{st: s[st] for st in _STATS}, "std": s["std"], "worst": s["max"],
                          "min": s["min"], "n_used": s["n_used"], "n_nonfinite": s["n_nonfinite"],
                          "worst_sample": iw,
-                         "worst_params": None if iw is None else sample_params(iw)}
+                         "worst_params": None if iw is None else _sample_params(study, iw)}
     flat["failure_fraction"] = stats["failure_rate"]
     flat["n_failed"] = stats["n_failed"]
     flat["n"] = stats["n"]
+    return flat, per_metric
+
+
+def _violations(study: Study, cstats: dict | None, flat: dict) -> dict:
+    """Per constrained output: bound, unit, violation fraction and worst peak ratio; adds
+    ``fraction_satisfied`` and ``violation_fraction_<output>`` to ``flat``."""
     violations = {}
-    if cstats is not None:
-        flat["fraction_satisfied"] = cstats["fraction_satisfied"]
-        for k, v in cstats["per_constraint"].items():
-            o = k[len("peak_"):-len("_ratio")]
-            violations[o] = {"bound": float(np.asarray(study.plant.bounds)[
-                study.plant.output_names.index(o)]), "unit": _output_unit(o),
-                "violation_fraction": 1.0 - v["fraction_satisfied"],
-                "worst_ratio": v["worst_ratio"]}
-            flat[f"violation_fraction_{o}"] = 1.0 - v["fraction_satisfied"]
+    if cstats is None:
+        return violations
+    flat["fraction_satisfied"] = cstats["fraction_satisfied"]
+    bounds = np.asarray(study.plant.bounds)
+    for k, v in cstats["per_constraint"].items():
+        o = k[len("peak_"):-len("_ratio")]
+        violations[o] = {"bound": float(bounds[study.plant.output_names.index(o)]),
+                         "unit": _output_unit(o),
+                         "violation_fraction": 1.0 - v["fraction_satisfied"],
+                         "worst_ratio": v["worst_ratio"]}
+        flat[f"violation_fraction_{o}"] = 1.0 - v["fraction_satisfied"]
+    return violations
 
-    # the worst finite sample, re-simulated alone with its trajectory
-    figures, replay = [], None
-    iw = per_metric.get(main, {}).get("worst_sample")
-    figures.append(_histogram(study, out, ok, main, out_dir))
-    if iw is not None:
-        n_steps = int(round(runc["horizon"] / runc["dt"]))
-        se = _save_every(n_steps)
-        keys = montecarlo.sample_keys(_run_key(runc["seed"]), iw, 1)
-        res1 = sim({k: v[iw:iw + 1] for k, v in params.items()}, keys, save_every=se)
-        again = float(np.asarray(metrics.summary(res1)[main])[0])
-        replay = {"sample": iw, "params": sample_params(iw), main: again,
-                  "sweep_value": float(out[main][iw]),
-                  "rel_diff": abs(again - float(out[main][iw])) / max(abs(again), 1e-300),
-                  "save_every": se}
-        figures.append(_worst_figure(study, res1, iw, main, out_dir))
 
-    res = common.results_skeleton(NAME, f"user study {study.path.name}", quick=study.quick,
-                                  seed=runc["seed"])
-    res["study"] = study.describe()
-    res["plant"] = {"model": study.model, "preset": study.preset,
-                    "params": {k: float(v) for k, v in study.nominal.items()},
-                    "fixed": {k: float(v) for k, v in study.fixed.items()},
-                    "sampled": list(study.sampled),
-                    "state_names": list(study.plant.state_names),
-                    "input_names": list(study.plant.input_names),
-                    "output_names": list(study.plant.output_names),
-                    "bounds": np.asarray(study.plant.bounds).tolist(),
-                    "constraint_overrides": dict(study.constraints)}
-    res["designs"] = [entry]
-    res["scenarios"] = [{
+def _replay_worst(study: Study, sim, out: dict, iw: int, main: str, out_dir: Path):
+    """The worst finite sample ``iw``, re-simulated alone with its trajectory: ``(replay
+    record, figure file name)``."""
+    from jaxsusp import metrics, montecarlo
+
+    runc = study.run
+    se = _save_every(int(round(runc["horizon"] / runc["dt"])))
+    keys = montecarlo.sample_keys(_run_key(runc["seed"]), iw, 1)
+    res1 = sim({k: v[iw:iw + 1] for k, v in mc_params(study).items()}, keys, save_every=se)
+    again = float(np.asarray(metrics.summary(res1)[main])[0])
+    replay = {"sample": iw, "params": _sample_params(study, iw), main: again,
+              "sweep_value": float(out[main][iw]),
+              "rel_diff": abs(again - float(out[main][iw])) / max(abs(again), 1e-300),
+              "save_every": se}
+    return replay, _worst_figure(study, res1, iw, main, out_dir)
+
+
+def _plant_entry(study: Study) -> dict:
+    return {"model": study.model, "preset": study.preset,
+            "params": {k: float(v) for k, v in study.nominal.items()},
+            "fixed": {k: float(v) for k, v in study.fixed.items()},
+            "sampled": list(study.sampled),
+            "state_names": list(study.plant.state_names),
+            "input_names": list(study.plant.input_names),
+            "output_names": list(study.plant.output_names),
+            "bounds": np.asarray(study.plant.bounds).tolist(),
+            "constraint_overrides": dict(study.constraints)}
+
+
+def _scenario(study: Study, name: str, flat, stats, failed, per_metric, cstats, violations,
+              replay) -> dict:
+    """The one ``scenarios[]`` entry, ``monte_carlo``, of design ``name``."""
+    runc = study.run
+    return {
         "name": "monte_carlo",
         "disturbance": _road_desc(study),
         "dt": runc["dt"], "horizon": runc["horizon"], "n": runc["n"], "seed": runc["seed"],
@@ -921,7 +955,7 @@ def run(study: Study, out_dir: str | Path, *, progress: bool = True) -> dict:
         "randomness": "params = montecarlo.sample(seed, distributions, n); sample i key "
                       "k_i = montecarlo.sample_keys(fold_in(key(seed), 1), i, 1)[0]; ISO road "
                       "from fold_in(k_i, 0), Bernoulli delay history from fold_in(k_i, 1)",
-        "metrics": {entry["name"]: flat},
+        "metrics": {name: flat},
         "statistics": {"n": stats["n"], "n_failed": stats["n_failed"],
                        "n_diverged": stats["n_diverged"], "n_unstable": stats["n_unstable"],
                        "failure_fraction": stats["failure_rate"],
@@ -934,7 +968,56 @@ def run(study: Study, out_dir: str | Path, *, progress: bool = True) -> dict:
             "per_output": violations,
             "note": "a failed (unstable) sample counts as violating every constraint"},
         "worst_replay": replay,
-    }]
+    }
+
+
+def _write(res: dict, out_dir: Path) -> None:
+    """``results.json`` (with any schema problems recorded in it) and ``summary.md``."""
+    from jaxsusp.atomic import write_atomic
+    from jaxsusp.experiments import schema
+
+    problems = schema.validate(res, out_dir)
+    if problems:  # recorded, never hidden: the file says what is wrong with it
+        res["schema_problems"] = problems
+    common.write_json_atomic(out_dir / "results.json", res)
+    md = summary_markdown(res)
+    write_atomic(out_dir / "summary.md", lambda f: f.write(md))
+
+
+def run(study: Study, out_dir: str | Path, *, progress: bool = True) -> dict:
+    """Design, sweep, write ``results.json``, ``summary.md`` and the figures; return the
+    results dict. ``out_dir`` must have been checked (:func:`common.check_out_dir`)."""
+    from jaxsusp import metrics, montecarlo
+
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    entry, gain = _design(study)
+    t_design = time.perf_counter() - t0
+    sim = make_simulator(study, gain)
+    t1 = time.perf_counter()
+    out = _sweep_samples(study, lambda p, keys: metrics.summary(sim(p, keys)), out_dir,
+                         progress)
+    t_sweep = time.perf_counter() - t1
+    stats = montecarlo.summarize(out)
+    ratios = montecarlo.peak_ratios(out)
+    cstats = montecarlo.constraint_stats({**ratios, "diverged": out["diverged"],
+                                          "unstable": out["unstable"]}) if ratios else None
+    failed = np.asarray(out["unstable"], bool) | np.asarray(out["diverged"], bool)
+    main = main_metric(study.plant)
+    flat, per_metric = _metric_stats(study, out, stats, ~failed)
+    violations = _violations(study, cstats, flat)
+    figures, replay = [_histogram(study, out, ~failed, main, out_dir)], None
+    iw = per_metric.get(main, {}).get("worst_sample")
+    if iw is not None:
+        replay, fig = _replay_worst(study, sim, out, iw, main, out_dir)
+        figures.append(fig)
+    res = common.results_skeleton(NAME, f"user study {study.path.name}", quick=study.quick,
+                                  seed=study.run["seed"])
+    res["study"] = study.describe()
+    res["plant"] = _plant_entry(study)
+    res["designs"] = records.design_entries([entry])
+    res["scenarios"] = records.scenario_entries([_scenario(
+        study, entry["name"], flat, stats, failed, per_metric, cstats, violations, replay)])
     res["reported"] = {f"{main}_mean": flat.get(f"{main}_mean"),
                        "failure_fraction": stats["failure_rate"],
                        "fraction_satisfied": flat.get("fraction_satisfied")}
@@ -942,14 +1025,7 @@ def run(study: Study, out_dir: str | Path, *, progress: bool = True) -> dict:
     res["timings"] = {"design_s": t_design, "sweep_s": t_sweep,
                       "total_s": time.perf_counter() - t0}
     res["wall_seconds"] = time.perf_counter() - t0
-    problems = schema.validate(res, out_dir)
-    if problems:  # recorded, never hidden: the file says what is wrong with it
-        res["schema_problems"] = problems
-    common.write_json_atomic(out_dir / "results.json", res)
-    md = summary_markdown(res)
-    from jaxsusp.atomic import write_atomic
-
-    write_atomic(out_dir / "summary.md", lambda f: f.write(md))
+    _write(res, out_dir)
     return res
 
 

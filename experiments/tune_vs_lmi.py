@@ -1,6 +1,8 @@
 """Gradient refinement of the LMI designs (issue 9) and a held-out comparison.
 
-For each seed with an LMI state-feedback design (``cfg["seeds"]``, experiment ids):
+For each seed with an LMI state-feedback design (``cfg["seeds"]``, experiment ids), read
+from the seed module's ``REFINEMENT_CASE`` (:mod:`jaxsusp.experiments.refinement_case`;
+the modules are :data:`CASE_MODULES`):
 
 1. the LMI design, straight from the synthesis module (cached within the run):
    seed 002 ``jaxsusp.synthesis.hinf.hinf_state_feedback`` on ``iwm_shao2016`` (Corollary 3, all four
@@ -30,7 +32,7 @@ paper's disturbance up to the envelope's largest height. Its worst cases join th
 batch as constraint-only samples (:func:`training_batches`), every reported scenario is
 flagged ``in_envelope`` with its reason, and a refined gain that still breaks, on the
 in-envelope reported scenario, a bound its LMI start keeps is backtracked towards the LMI
-gain (:func:`_fallback`). Held-out statistics are also split by disturbance family and
+gain (:func:`fallback`). Held-out statistics are also split by disturbance family and
 speed band (:func:`by_family`, figure ``tune_<id>_by_family.png``).
 
 ``results.json``: ``cases`` holds one entry per seed shaped like a single experiment's
@@ -40,114 +42,42 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib
 import math
 import time
-import warnings
+import types
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsusp.experiments import common, config
+from jaxsusp.experiments import common, config, records
+from jaxsusp.experiments import refinement_case as rc
 from jaxsusp import controllers as ctl
 from jaxsusp import metrics, presets, roads, tune
 from jaxsusp import montecarlo as mc
-from jaxsusp.simulate import simulate
 
 NAME = "tune_vs_lmi"
 PAPER = ("gradient refinement (optax, augmented Lagrangian) of the LMI designs of seeds 000-004, "
          "compared on held-out sampled plants/delays/roads")
 
-# per seed: the preset, the LMI design's name, sampled distributions, scenario mix,
-# objective and hard constraints (output names of the preset's plant)
-SEEDS = {
-    "iwm_reliable_fuzzy": {
-        "seed_id": "002", "preset": "iwm_shao2016", "lmi": "conventional_hinf",
-        "paper": "Shao, Naghdy, Du (MSSP 2016), seed 002",
-        "ms": [238.0, 442.0], "delay": [0.0, 0.005],
-        "bump": {"height": [0.03, 0.06], "length": 2.0, "speed": [5.0, 8.0]},
-        "roads": [["B", [10.0, 25.0]], ["C", [5.0, 10.0]]],
-        "weights": {"body_acc": 1.0},
-        "constraints": ["defl", "motor_force", "tyre_load", "force"],
-        "paper_bump": "iwm_reliable_fuzzy",
-    },
-    "halfcar_mixed_delay": {
-        "seed_id": "000", "preset": "halfcar_liu2020", "lmi": "rsfc_ccl",
-        "paper": "Liu, Pang, Yao (Processes 2020), seed 000",
-        "ms": [500 / 1.1, 500 / 0.9], "delay": [0.0, 0.02],
-        "bump": {"height": [0.03, 0.06], "length": 5.0, "speed": [8.0, 12.0]},
-        "roads": [["B", [10.0, 20.0]], ["C", [5.0, 10.0]]],
-        # pitch enters too: body acceleration alone traded +40 % RMS pitch acceleration
-        "weights": {"body_acc": 1.0, "pitch_acc": 0.5},
-        "constraints": ["defl_front", "defl_rear", "tyre_load_front", "tyre_load_rear",
-                        "force_front", "force_rear"],
-        "paper_bump": "halfcar_mixed_delay",
-    },
-    # seed 003: no delay, the paper's box and sine road; the preset has no force bound, so
-    # the force constraint uses u_max = 2000 N (the +-2000 N axis of the adaptive laws'
-    # Fig. 8, also the u_max of quarter_adaptive_robust's H-inf design)
-    "quarter_adaptive_robust": {
-        "seed_id": "003", "preset": "quarter_burkan2017", "lmi": "hinf",
-        "paper": "Burkan, Ozguney, Ozbek (JVE 2017), seed 003",
-        "box": {k: list(v) for k, v in presets.RANGES["quarter_burkan2017"].items()},
-        "delay": None, "u_max": 2000.0,
-        # the paper's road 0.05 sin(2 pi 1.4 t) (roads.PAPER_SINES); held-out samples draw
-        # amplitude and frequency from these ranges, training uses the largest amplitude
-        # (linear loop: peaks scale with it)
-        "sine": {"amplitude": [0.03, 0.05], "frequency": [1.0, 2.0]},
-        "weights": {"body_acc": 1.0},
-        "constraints": ["defl", "force"],
-        "paper_sine": "quarter_adaptive_robust",
-    },
-}
+CASE_MODULES = ("iwm_reliable_fuzzy", "halfcar_mixed_delay", "quarter_adaptive_robust",
+                "quarter_it2_nonfragile", "lateral_guaranteed_cost")
+"""The seed modules with a refinement case (``REFINEMENT_CASE``), in the order full mode runs
+them; adding a seed is adding its module here and its case to that module."""
 
-# seed 001: our certified output-feedback design (Algorithm 1, quarter_it2_nonfragile's stored
-# record, re-verified on load) on y = [defl, body_vel, wheel_vel]; training and test batches
-# draw (ms, mu) over the IT-2 ranges, the Table-4 gain perturbation as an actuator
-# effectiveness in [0.6, 1.4] (u = f K y: Delta K = -0.4 K ... 0.4 K, the HE = 0.4 the LMI
-# covers) and one Bernoulli two-interval delay history per sample (beta = 0.8, 35/95 ms).
-SEEDS["quarter_it2_nonfragile"] = {
-    "seed_id": "001", "preset": "quarter_it2_nonfragile", "lmi": "ours_of",
-    "paper": "Non-fragile robust output feedback control of uncertain active suspension "
-             "systems with stochastic network-induced delay (IT-2 fuzzy), seed 001",
-    "structure": "output_feedback", "rows": [0, 1, 3],
-    "measured": [1, 4, 5],  # output names of the rows' states: defl, body_vel, wheel_vel
-    # the certified gain is small (|K| ~ 100): steps relative to it need a larger rate to
-    # reach skyhook-sized gains within the step budget
-    "opt": {"lr": 0.3, "margin": 0.05},
-    "sampling": {"ms": [256.0, 384.0], "mu": [35.0, 45.0], "effectiveness": [0.6, 1.4]},
-    "delay_process": {"kind": "bernoulli_two_interval", "beta": 0.8, "phi_l": 0.035,
-                      "phi_u": 0.095, "update_every_steps": 1},
-    "bump": {"height": [0.03, 0.05], "length": 3.0, "speed": [10.0, 15.0]},
-    # class C above ~12 m/s lifts the tyre load past its bound even for passive (wheel hop)
-    "roads": [["B", [10.0, 25.0]], ["C", [5.0, 8.0]]],
-    "weights": {"body_acc": 1.0},
-    "constraints": ["defl", "tyre_load", "force"],
-    "paper_bump": "quarter_it2_nonfragile",
-}
 
-# seed 004: the RGCSC guaranteed-cost gain at 100 km/h with R = 1000 (Q = I, R = 1 has a
-# 13-17 ms transport-delay margin, so no delayed training sample would be stable), on the
-# physical loop: linear single track, 50 ms actuator lag, transport delay on the AFS command,
-# cornering-stiffness uncertainty Ne in [-1, 1]; single lane changes; RMS yaw-rate error
-# against Eq. 28's reference; hard bounds: 3 deg of AFS authority and 3 deg of side slip
-# (no values in the paper: the usual active-front-steering authority and a linear-tyre range).
-SEEDS["lateral_guaranteed_cost"] = {
-    "seed_id": "004", "preset": None, "lmi": "rgcsc_100kmh_R1000",
-    "paper": "Jin, Yin, Bian, Li (ACC 2015), seed 004",
-    "metric": "yaw_rate_error", "structure": "output_feedback", "rows": [0, 1], "n_states": 3,
-    "measured": [0, 1], "speed_kmh": 100.0, "R": 1000.0,
-    "sampling": {"ne": [-1.0, 1.0], "input_delay": [0.0, 0.06], "sw_deg": [20.0, 40.0],
-                 "period": [3.0, 5.0]},
-    "slc_start": 1.0, "bounds": {"side_slip": float(np.deg2rad(3.0)),
-                                 "steer_afs": float(np.deg2rad(3.0))},
-    "weights": {"yaw_rate_error": 1.0},
-    "constraints": ["side_slip", "steer_afs"],
-    "opt": {"lr": 0.05},
-    # every batch covers a whole lane change (start 1 s + period <= 5 s) in both modes; the
-    # slowest loop dynamics (actuator lag 50 ms) allow 2 ms steps
-    "sim": {"dt": 2e-3, "horizon": 7.0},
-}
+def _load_cases() -> dict[str, rc.RefinementCase]:
+    """Each :data:`CASE_MODULES` module's ``REFINEMENT_CASE``, by experiment name."""
+    return {c.name: c for c in (importlib.import_module(f"jaxsusp.experiments.{m}").REFINEMENT_CASE
+                                for m in CASE_MODULES)}
+
+
+CASES = types.MappingProxyType(_load_cases())
+"""Seed experiment name -> its :class:`jaxsusp.experiments.refinement_case.RefinementCase`."""
+
+SEEDS = types.MappingProxyType({name: case.data for name, case in CASES.items()})
+"""Seed experiment name -> its case's data (read-only; the CLI's ``--tune`` reads the names)."""
 
 QUICK_SEEDS = ["iwm_reliable_fuzzy", "halfcar_mixed_delay"]
 """Seeds run by default in quick mode (``run all --quick`` stays short); full mode runs all."""
@@ -233,444 +163,39 @@ def n_units(cfg) -> int:
 
 
 @functools.lru_cache(maxsize=8)
-def _lmi_design(seed: str, settings: tuple):
-    s = dict(settings)
+def _cached_design(seed: str, settings: tuple):
     t0 = time.perf_counter()
-    if seed == "iwm_reliable_fuzzy":
-        from jaxsusp.synthesis import hinf
-
-        with warnings.catch_warnings():  # slack rows: in certified["peak_active"]
-            warnings.simplefilter("ignore", hinf.InactivePeakConstraintWarning)
-            d = hinf.hinf_state_feedback(presets.build("iwm_shao2016"), rho=s["iwm_rho"],
-                                         name="conventional_hinf",
-                                         peak_outputs=["defl", "motor_force", "tyre_load",
-                                                       "force"])
-    elif seed == "halfcar_mixed_delay":
-        from jaxsusp.synthesis import delay_mixed as dm
-
-        r = dm.synthesize(tau_bar=s["halfcar_tau_bar"], gamma=s["halfcar_gamma"],
-                          gamma2=dm.PAPER["gamma2"], method="ccl",
-                          max_iter=int(s["halfcar_max_iter"]))
-        if not r.feasible:
-            raise RuntimeError(f"seed 000 LMI design failed at gamma = {s['halfcar_gamma']}: "
-                               f"{r.status}")
-        d = r.design
-    elif seed == "quarter_adaptive_robust":
-        d = _burkan_box_design(s["burkan_rho"])
-    elif seed == "lateral_guaranteed_cost":
-        from jaxsusp.experiments import lateral_guaranteed_cost as q4
-
-        sd = SEEDS[seed]
-        _, d, _ = q4._design_pair(q4.default_config(False), sd["speed_kmh"] / 3.6, sd["R"])
-    elif seed == "quarter_it2_nonfragile":
-        from jaxsusp.experiments import quarter_it2_nonfragile as q1
-
-        d = q1.load_design_cache(q1.default_config(False))["ours_of"]
-    else:
-        raise KeyError(f"no LMI design wired for seed {seed!r}; valid: {sorted(SEEDS)}")
+    d = CASES[seed].lmi_design(dict(settings))
     return d, time.perf_counter() - t0
 
 
-def _box_corners(box):
-    """The 8 corners ``(ms, ks, cs)`` of a box ``{name: [lo, hi]}``, ``(8, 3)``."""
-    import itertools
-
-    return np.array(list(itertools.product(box["ms"], box["ks"], box["cs"])))
-
-
-def _qc(sd, ms, ks, cs):
-    """Seed 003 quarter car (Table 1 elsewhere) with the force bound ``u_max`` [N]."""
-    from jaxsusp import plants
-
-    p = {**presets.PRESETS[sd["preset"]].params, "ms": ms, "ks": ks, "cs": cs}
-    return plants.quarter_car(**p, u_max=sd["u_max"])
+def lmi_design(seed: str, settings: tuple):
+    """The seed's LMI design and its solve time [s], cached within the run by ``settings``
+    (:func:`lmi_settings`); raises ``KeyError`` for a seed without a case."""
+    if seed not in CASES:
+        raise KeyError(f"no LMI design wired for seed {seed!r}; valid: {sorted(SEEDS)}")
+    return _cached_design(seed, settings)
 
 
-def _burkan_box_design(rho):
-    """Seed 003's robust H-inf state feedback over the box, rebuilt as
-    quarter_adaptive_robust does: one common Lyapunov matrix for the 8 corner plants
-    (:func:`jaxsusp.synthesis.hinf.fuzzy_hinf_state_feedback`, all-pairs relaxation; the quarter
-    car is multilinear in ``(1/ms, ks, cs)``, so the corners' convex hull covers the box),
-    peak constraints on ``defl``, ``tyre_load`` and ``force`` (u_max = 2000 N); the gain
-    applied is the one at equal memberships (a convex combination, robust as well)."""
-    from jaxsusp.synthesis import hinf
-
-    from jaxsusp import plants
-
-    sd = SEEDS["quarter_adaptive_robust"]
-    base = dict(presets.PRESETS["quarter_burkan2017_nominal"].params)
-    rules = [plants.quarter_car(**{**base, "ms": a, "ks": b, "cs": c}, u_max=sd["u_max"])
-             for a, b, c in _box_corners(sd["box"])]
-    with warnings.catch_warnings():  # slack rows: in certified["peak_active"]
-        warnings.simplefilter("ignore", hinf.InactivePeakConstraintWarning)
-        d = hinf.fuzzy_hinf_state_feedback(rules, rho=float(rho), name="hinf",
-                                           peak_outputs=["defl", "tyre_load", "force"])
-    d.structure = "state_feedback"
-    return d
-
-
-def _verify_burkan(sd, K, design) -> dict:
-    """H-inf norm body_acc <- road velocity (Hamiltonian bisection) at the box corners and
-    the Table-1 plant, delay margin at Table 1; the certificate holds when every norm stays
-    below the certified gamma and the loop is Hurwitz at each of those plants."""
-    from jaxsusp.synthesis import analysis as an
-    from jaxsusp.synthesis import hinf
-
-    pre = presets.PRESETS[sd["preset"]].params
-    pts = np.vstack([_box_corners(sd["box"]), [[pre["ms"], pre["ks"], pre["cs"]]]])
-    norms = []
-    for a, b, c in pts:
-        A, B, Cz, D = hinf.closed_loop(_qc(sd, a, b, c), K, outputs=["body_acc"])
-        norms.append(float(an.hinf_norm(A, B, Cz, D)) if an.is_hurwitz(A) else math.inf)
-    p1 = hinf.plant_arrays(_qc(sd, pre["ms"], pre["ks"], pre["cs"]))
-    A1 = p1["A"] + p1["B_u"] @ K
-    dm = float(an.delay_margin(p1["A"], p1["B_u"], K)) if an.is_hurwitz(A1) else 0.0
-    gamma = float(design.certified["hinf_gamma"])
-    return {"hinf_norm": norms[-1], "hinf_norm_max_over_corners": max(norms[:-1]),
-            "delay_margin": dm, "certified_gamma": gamma,
-            "certified_gamma_holds": bool(max(norms) < gamma),
-            "note": "hinf_norm at the Table-1 plant (ms = 253 kg); body_acc <- road velocity; "
-                    "certificate checked at the 8 box corners and Table 1 (the LMI's common "
-                    "Lyapunov matrix covers the box; a refined gain is only checked there)"}
-
-
-def _verify_nonfragile(sd, cfg, K, design) -> dict:
-    """Seed 001 at the nominal plant (ms = 320, mu = 40 kg): delay-free eigenvalues, the lifted
-    loop's spectral radius at the fixed delays phi_l, phi_u, the mean-square radius under the
-    Bernoulli process (exact second moment, :func:`jaxsusp.synthesis.nonfragile.ms_spectral_radius`),
-    the continuous delay margin and the delay-free H-inf norm body_acc <- road velocity.
-    The LMI certificate (Theorem 3 at the stored point) belongs to the LMI gain; a refined
-    gain would need the same LMIs re-solved with the gain fixed (~10 min): not re-checked."""
-    from jaxsusp.experiments import quarter_it2_nonfragile as q1
-    from jaxsusp.synthesis import analysis as an
-    from jaxsusp.synthesis import hinf
-
-    qc = q1.default_config(bool(cfg.get("quick", False)))
-    plant = presets.build(sd["preset"])
-    A, B = np.asarray(plant.A, float), np.asarray(plant.B_u, float)
-    Kf = q1._full_gain(sd["structure"], K)
-    out = q1._stability(A, B, Kf, qc, with_ms=True)
-    stable = an.is_hurwitz(A + B @ Kf)
-    out["delay_margin"] = float(an.delay_margin(A, B, Kf)) if stable else 0.0
-    out["delay_independent_stable"] = bool(np.isinf(out["delay_margin"]))
-    Acl, Bcl, Ccl, Dcl = hinf.closed_loop(plant, Kf, outputs=["body_acc"])
-    out["hinf_norm"] = float(an.hinf_norm(Acl, Bcl, Ccl, Dcl)) if stable else math.inf
-    is_lmi = np.array_equal(np.asarray(design.gain, float), np.asarray(K, float))
-    out["certified_gamma"] = float(design.certified["hinf_gamma"])
-    out["certified_gamma_holds"] = True if is_lmi else None
-    out["note"] = ("nominal ms = 320 kg, mu = 40 kg; ms_radius_* under the Bernoulli delay "
-                   "(beta as named, phi_l = 35 ms, phi_u = 95 ms); hinf_norm delay-free. " +
-                   ("Certificate: every Theorem-3 LMI block re-verified at the stored point."
-                    if is_lmi else "Certificate not re-checked for this gain (the Theorem-3 "
-                    "LMIs with the gain fixed are a ~10 min solve); null, not false."))
-    return out
-
-
-def _verify_lateral(sd, K, design) -> dict:
-    """Seed 004: exact transport-delay margins of the physical loop (actuator lag, no state
-    delay; :func:`jaxsusp.experiments.lateral_guaranteed_cost.transport_delay_margin`) at the
-    corners ``Ne = -1, 0, 1``, and the closed-loop eigenvalues there. The guaranteed-cost
-    certificate belongs to the LMI gain (re-verified when it was solved); for a refined gain
-    it is not re-checked (null)."""
-    from jaxsusp.experiments import lateral_guaranteed_cost as q4
-    from jaxsusp.synthesis import guaranteed_cost as gc
-
-    lc = q4.default_config(False)
-    d = gc.lateral_data(*q4._linear(lc, sd["speed_kmh"] / 3.6))
-    T = float(lc["vehicle"]["T_act"])
-    margins = {f"{ne:+.0f}": q4.transport_delay_margin(d, K, T, ne) for ne in (-1.0, 0.0, 1.0)}
-    is_lmi = np.array_equal(np.asarray(design.gain, float), np.asarray(K, float))
-    dmax = float(sd["sampling"]["input_delay"][1])
-    return {"delay_margin": min(margins.values()), "delay_margin_per_corner": margins,
-            "delay_independent_stable": bool(np.isinf(min(margins.values()))),
-            "stable_over_training_delays": bool(min(margins.values()) > dmax),
-            "stable_80ms": bool(min(margins.values()) > 0.08),
-            "certified_cost_bound": float(design.certified["cost_bound"]),
-            "certified_gamma_holds": True if is_lmi else None,
-            "note": f"transport-delay margin [s] of the physical loop with the "
-                    f"{T * 1e3:g} ms actuator lag, min over Ne = -1, 0, 1 (exact, "
-                    "jaxsusp.synthesis.analysis.delay_margin). Guaranteed-cost certificate: "
-                    + ("the LMI's own (re-verified at the solve)." if is_lmi else
-                       "not re-checked for this gain (null, not false).")}
-
-
-def _verify(seed, cfg, K, design) -> dict:
-    """Delay margin and closed-loop H-inf norm at the nominal plant (jaxsusp.synthesis.analysis),
-    and whether the LMI's certified bound holds for gain ``K``."""
-    from jaxsusp.synthesis import analysis as an
-
-    K = np.asarray(K, float)
-    if seed == "quarter_adaptive_robust":
-        return _verify_burkan(SEEDS[seed], K, design)
-    if seed == "quarter_it2_nonfragile":
-        return _verify_nonfragile(SEEDS[seed], cfg, K, design)
-    if seed == "lateral_guaranteed_cost":
-        return _verify_lateral(SEEDS[seed], K, design)
-    if seed == "iwm_reliable_fuzzy":
-        from jaxsusp.synthesis import hinf
-
-        p = hinf.plant_arrays(presets.build("iwm_shao2016"))
-        A, C = p["A"] + p["B_u"] @ K, p["C_z"] + p["D_zu"] @ K
-        i = list(presets.build("iwm_shao2016").output_names).index("body_acc")
-        out = {"hinf_norm": math.inf, "delay_margin": 0.0}
-        if an.is_hurwitz(A):
-            out["hinf_norm"] = float(an.hinf_norm(A, p["B_w"], C[[i]]))
-            out["delay_margin"] = float(an.delay_margin(p["A"], p["B_u"], K))
-            # the peak LMIs bound the energy-to-peak gain of each constrained output
-            rows = [list(presets.build("iwm_shao2016").output_names).index(o)
-                    for o in SEEDS[seed]["constraints"]]
-            e2p = an.energy_to_peak(A, p["B_w"], C[rows])
-            bound = [design.certified["energy_to_peak_bound"][o]
-                     for o in SEEDS[seed]["constraints"]]
-            out["energy_to_peak"] = dict(zip(SEEDS[seed]["constraints"], e2p.tolist()))
-            out["energy_to_peak_within_certified"] = bool(np.all(e2p <= np.asarray(bound)))
-        gamma = design.certified["hinf_gamma"]
-        out["certified_gamma"] = gamma
-        out["certified_gamma_holds"] = bool(out["hinf_norm"] < gamma and
-                                            out.get("energy_to_peak_within_certified", False))
-        out["note"] = ("nominal ms = 340 kg, no delay; hinf_norm of body_acc <- road velocity "
-                       "(Hamiltonian bisection); certificate = H-inf gamma and the "
-                       "energy-to-peak bounds of the peak LMIs")
-        return out
-    from jaxsusp.synthesis import delay_mixed as dm
-
-    c = design.certified
-    v = dm.verify(None, K, tau_bar=c["tau_bar"], gamma=c["hinf_gamma"], gamma2=c["gamma2"],
-                  n_tau=int(cfg["verify"]["n_tau"]), n_omega=int(cfg["verify"]["n_omega"]))
-    return {"hinf_norm": v["delayed_hinf_norm"], "delay_margin": v["delay_margin"],
-            "energy_to_peak_tau0": v["energy_to_peak_tau0"],
-            "certified_gamma": c["hinf_gamma"], "certified_gamma2": c["gamma2"],
-            "certified_gamma_holds": bool(v["hinf_ok"] and v["gamma2_ok_tau0"]),
-            "note": "max over ms in {454.5, 500, 555.6} kg and tau in [0, tau_bar] of the "
-                    "delayed-loop H-inf norm [z_c'', phi''] <- road velocities (frequency "
-                    "sweep); gamma2 checked at tau = 0 (energy-to-peak gramian); delay "
-                    "margin: min over the three masses"}
+def verify(seed, cfg, K, design) -> dict:
+    """Delay margin [s] and closed-loop H-inf norm at the nominal plant
+    (jaxsusp.synthesis.analysis), and whether the LMI's certified bound holds for gain ``K``
+    (the case's own verification)."""
+    return CASES[seed].verify(cfg, np.asarray(K, float), design)
 
 
 # --------------------------------------------------------------------------------------
 # batches
 
 
-def _scenarios(sd, cfg, which="test"):
-    b = sd["bump"]
-    h = (b["height"][1] if which != "test" and cfg["train"]["bump_at_max_height"]
-         else tuple(b["height"]))
-    sc = [tune.Bump(height=h, length=b["length"], speed=tuple(b["speed"]), start=0.2)]
-    sc += [tune.RandomRoad(c, tuple(v)) for c, v in sd["roads"]]
-    share = float(cfg["train"]["bump_share"])
-    wts = [share] + [(1 - share) / len(sd["roads"])] * len(sd["roads"])
-    return sc, wts
+def batch(seed, cfg, which) -> tune.Batch:
+    """The seed's ``which`` (``train``, ``val``, ``test``) batch (its case's own streams)."""
+    return CASES[seed].batch(cfg, which)
 
 
-def _spec(sd):
-    if "box" in sd:
-        return {k: mc.Uniform(*v) for k, v in sd["box"].items()}
-    if "sampling" in sd:
-        return {tune.EFFECT_KEY if k == "effectiveness" else k: mc.Uniform(*v)
-                for k, v in sd["sampling"].items()}
-    return {"ms": mc.Uniform(*sd["ms"]), "input_delay": mc.Uniform(*sd["delay"])}
-
-
-def _sine_ranges(sd, cfg, which):
-    s = sd["sine"]
-    amp = (s["amplitude"][1],) * 2 if (which != "test" and cfg["train"]["bump_at_max_height"]) \
-        else tuple(s["amplitude"])
-    return amp, tuple(s["frequency"])
-
-
-def _sine_batch(key, sd, cfg, which, n, dt, horizon):
-    """Seed 003 batch: box plants (uniform ``ms, ks, cs``; force bound ``u_max``) and the
-    paper's sine road ``A sin(2 pi f t)`` (:func:`jaxsusp.roads.sine_road`, ZOH of its
-    analytic velocity) with ``A, f`` drawn uniformly per sample. Plants use
-    ``fold_in(key, 0)``, roads ``fold_in(key, 1)``."""
-    from jaxsusp.discretize import discretize
-
-    p = mc.sample(jax.random.fold_in(key, 0), _spec(sd), n)
-    p = {k: jnp.asarray(v, float) for k, v in p.items()}
-    plant = discretize(_qc(sd, p["ms"], p["ks"], p["cs"]), dt)
-    g = np.random.default_rng(
-        np.asarray(jax.random.key_data(jax.random.fold_in(key, 1))).astype(np.uint64))
-    amp, frq = _sine_ranges(sd, cfg, which)
-    A = g.uniform(*amp, n) if amp[1] > amp[0] else np.full(n, amp[0])
-    f = g.uniform(*frq, n) if frq[1] > frq[0] else np.full(n, frq[0])
-    t = roads.time_grid(dt, horizon)
-    _, w = roads.sine_road(t, A[:, None], frequency=f[:, None])   # (n, T), batch-first
-    params = {**p, "amplitude": jnp.asarray(A), "frequency": jnp.asarray(f),
-              "scenario": jnp.zeros(n, int)}
-    return tune.Batch(plant, jnp.asarray(w)[..., None], None, None, params, 0.0, float(dt))
-
-
-LATERAL_OUTPUTS = ("side_slip", "yaw_rate", "yaw_rate_error", "steer_afs")
-
-
-def _lateral_plant(sd, ne):
-    """Seed 004's physical loop at cornering-stiffness corners ``ne`` ``(N,)`` in [-1, 1]:
-    states ``[beta, r, delta_afs]`` (side slip [rad], yaw rate [rad/s], actual AFS angle
-    [rad]), input the AFS command [rad] through the actuator lag ``T_act``, disturbances
-    ``w = [delta_drv, r_ref]`` [rad, rad/s]; outputs :data:`LATERAL_OUTPUTS` (yaw-rate error
-    ``r - r_ref``) with the case's bounds. Batch ``(N,)``; no state delay (the transport delay
-    is the simulator's input delay)."""
-    from jaxsusp.experiments import lateral_guaranteed_cost as q4
-    from jaxsusp import plants
-    from jaxsusp.synthesis import guaranteed_cost as gc
-
-    lc = q4.default_config(False)
-    d = gc.lateral_data(*q4._linear(lc, sd["speed_kmh"] / 3.6))
-    T = float(lc["vehicle"]["T_act"])
-    ne = np.atleast_1d(np.asarray(ne, float))
-    N = ne.size
-    A = np.zeros((N, 3, 3))
-    A[:, :2, :2] = d["A"] + ne[:, None, None] * d["Aa"]
-    A[:, :2, 2:] = d["B"] + ne[:, None, None] * d["Bu"]
-    A[:, 2, 2] = -1.0 / T
-    B = np.zeros((N, 3, 1))
-    B[:, 2, 0] = 1.0 / T
-    Bw = np.zeros((N, 3, 2))
-    Bw[:, :2, :1] = A[:, :2, 2:]  # the driver's angle adds to the AFS angle at the wheel
-    C = np.array([[1.0, 0, 0], [0, 1, 0], [0, 1, 0], [0, 0, 1]])
-    Dw = np.array([[0.0, 0], [0, 0], [0, -1], [0, 0]])
-    b = sd["bounds"]
-    bnd = np.array([b["side_slip"], np.inf, np.inf, b["steer_afs"]])
-    bc = lambda x: jnp.asarray(np.broadcast_to(x, (N,) + x.shape))  # noqa: E731
-    return plants.LinearPlant(jnp.asarray(A), jnp.asarray(B), jnp.asarray(Bw), bc(C),
-                              bc(np.zeros((4, 1))), bc(Dw), bc(bnd),
-                              state_names=("side_slip", "yaw_rate", "steer_afs"),
-                              input_names=("steer_afs_cmd",),
-                              disturbance_names=("steer_driver", "yaw_rate_ref"),
-                              output_names=LATERAL_OUTPUTS, model="bicycle_lateral_lag")
-
-
-def _lateral_w(sd, t, sw_deg, period):
-    """``(N, T, 2)`` ``[delta_drv, r_ref]``: single lane changes (steering-wheel amplitude
-    ``sw_deg`` [deg], ``period`` [s], start ``sd["slc_start"]``, ratio 16) and Eq. 28's
-    reference with the nominal stiffnesses."""
-    from jaxsusp.experiments import lateral_guaranteed_cost as q4
-
-    v = q4.VEHICLE
-    vx = sd["speed_kmh"] / 3.6
-    delta = np.asarray(roads.single_lane_change(  # t (T,), parameters (N, 1): (N, T)
-        t, np.deg2rad(np.asarray(sw_deg, float))[:, None], sd["slc_start"],
-        np.asarray(period, float)[:, None], roads.STEERING_RATIO))
-    kus = roads.understeer_gradient(v["m"], v["lf"], v["lr"], v["Cf"], v["Cr"])
-    r_ref = np.asarray(roads.yaw_rate_reference(delta, vx, v["lf"], v["lr"], kus))
-    return np.stack([delta, r_ref], axis=-1)
-
-
-def _lateral_batch(key, sd, cfg, n, dt, horizon):
-    """Seed 004 batch: corners ``Ne``, transport delays and lane changes drawn uniformly
-    (``sd["sampling"]``, :func:`jaxsusp.montecarlo.sample` with ``fold_in(key, 0)``)."""
-    from jaxsusp.discretize import discretize
-
-    p = {k: np.asarray(v, float) for k, v in mc.sample(
-        jax.random.fold_in(key, 0), {k: mc.Uniform(*v) for k, v in sd["sampling"].items()},
-        n).items()}
-    plant = discretize(_lateral_plant(sd, p["ne"]), dt)
-    t = roads.time_grid(dt, horizon)
-    w = _lateral_w(sd, np.asarray(t), p["sw_deg"], p["period"])
-    params = {k: jnp.asarray(v) for k, v in p.items()}
-    params["scenario"] = jnp.zeros(n, int)
-    return tune.Batch(plant, jnp.asarray(w), jnp.asarray(p["input_delay"]), None, params,
-                      float(p["input_delay"].max()), float(dt))
-
-
-def _batch(seed, cfg, which):
-    sd = SEEDS[seed]
-    n = int(cfg[which]["n"])
-    horizon = float(cfg["test" if which == "test" else "train"]["horizon"])
-    # separate streams: train 0, val 1, test 2 (never shared), per seed id
-    k = jax.random.fold_in(jax.random.fold_in(jax.random.key(int(cfg.get("seed", 0))),
-                                              int(sd["seed_id"])),
-                           {"train": 0, "val": 1, "test": 2}[which])
-    if "sine" in sd:
-        return _sine_batch(k, sd, cfg, which, n, float(cfg["sim"]["dt"]), horizon)
-    if sd["preset"] is None:
-        return _lateral_batch(k, sd, cfg, n, float(cfg["sim"]["dt"]), horizon)
-    sc, wts = _scenarios(sd, cfg, which)
-    b = tune.make_batch(k, sd["preset"], _spec(sd), n, dt=float(cfg["sim"]["dt"]),
-                        horizon=horizon, scenarios=sc, weights=wts)
-    if "delay_process" in sd:  # one network-delay history per sample, key fold_in(k, 2)
-        b = tune.with_delay_history(b, _delay_process(sd), jax.random.fold_in(k, 2))
-    return b
-
-
-def _delay_process(sd):
-    from jaxsusp import delays
-
-    d = sd["delay_process"]
-    return delays.BernoulliTwoInterval(d["beta"], d["phi_l"], d["phi_u"],
-                                       d["update_every_steps"])
-
-
-def _policy(sd, K0):
-    if sd.get("structure") == "output_feedback":
-        return tune.output_feedback_policy(K0, sd["rows"], sd.get("n_states", 4))
-    return tune.state_feedback_policy(K0)
-
-
-def _controller(sd, K):
-    K = jnp.asarray(K)
-    if sd.get("structure") == "output_feedback":
-        return ctl.OutputFeedback(K, tuple(sd["rows"]))
-    return ctl.StateFeedback(K)
-
-
-def _batch_description(seed, cfg, which):
-    sd = SEEDS[seed]
-    if "sine" in sd:
-        amp, frq = _sine_ranges(sd, cfg, which)
-        return {"n": int(cfg[which]["n"]),
-                "horizon": float(cfg["test" if which == "test" else "train"]["horizon"]),
-                "dt": float(cfg["sim"]["dt"]),
-                "sampling": {k: {"dist": "uniform", "range": list(v)}
-                             for k, v in sd["box"].items()},
-                "scenario_mix": [{"kind": "sine", "amplitude": list(amp),
-                                  "frequency": list(frq), "start": 0.0, "share": 1.0,
-                                  "profile": "z_r = A sin(2 pi f t) [m], w = z_r' (analytic), "
-                                             "zero-order hold; A, f uniform per sample"}],
-                "u_max": sd["u_max"],
-                "rng": f"jax.random.fold_in(fold_in(key(seed), {int(sd['seed_id'])}), "
-                       f"{ {'train': 0, 'val': 1, 'test': 2}[which]}); plants fold_in(., 0) "
-                       "mc.sample, roads numpy default_rng(key_data(fold_in(., 1)))"}
-    if sd["preset"] is None:
-        return {"n": int(cfg[which]["n"]),
-                "horizon": float(cfg["test" if which == "test" else "train"]["horizon"]),
-                "dt": float(cfg["sim"]["dt"]),
-                "sampling": {k: {"dist": "uniform", "range": list(v)}
-                             for k, v in sd["sampling"].items()},
-                "units": {"ne": "-", "input_delay": "s (transport delay of the AFS command, "
-                          "whole steps)", "sw_deg": "deg", "period": "s"},
-                "scenario_mix": [{"kind": "single_lane_change", "start": sd["slc_start"],
-                                  "speed": sd["speed_kmh"] / 3.6, "share": 1.0,
-                                  "steering_ratio": roads.STEERING_RATIO,
-                                  "profile": "delta = (sw / 16) sin(2 pi (t - start) / period) "
-                                             "on one period; r_ref Eq. 28, nominal Cf, Cr"}],
-                "rng": f"jax.random.fold_in(fold_in(key(seed), {int(sd['seed_id'])}), "
-                       f"{ {'train': 0, 'val': 1, 'test': 2}[which]}); mc.sample fold_in(., 0)"}
-    sc, wts = _scenarios(sd, cfg, which)
-    if "sampling" in sd:
-        d = sd["delay_process"]
-        return {"n": int(cfg[which]["n"]),
-                "horizon": float(cfg["test" if which == "test" else "train"]["horizon"]),
-                "dt": float(cfg["sim"]["dt"]),
-                "sampling": {k: {"dist": "uniform", "range": list(v)}
-                             for k, v in sd["sampling"].items()},
-                "effectiveness_role": "u_applied = f u_cmd, u_cmd = K y: the Table-4 gain "
-                                      "perturbation Delta K = (f - 1) K",
-                "delay_process": {**d, "rounding": "nearest step", "draw": "one history per "
-                                  "sample, jaxsusp.delays.BernoulliTwoInterval.offsets with key "
-                                  "fold_in(batch key, 2)"},
-                "scenario_mix": [dict(s.describe(), share=w) for s, w in zip(sc, wts)],
-                "rng": f"jax.random.fold_in(fold_in(key(seed), {int(sd['seed_id'])}), "
-                       f"{ {'train': 0, 'val': 1, 'test': 2}[which]}); tune.make_batch"}
-    return {"n": int(cfg[which]["n"]),
-            "horizon": float(cfg["test" if which == "test" else "train"]["horizon"]),
-            "dt": float(cfg["sim"]["dt"]),
-            "sampling": {"ms": {"dist": "uniform", "range": list(sd["ms"])},
-                         "input_delay": {"dist": "uniform", "range": list(sd["delay"]),
-                                         "unit": "s", "rounding": "whole steps"}},
-            "scenario_mix": [dict(s.describe(), share=w) for s, w in zip(sc, wts)],
-            "rng": f"jax.random.fold_in(fold_in(key(seed), {int(sd['seed_id'])}), "
-                   f"{ {'train': 0, 'val': 1, 'test': 2}[which]}); tune.make_batch"}
+# a case's controller (u = K x or u = K y) and trainable policy, from its data alone
+controller = rc.controller
+policy = rc.policy
 
 
 # --------------------------------------------------------------------------------------
@@ -703,86 +228,17 @@ def _test_metrics(controller, batch, names, constraints, cfg, metric="body_acc")
     return out, m
 
 
-@functools.partial(jax.jit, static_argnames=("dt",))
-def _bump_sim(plant, controller, w, dt):
-    return simulate(plant, controller, w, dt=dt, save_every=10)
-
-
-def _nominal_bump(seed, controller, cfg):
-    """The paper's bump on the nominal plant, no delay (re-simulable scenario entry)."""
-    sd = SEEDS[seed]
-    dt = float(cfg["sim"]["dt"])
-    if sd["preset"] is None:  # seed 004: the paper's lane change (40 deg, 4 s), Ne = 0
-        t = roads.time_grid(dt, 8.0)
-        w = _lateral_w(sd, np.asarray(t), np.array([40.0]), np.array([4.0]))[0]
-        pl = jax.tree_util.tree_map(lambda a: a[0], _lateral_plant(sd, [0.0]))
-        res = _bump_sim(pl, controller, jnp.asarray(w), dt=dt)
-        desc = {"kind": "single_lane_change", "steering_wheel_deg": 40.0, "period": 4.0,
-                "start": sd["slc_start"], "speed": sd["speed_kmh"] / 3.6,
-                "steering_ratio": roads.STEERING_RATIO, "ne": 0.0,
-                "profile": "delta = (40 deg / 16) sin(2 pi (t - start) / 4 s) on one period; "
-                           "r_ref Eq. 28"}
-        return common.metrics_to_floats(metrics.summary(res)), desc, res
-    pre = presets.PRESETS[sd["preset"]]
-    t = roads.time_grid(dt, 3.0)
-    if "paper_sine" in sd:  # seed 003: the paper's sine road on the Table-1 plant
-        rd = dict(roads.PAPER_SINES[sd["paper_sine"]])
-        _, w = roads.sine_road(t, **rd)
-        pl = _qc(sd, pre.params["ms"], pre.params["ks"], pre.params["cs"])
-        res = _bump_sim(pl, controller, jnp.asarray(w[:, None]), dt=dt)
-        desc = {"kind": "sine", **rd, "start": 0.0,
-                "profile": "z_r = A sin(2 pi f t) [m], w = z_r' (analytic), zero-order hold"}
-        return common.metrics_to_floats(metrics.summary(res)), desc, res
-    bp = roads.PAPER_BUMPS[sd["paper_bump"]]
-    start = 0.5
-    if pre.model == "half_car":
-        _, w = roads.half_car_bump(t, bp.height, bp.length, bp.speed, pre.params["a"],
-                                   pre.params["b"], start=start)
-    else:
-        _, w = roads.bump(t, bp.height, bp.length, bp.speed, start=start)
-        w = w[:, None]
-    res = _bump_sim(presets.build(sd["preset"]), controller, jnp.asarray(w), dt=dt)
-    desc = {"kind": "bump", **bp._asdict(), "start": start,
-            "profile": "(h/2)(1-cos(2 pi v (t-start)/l))"}
-    if pre.model == "half_car":
-        desc["rear_lag_s"] = (pre.params["a"] + pre.params["b"]) / bp.speed
-    return common.metrics_to_floats(metrics.summary(res)), desc, res
-
-
-def _paper_bump_under_delay(sd, cfg, ctrls) -> dict:
-    """Seed 001's Table-5 scenario as quarter_it2_nonfragile runs it: the paper's bump on the
-    nominal plant, averaged over Bernoulli delay draws (its ``_mc_metrics``), Case 1."""
-    from jaxsusp.experiments import quarter_it2_nonfragile as q1
-
-    qc = q1.default_config(bool(cfg.get("quick", False)))
-    _, w, desc = q1._bump(qc)
-    plant0 = presets.build(sd["preset"])
-    d = qc["delay"]
-    key = jax.random.PRNGKey(int(cfg.get("seed", 0)))
-    mets = {}
-    for i, (nm, c) in enumerate(ctrls.items()):
-        mets[nm] = q1._mc_metrics(plant0, c, w, qc, jax.random.fold_in(key, i), d["beta"],
-                                  (int(qc["mc"]["n_delay"]),))
-    p = mets["passive"]["rms_body_acc"]
-    for nm, m in mets.items():
-        r = m["rms_body_acc"]
-        m["reduction_vs_passive"] = 1 - r / p if np.isfinite(r) else None
-    return {"name": "paper_bump_bernoulli_delay", "disturbance": desc, "dt": qc["sim"]["dt"],
-            "horizon": qc["sim"]["horizon"], "plant_params": dict(presets.PRESETS[sd["preset"]].params),
-            "delay": {"kind": "bernoulli_two_interval", "seconds": [0.0, d["phi_u"]],
-                      "beta": d["beta"], "phi_l": d["phi_l"], "phi_u": d["phi_u"],
-                      "realisations": int(qc["mc"]["n_delay"]),
-                      "key": "jax.random.fold_in(PRNGKey(seed), design index)"},
-            "u_max": None, "actuator_effectiveness": 1.0, "metrics": mets}
+def nominal_scenario(seed, controller, cfg) -> tuple[dict, dict, object]:
+    """The paper's disturbance on the nominal plant, no delay (re-simulable scenario entry):
+    ``(metrics, disturbance description, trace)``."""
+    return CASES[seed].nominal(controller, cfg)
 
 
 # --------------------------------------------------------------------------------------
 # operating envelope, its worst cases in the training batch, fallback
 
 
-WORST_CASE_START = 0.2
-"""Start [s] of the worst-case training bumps (the training grid is shorter than the reported
-3 s scenario; a linear loop from rest gives the same peaks for any start)."""
+WORST_CASE_START = rc.WORST_CASE_START
 
 
 def _paper_disturbance(sd) -> dict:
@@ -794,7 +250,7 @@ def _paper_disturbance(sd) -> dict:
     return {"kind": "bump", **roads.PAPER_BUMPS[sd["paper_bump"]]._asdict()}
 
 
-def _nominal_params(sd) -> dict:
+def nominal_params(sd) -> dict:
     """The sampled parameters' values in the reported nominal scenario (SI; delay 0 s,
     effectiveness 1)."""
     if sd["preset"] is None:
@@ -898,7 +354,7 @@ def _worst_cases(sd) -> list[dict]:
     big = _max_height(sd)
     key = {"bump": "height", "sine": "amplitude", "single_lane_change": "sw_deg"}[pd["kind"]]
     pd[key] = big
-    nom = _nominal_params(sd)
+    nom = nominal_params(sd)
     pts = [("nominal", nom)]
     if pd["kind"] == "single_lane_change":
         pts += [(f"ne{v:+.0f}", {**nom, "ne": v}) for v in sd["sampling"]["ne"]]
@@ -927,32 +383,8 @@ def _worst_case_batch(seed, cfg, train) -> tuple[tune.Batch, list[dict]]:
     dt = float(train.dt)
     t = np.arange(train.n_steps) * dt
     col = lambda name: np.array([float(w["params"][name]) for w in wcs])  # noqa: E731
-    pd = wcs[0]["disturbance"]
-    if sd["preset"] is None:
-        w = _lateral_w(sd, np.asarray(t), np.full(k, pd["sw_deg"]), np.full(k, pd["period"]))
-        plant = discretize(_lateral_plant(sd, col("ne")), dt)
-        extra = {"sw_deg": np.full(k, pd["sw_deg"]), "period": np.full(k, pd["period"])}
-    elif "box" in sd:
-        _, w1 = roads.sine_road(t, pd["amplitude"], frequency=pd["frequency"])
-        w = np.broadcast_to(np.asarray(w1)[None, :, None], (k, t.shape[0], 1))
-        plant = discretize(_qc(sd, *(jnp.asarray(col(n)) for n in ("ms", "ks", "cs"))), dt)
-        extra = {"amplitude": np.full(k, pd["amplitude"]),
-                 "frequency": np.full(k, pd["frequency"])}
-    else:
-        pre = presets.PRESETS[sd["preset"]]
-        if pre.model == "half_car":
-            _, w1 = roads.half_car_bump(t, pd["height"], pd["length"], pd["speed"],
-                                        pre.params["a"], pre.params["b"],
-                                        start=WORST_CASE_START)
-        else:
-            _, w1 = roads.bump(t, pd["height"], pd["length"], pd["speed"],
-                               start=WORST_CASE_START)
-            w1 = np.asarray(w1)[:, None]
-        w = np.broadcast_to(np.asarray(w1)[None], (k,) + np.shape(w1))
-        pnames = [n for n in wcs[0]["params"] if n not in (tune.DELAY_KEY, tune.EFFECT_KEY)]
-        plant = discretize(presets.build(sd["preset"], **{n: jnp.asarray(col(n))
-                                                         for n in pnames}), dt)
-        extra = {"speed": np.full(k, pd["speed"])}
+    w, plant_c, extra = CASES[seed].worst_case_signals(t, wcs)
+    plant = discretize(plant_c, dt)
     n_sc = int(np.max(np.asarray(train.params["scenario"]))) + 1
     params = {}
     for name in train.params:
@@ -1059,7 +491,7 @@ def _scenario_verdict(m_lmi: dict, m: dict) -> dict:
     return {"ok": not bad, "breaks": bad}
 
 
-def _fallback(seed, cfg, sd, K0, K1, train, margin, names, policy, m_lmi, ev_train) -> tuple:
+def fallback(seed, cfg, sd, K0, K1, train, margin, names, policy, m_lmi, ev_train) -> tuple:
     """``K1`` if it keeps, on the in-envelope reported scenario, every bound the LMI gain
     keeps (``m_lmi``: the LMI's metrics there), else the largest step ``s`` (bisection, 10
     halvings) along ``K0 + s (K1 - K0)`` that does so while staying feasible on the training
@@ -1071,7 +503,7 @@ def _fallback(seed, cfg, sd, K0, K1, train, margin, names, policy, m_lmi, ev_tra
               else np.round(np.asarray(train.delay) / train.dt).astype(int))
 
     def keeps(K):
-        m, _, _ = _nominal_bump(seed, _controller(sd, K), cfg)
+        m, _, _ = nominal_scenario(seed, controller(sd, K), cfg)
         return _scenario_verdict(m_lmi, m)
 
     def feasible(K):
@@ -1156,7 +588,7 @@ def _envelope_flags(sd, sc: dict, wcs: list[dict]) -> dict:
                 "one history per sample, so this worst case is not trained (verdict kept)",
                 "worst_case_in_training": None, "statistical": True}
     d = sc["disturbance"]
-    nom = _nominal_params(sd)
+    nom = nominal_params(sd)
     lo_hi = _plant_ranges(sd)
     inside = all(lo_hi[k][0] <= v <= lo_hi[k][1] for k, v in nom.items() if k in lo_hi)
     pd = _paper_disturbance(sd)
@@ -1183,23 +615,6 @@ def _envelope_flags(sd, sc: dict, wcs: list[dict]) -> dict:
 
 # --------------------------------------------------------------------------------------
 # held-out statistics per disturbance family and speed band
-
-
-def _families(seed, cfg, test) -> tuple[list[str], np.ndarray, str | None, np.ndarray | None,
-                                       list]:
-    """Family label per test sample, the band variable (``speed`` [m/s], ``frequency`` [Hz]
-    or ``None``), its per-sample value and each family's range ``[lo, hi]``."""
-    sd = SEEDS[seed]
-    prm = {k: np.asarray(v) for k, v in test.params.items()}
-    if "sine" in sd:
-        return ["sine"], np.zeros(test.n, int), "frequency", prm["frequency"], \
-            [list(_sine_ranges(sd, cfg, "test")[1])]
-    if sd["preset"] is None:
-        return ["lane_change"], np.zeros(test.n, int), None, None, [None]
-    sc, _ = _scenarios(sd, cfg, "test")
-    labels = ["bump" if isinstance(s, tune.Bump) else f"iso_{s.road_class}" for s in sc]
-    ranges = [list(np.broadcast_to(np.asarray(s.speed, float), (2,))) for s in sc]
-    return labels, prm["scenario"].astype(int), "speed", prm["speed"], ranges
 
 
 def _group_stats(ps: dict, sel: np.ndarray, constraints, outs) -> dict:
@@ -1240,7 +655,7 @@ def by_family(seed, cfg, test, per_sample: dict, lmi_name: str, ref_name: str) -
     sd = SEEDS[seed]
     o = _metric(sd)
     outs = tuple(dict.fromkeys((o, "body_acc", "pitch_acc")))
-    labels, fam, var, val, ranges = _families(seed, cfg, test)
+    labels, fam, var, val, ranges = CASES[seed].test_families(cfg, test)
     nb = int(cfg.get("by_family", {}).get("bands", 2))
     rows = []
     for i, lab in enumerate(labels):
@@ -1295,10 +710,10 @@ def _family_figure(sd, fam, out_dir):
 
 
 # --------------------------------------------------------------------------------------
-# one seed
+# one seed: its config
 
 
-def _case_config(sd, cfg) -> dict:
+def case_config(sd, cfg) -> dict:
     """``cfg`` with the seed's own step and horizon (``sd["sim"]``), if it has them."""
     if "sim" not in sd:
         return cfg
@@ -1312,240 +727,377 @@ def _metric(sd) -> str:
     return sd.get("metric", "body_acc")
 
 
-def _plant_description(sd, names, plant0) -> dict:
-    bounds = np.asarray(plant0.bounds).reshape(-1, len(names))[0].tolist()
-    if sd["preset"] is None:
-        from jaxsusp.experiments import lateral_guaranteed_cost as q4
-
-        lc = q4.default_config(False)
-        return {"model": "bicycle_lateral_lag", "preset": None,
-                "params": {**{k: float(v) for k, v in q4.VEHICLE.items()},
-                           "Cf_spread": lc["vehicle"]["Cf_spread"],
-                           "Cr_spread": lc["vehicle"]["Cr_spread"],
-                           "T_act": lc["vehicle"]["T_act"], "vx": sd["speed_kmh"] / 3.6},
-                "description": "linear single track (lateral_guaranteed_cost._linear, "
-                               "norm-bounded Cf, Cr uncertainty at corner Ne) + first-order "
-                               "AFS actuator lag T_act; no state delay",
-                "output_names": list(names), "bounds": bounds}
-    pre = presets.PRESETS[sd["preset"]]
-    return {"model": pre.model, "preset": sd["preset"],
-            "params": {k: float(v) for k, v in pre.params.items()},
-            "output_names": list(names), "bounds": bounds}
-
-
-def _lmi_settings(cfg):
+def lmi_settings(cfg) -> tuple:
+    """The run's LMI design settings as a hashable key (:func:`lmi_design`)."""
     return tuple(sorted(cfg["design"].items()))
 
 
-def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
-    sd = SEEDS[seed]
-    cfg = _case_config(sd, cfg)
-    obj_out = _metric(sd)
-    plant0 = _lateral_plant(sd, [0.0]) if sd["preset"] is None else presets.build(sd["preset"])
-    if "u_max" in sd:  # the preset has no force bound: the case's own (SEEDS)
-        pp = presets.PRESETS[sd["preset"]].params
-        plant0 = _qc(sd, pp["ms"], pp["ks"], pp["cs"])
-    names = plant0.output_names
-    tm, tic = {}, time.perf_counter()
+# --------------------------------------------------------------------------------------
+# one seed, in stages: setup -> training batches -> refinement -> held-out evaluation ->
+# results entry
+
+
+@dataclasses.dataclass(frozen=True)
+class CaseSetup:
+    """A seed's case with its own config (:func:`case_config`), the continuous nominal plant
+    ``plant0`` (output ``names``), the LMI ``design``, its solve time ``lmi_secs`` [s] and
+    gain ``K0`` ``(m, n_y)``."""
+
+    seed: str
+    case: rc.RefinementCase
+    cfg: dict
+    plant0: object
+    names: tuple
+    design: object
+    lmi_secs: float
+    K0: np.ndarray
+
+    @property
+    def sd(self) -> dict:
+        """The case's data."""
+        return self.case.data
+
+
+@dataclasses.dataclass(frozen=True)
+class CaseTraining:
+    """The batches of one case: ``sampled`` (training samples ``(N,)``), ``val``, ``test``;
+    ``train`` ``(N + k,)`` with the worst cases at the training margin, ``train_for(margin)``
+    for another margin; the worst cases ``wcs`` and the LMI's ``(k, c)`` ratios on them
+    ``wc_lmi`` (``None`` when disabled); ``ev_train(K, batch)`` the jitted evaluation;
+    ``scales`` the objective's per-output normalisation (LMI's training RMS, SI); ``opt``
+    the optimiser settings (``cfg["opt"]`` with the case's own)."""
+
+    sampled: tune.Batch
+    val: tune.Batch
+    test: tune.Batch
+    train: tune.Batch
+    train_for: object
+    wcs: list
+    wc_lmi: object
+    ev_train: object
+    scales: dict
+    opt: dict
+    use_wc: bool
+    wc_margin: float
+
+
+@dataclasses.dataclass(frozen=True)
+class CaseRefinement:
+    """The refinement result ``r`` (:func:`jaxsusp.tune.refine`), its objective and policy,
+    the gain kept ``K1`` ``(m, n_y)`` after the fallback, and the fallback's record."""
+
+    r: object
+    obj: tune.Objective
+    policy: object
+    K1: np.ndarray
+    fallback: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class CaseEvaluation:
+    """Held-out statistics ``held`` (design -> :func:`_test_metrics`), per-sample arrays
+    ``per_sample``, the nominal scenario's metrics ``bump``, its description ``bdesc`` and
+    traces; the verifications ``ver`` (design -> dict) and the controllers ``ctrls``."""
+
+    lmi_name: str
+    ref_name: str
+    ctrls: dict
+    held: dict
+    per_sample: dict
+    bump: dict
+    bdesc: dict
+    traces: dict
+    ver: dict
+
+
+def _stopwatch():
+    """``(timings, lap)``: ``lap(name)`` stores the seconds since the previous lap."""
+    tm, tic = {}, [time.perf_counter()]
 
     def lap(name):
-        nonlocal tic
-        tm[name] = time.perf_counter() - tic
-        tic = time.perf_counter()
+        tm[name] = time.perf_counter() - tic[0]
+        tic[0] = time.perf_counter()
 
-    design, lmi_secs = _lmi_design(seed, _lmi_settings(cfg))
-    K0 = np.asarray(design.gain, float)
-    lap("lmi_design")
-    sampled, val, test = (_batch(seed, cfg, w) for w in ("train", "val", "test"))
+    return tm, lap
+
+
+def case_setup(seed: str, cfg: dict) -> CaseSetup:
+    """The seed's case, config, nominal plant and LMI design (cached within the run)."""
+    case = CASES[seed]
+    cfg = case_config(case.data, cfg)
+    plant0 = case.plant0()
+    design, secs = lmi_design(seed, lmi_settings(cfg))
+    return CaseSetup(seed, case, cfg, plant0, plant0.output_names, design, secs,
+                     np.asarray(design.gain, float))
+
+
+def case_training(st: CaseSetup) -> CaseTraining:
+    """Training (with the envelope's worst cases), validation and test batches and the
+    objective's scales: the LMI gain's mean training RMS (``J = 1`` at the warm start)."""
+    sd, cfg, names = st.sd, st.cfg, st.names
+    sampled, val, test = (st.case.batch(cfg, w) for w in ("train", "val", "test"))
     base = tune.Objective(sd["weights"], sd["constraints"])
     use_wc = bool(cfg.get("envelope", {}).get("worst_case", True))
     wc_margin = float(cfg.get("envelope", {}).get("margin", 0.0))
-    ev_train = jax.jit(lambda K, b: tune.evaluate(_controller(sd, K), b, base, names))
-    train_for, wcs, wc_lmi, ev0 = training_batches(seed, cfg, sampled, K0, names, ev_train)
+    ev_train = jax.jit(lambda K, b: tune.evaluate(st.case.controller(K), b, base, names))
+    train_for, wcs, wc_lmi, ev0 = training_batches(st.seed, cfg, sampled, st.K0, names,
+                                                   ev_train)
     oc = {**cfg["opt"], **sd.get("opt", {})}
     train = train_for(float(oc["margin"]))
-    lap("batches")
-    progress(1)
-
-    # normalise the objective by the LMI design's training RMS (J = 1 at the warm start)
     scales = {o: float(jnp.mean(ev0.rms[:sampled.n, list(names).index(o)]))
               for o in sd["weights"]}
-    obj = tune.Objective(sd["weights"], sd["constraints"], scales=scales,
+    return CaseTraining(sampled, val, test, train, train_for, wcs, wc_lmi, ev_train, scales,
+                        oc, use_wc, wc_margin)
+
+
+def case_refinement(st: CaseSetup, tr: CaseTraining, lap) -> CaseRefinement:
+    """:func:`jaxsusp.tune.refine` from the LMI gain, then :func:`fallback`: no refined gain
+    worse than its LMI start on the in-envelope reported scenario."""
+    sd, oc = st.sd, tr.opt
+    obj = tune.Objective(sd["weights"], sd["constraints"], scales=tr.scales,
                          margin=float(oc["margin"]))
-    policy = _policy(sd, K0)
-    r = tune.refine(policy, train, obj, names, val=val, remat=bool(oc["remat"]),
+    pol = st.case.policy(st.K0)
+    r = tune.refine(pol, tr.train, obj, st.names, val=tr.val, remat=bool(oc["remat"]),
                     steps=int(oc["steps"]), lr=float(oc["lr"]),
                     inner_steps=int(oc["inner_steps"]), val_every=int(oc["val_every"]),
                     patience=int(oc["patience"]), rel_floor=float(oc["rel_floor"]),
                     progress=True, desc=f"refine {sd['seed_id']}")
-    K1 = np.asarray(r.params, float)
     lap("refine")
-    # no refined gain worse than its LMI start on the in-envelope reported scenario
-    m_lmi0, _, _ = _nominal_bump(seed, _controller(sd, K0), cfg)
-    K1, fallback = _fallback(seed, cfg, sd, K0, K1, train, obj.margin, names, policy, m_lmi0,
-                             ev_train)
+    m_lmi0, _, _ = st.case.nominal(st.case.controller(st.K0), st.cfg)
+    K1, fb = fallback(st.seed, st.cfg, sd, st.K0, np.asarray(r.params, float), tr.train,
+                      obj.margin, st.names, pol, m_lmi0, tr.ev_train)
     lap("fallback")
-    progress(1)
+    return CaseRefinement(r, obj, pol, K1, fb)
 
-    lmi_name, ref_name = f"lmi_{sd['lmi']}", f"refined_{sd['lmi']}"
-    # passive as a zero gain: the same controller structure, one compilation for all three
-    ctrls = {"passive": _controller(sd, np.zeros_like(K0)), lmi_name: _controller(sd, K0),
-             ref_name: _controller(sd, K1)}
-    held, per_sample = {}, {}
-    for nm, c in ctrls.items():
-        held[nm], per_sample[nm] = _test_metrics(c, test, names, sd["constraints"], cfg, obj_out)
-    lap("test_batch")
-    bump = {}
-    traces = {}
-    for nm, c in ctrls.items():
-        bump[nm], bdesc, traces[nm] = _nominal_bump(seed, c, cfg)
-    ver = {lmi_name: _verify(seed, cfg, K0, design), ref_name: _verify(seed, cfg, K1, design)}
-    lap("bump_and_verify")
-    progress(1)
 
-    # violations the refinement introduced: samples on which the LMI gain meets every bound
-    viol = {nm: np.any(np.stack([per_sample[nm][f"peak_{o}_ratio"] > 1.0
-                                 for o in sd["constraints"]]), axis=0) | per_sample[nm]["diverged"]
-            for nm in ctrls}
+def _violations(held, per_sample, constraints, lmi_name) -> None:
+    """Add to each design's held-out statistics the violations the refinement introduced:
+    the fraction of the samples on which the LMI gain meets every bound that this design
+    breaks, and its count of violating samples."""
+    viol = {nm: np.any(np.stack([ps[f"peak_{o}_ratio"] > 1.0 for o in constraints]), axis=0)
+            | ps["diverged"] for nm, ps in per_sample.items()}
     lmi_ok = ~viol[lmi_name]
-    for nm in ctrls:
+    for nm in per_sample:
         held[nm]["fraction_violating_where_lmi_feasible"] = float(np.mean(viol[nm][lmi_ok]))
         held[nm]["n_violating"] = int(viol[nm].sum())
-    pareto = _pareto(seed, cfg, policy_K0=K0, train=train_for, val=val, test=test,
-                     names=names, scales=scales, main=(float(oc["margin"]), held[ref_name]),
-                     sd=sd)
-    lm, rm = held[lmi_name][f"rms_{obj_out}_mean"], held[ref_name][f"rms_{obj_out}_mean"]
-    improvement = 1.0 - rm / lm
-    figs = _figures(seed, out_dir, r, per_sample, traces, names, sd, ctrls, test)
-    fam = by_family(seed, cfg, test, per_sample, lmi_name, ref_name)
-    figs.append(_family_figure(sd, fam, out_dir))
 
-    out = common.results_skeleton(seed, sd["paper"], quick=cfg.get("quick", False),
-                                  seed=cfg.get("seed", 0))
-    out["seed_id"] = sd["seed_id"]
-    out["plant"] = _plant_description(sd, names, plant0)
-    lmi_entry = design.to_dict()
-    lmi_entry["name"] = lmi_name
-    lmi_entry["verified"] = ver[lmi_name]
-    lmi_entry["design_seconds"] = lmi_secs
-    if "box" in sd:
-        # one gain serves the whole box (equal memberships, not gain-scheduled): the corner
-        # rule gains are not a schedule (as in quarter_adaptive_robust)
-        lmi_entry["rule_gains_spread"] = float(max(
-            np.abs(np.asarray(k) - K0).max() for k in (design.rule_gains or [K0])))
-        lmi_entry["rule_gains"] = None
-        lmi_entry["certified"]["box"] = sd["box"]
-        lmi_entry["design_plant"] = ("the 8 corners of the box 253 <= ms <= 353 kg, ks, cs "
-                                     "+-10 % (common Lyapunov matrix), u_max = 2000 N")
+
+def case_evaluation(st: CaseSetup, tr: CaseTraining, rf: CaseRefinement, lap) -> CaseEvaluation:
+    """Passive, LMI and refined designs on the held-out test batch and the nominal
+    scenario, and each gain's verification."""
+    sd, cfg = st.sd, st.cfg
+    lmi_name, ref_name = f"lmi_{sd['lmi']}", f"refined_{sd['lmi']}"
+    # passive as a zero gain: the same controller structure, one compilation for all three
+    ctrls = {"passive": st.case.controller(np.zeros_like(st.K0)),
+             lmi_name: st.case.controller(st.K0), ref_name: st.case.controller(rf.K1)}
+    held, per_sample = {}, {}
+    for nm, c in ctrls.items():
+        held[nm], per_sample[nm] = _test_metrics(c, tr.test, st.names, sd["constraints"], cfg,
+                                                 _metric(sd))
+    lap("test_batch")
+    bump, traces = {}, {}
+    for nm, c in ctrls.items():
+        bump[nm], bdesc, traces[nm] = st.case.nominal(c, cfg)
+    ver = {lmi_name: verify(st.seed, cfg, st.K0, st.design),
+           ref_name: verify(st.seed, cfg, rf.K1, st.design)}
+    lap("bump_and_verify")
+    _violations(held, per_sample, sd["constraints"], lmi_name)
+    return CaseEvaluation(lmi_name, ref_name, ctrls, held, per_sample, bump, bdesc, traces, ver)
+
+
+def _lmi_entry(st: CaseSetup, ev: CaseEvaluation) -> dict:
+    """The LMI design's results entry (its certificate, verification, measured outputs)."""
+    sd, K0 = st.sd, st.K0
+    entry = st.design.to_dict()
+    entry["name"] = ev.lmi_name
+    entry["verified"] = ev.ver[ev.lmi_name]
+    entry["design_seconds"] = st.lmi_secs
+    extras = st.case.lmi_entry_extras(st.design, K0) if st.case.lmi_entry_extras else {}
+    for k, v in extras.items():  # a dict value adds keys to the entry's dict of that name
+        entry[k] = {**entry[k], **v} if isinstance(v, dict) and isinstance(entry.get(k),
+                                                                            dict) else v
     # a delay-free LMI (seed 002) is certified for tau = 0 only; say so, it runs with delay
-    lmi_entry["certified"].setdefault("tau_bar", 0.0)
+    entry["certified"].setdefault("tau_bar", 0.0)
     if sd.get("structure") == "output_feedback":
         # seed 004's 2-state gain acts on [beta, r] of the 3-state loop with the actuator lag
-        lmi_entry["structure"] = "output_feedback"
-        lmi_entry["measured_rows"] = list(sd["rows"])
-        lmi_entry["measured"] = [names[i] for i in sd["measured"]]
-    ref_entry = {"name": ref_name, "structure": policy.structure, "gain": K1.tolist(),
-                 "measured_rows": list(sd["rows"]) if "rows" in sd else None,
-                 "measured": lmi_entry.get("measured"),
-                 "rule_gains": None, "certified": {},
-                 "verified": ver[ref_name],
-                 "lmi_certificate_holds": ver[ref_name]["certified_gamma_holds"],
-                 "warm_start": lmi_name,
-                 "solver": {"name": "optax adam + augmented Lagrangian (jaxsusp.tune)",
-                            "status": r.opt.status, "seconds": r.opt.seconds,
-                            "iterations": r.opt.iterations},
-                 "design_seconds": lmi_secs + r.opt.seconds,
-                 "refinement": {**r.summary, "objective": {"weights": sd["weights"],
-                                                           "scales": scales},
-                                "constraints": sd["constraints"], "margin": obj.margin,
-                                "settings": dict(oc), "fallback": fallback}}
-    if sd["preset"] is None:  # the speed the gain is for (docs/results.md: lateral designs)
-        ref_entry["certified"] = {"vx": sd["speed_kmh"] / 3.6}
-    out["designs"] = [{"name": "passive", "structure": "passive", "gain": None,
-                       "rule_gains": None, "certified": {}, "verified": {}, "solver": None},
-                      lmi_entry, ref_entry]
-    tb = _batch_description(seed, cfg, "test")
+        entry["structure"] = "output_feedback"
+        entry["measured_rows"] = list(sd["rows"])
+        entry["measured"] = [st.names[i] for i in sd["measured"]]
+    return entry
+
+
+def _refined_entry(st: CaseSetup, tr: CaseTraining, rf: CaseRefinement, ev: CaseEvaluation,
+                   measured) -> dict:
+    """The refined design's results entry (gain, verification, solver, refinement record)."""
+    sd, r = st.sd, rf.r
+    entry = {"name": ev.ref_name, "structure": rf.policy.structure, "gain": rf.K1.tolist(),
+             "measured_rows": list(sd["rows"]) if "rows" in sd else None,
+             "measured": measured, "rule_gains": None, "certified": {},
+             "verified": ev.ver[ev.ref_name],
+             "lmi_certificate_holds": ev.ver[ev.ref_name]["certified_gamma_holds"],
+             "warm_start": ev.lmi_name,
+             "solver": {"name": "optax adam + augmented Lagrangian (jaxsusp.tune)",
+                        "status": r.opt.status, "seconds": r.opt.seconds,
+                        "iterations": r.opt.iterations},
+             "design_seconds": st.lmi_secs + r.opt.seconds,
+             "refinement": {**r.summary, "objective": {"weights": sd["weights"],
+                                                       "scales": tr.scales},
+                            "constraints": sd["constraints"], "margin": rf.obj.margin,
+                            "settings": dict(tr.opt), "fallback": rf.fallback}}
+    if "speed_kmh" in sd:  # the speed the gain is for (docs/results.md: lateral designs)
+        entry["certified"] = {"vx": sd["speed_kmh"] / 3.6}
+    return entry
+
+
+def _test_conditions(sd, plant_params: dict, tb: dict) -> tuple[dict, dict, dict]:
+    """``(u_max entry, delay entry, plant parameters)`` of the held-out scenario from the
+    test batch's description ``tb``; a case's ``u_max`` [N] also enters ``plant_params``."""
     if "u_max" in sd:
         # a hard peak-force bound of the training (|u| <= u_max on every sample), not a
         # saturation: the simulated force is never clipped
-        out["plant"]["params"]["u_max"] = sd["u_max"]
+        plant_params["u_max"] = sd["u_max"]
         umax = {"u_max": sd["u_max"],
                 "u_max_role": "hard peak-force constraint bound [N] (training and the "
                               "peak_force_ratio metrics); no saturation is applied"}
-        delay = {"kind": "fixed", "seconds": 0.0}
-        pparams = {**out["plant"]["params"], **tb["sampling"]}
-    elif "delay_process" in sd:
-        umax = {"u_max": None}
+        return umax, {"kind": "fixed", "seconds": 0.0}, {**plant_params, **tb["sampling"]}
+    if "delay_process" in sd:
         delay = {"seconds": [0.0, sd["delay_process"]["phi_u"]], **tb["delay_process"]}
-        pparams = {**out["plant"]["params"], **tb["sampling"]}
-    else:
-        umax = {"u_max": None}
-        delay = {"kind": "per_sample",
-                 "seconds": list(tb["sampling"]["input_delay"]["range"]),
-                 **tb["sampling"]["input_delay"]}
-        pparams = {**out["plant"]["params"], **({"ms": tb["sampling"]["ms"]} if "ms" in
-                                                tb["sampling"] else tb["sampling"])}
-    out["scenarios"] = [
+        return {"u_max": None}, delay, {**plant_params, **tb["sampling"]}
+    delay = {"kind": "per_sample", "seconds": list(tb["sampling"]["input_delay"]["range"]),
+             **tb["sampling"]["input_delay"]}
+    return {"u_max": None}, delay, {**plant_params, **({"ms": tb["sampling"]["ms"]} if "ms"
+                                                       in tb["sampling"] else tb["sampling"])}
+
+
+def _scenario_entries(st: CaseSetup, tr: CaseTraining, ev: CaseEvaluation,
+                      plant_params: dict) -> list[dict]:
+    """The reported scenarios: the nominal one, the held-out batch and the case's extra
+    ones, each flagged with the envelope and, where bounded, the constraint verdict."""
+    sd, cfg = st.sd, st.cfg
+    tb = st.case.describe(cfg, "test")
+    umax, delay, pparams = _test_conditions(sd, plant_params, tb)
+    lateral = sd["preset"] is None
+    scs = [
         {"name": ("sine_nominal" if "paper_sine" in sd else "lane_change_nominal"
-                  if sd["preset"] is None else "bump"), "disturbance": bdesc,
-         "dt": float(cfg["sim"]["dt"]), "horizon": 8.0 if sd["preset"] is None else 3.0,
-         "plant_params": out["plant"]["params"], "delay": {"kind": "fixed", "seconds": 0.0},
-         **umax, "actuator_effectiveness": 1.0, "metrics": bump},
+                  if lateral else "bump"), "disturbance": ev.bdesc,
+         "dt": float(cfg["sim"]["dt"]), "horizon": 8.0 if lateral else 3.0,
+         "plant_params": plant_params, "delay": {"kind": "fixed", "seconds": 0.0},
+         **umax, "actuator_effectiveness": 1.0, "metrics": ev.bump},
         {"name": "heldout_test_batch",
          "disturbance": {"kind": "mix", "mix": tb["scenario_mix"]},
          "dt": tb["dt"], "horizon": tb["horizon"],
          "plant_params": pparams, "delay": delay,
          # seed 001 samples it per test sample (the Table-4 gain factor): see sampling
          **umax, "actuator_effectiveness": None if "sampling" in sd else 1.0, "sampling": tb,
-         "metrics": held},
-    ]
-    if "delay_process" in sd:
-        out["scenarios"].append(_paper_bump_under_delay(sd, cfg, ctrls))
-    for sc in out["scenarios"]:
-        sc.update(_envelope_flags(sd, sc, wcs))
+         "metrics": ev.held}]
+    if st.case.extra_scenarios is not None:
+        scs += st.case.extra_scenarios(cfg, ev.ctrls)
+    for sc in scs:
+        sc.update(_envelope_flags(sd, sc, tr.wcs))
         ms = sc["metrics"]
-        if _ratio_keys(ms.get(lmi_name, {})):  # the verdict, kept for every scenario
+        if _ratio_keys(ms.get(ev.lmi_name, {})):  # the verdict, kept for every scenario
             sc["constraint_verdict"] = {
                 nm: {"passes": all(v is not None and v <= 1.0
                                    for v in _ratio_keys(ms[nm]).values()),
                      "keeps_every_bound_the_lmi_keeps":
-                         _scenario_verdict(ms[lmi_name], ms[nm])["ok"]}
-                for nm in ctrls}
-    env = envelope(seed)
-    env["worst_case_in_training_batch"] = use_wc
-    env["worst_case_margin"] = wc_margin
+                         _scenario_verdict(ms[ev.lmi_name], ms[nm])["ok"]}
+                for nm in ev.ctrls}
+    return scs
+
+
+def _envelope_entry(st: CaseSetup, tr: CaseTraining, scenarios, fb: dict) -> dict:
+    """:func:`envelope` with the run's worst-case settings, each reported scenario's flags
+    and the fallback's record."""
+    env = envelope(st.seed)
+    env["worst_case_in_training_batch"] = tr.use_wc
+    env["worst_case_margin"] = tr.wc_margin
     env["scenarios"] = {sc["name"]: {k: sc[k] for k in ("in_envelope", "envelope_reason",
                                                           "worst_case_in_training")}
-                        for sc in out["scenarios"]}
-    env["fallback"] = fallback
-    out["envelope"] = env
-    out["by_family"] = fam
-    out["training"] = {"train": _batch_description(seed, cfg, "train"),
-                       "worst_case": [{**w, "lmi_ratios": dict(zip(sd["constraints"],
-                                                                  np.asarray(rr).tolist())),
-                                       "training_limits": dict(zip(sd["constraints"],
-                                                                   worst_case_limits(
-                                                                       rr, wc_margin).tolist()))}
-                                      for w, rr in zip(wcs, wc_lmi if use_wc else [])],
-                       "val": _batch_description(seed, cfg, "val"),
-                       "history": [{k: v for k, v in h.items()} for h in r.opt.history]}
-    out["comparison"] = {
-        f"heldout_rms_{obj_out}_reduction_vs_lmi": improvement,
+                        for sc in scenarios}
+    env["fallback"] = fb
+    return env
+
+
+def _training_entry(st: CaseSetup, tr: CaseTraining, rf: CaseRefinement) -> dict:
+    """The training and validation batches' descriptions, the worst cases with the LMI's
+    ratios and their training limits, and the refinement's history."""
+    cons = st.sd["constraints"]
+    return {"train": st.case.describe(st.cfg, "train"),
+            "worst_case": [{**w, "lmi_ratios": dict(zip(cons, np.asarray(rr).tolist())),
+                            "training_limits": dict(zip(cons, worst_case_limits(
+                                rr, tr.wc_margin).tolist()))}
+                           for w, rr in zip(tr.wcs, tr.wc_lmi if tr.use_wc else [])],
+            "val": st.case.describe(st.cfg, "val"),
+            "history": [{k: v for k, v in h.items()} for h in rf.r.opt.history]}
+
+
+def _comparison(st: CaseSetup, rf: CaseRefinement, ev: CaseEvaluation) -> dict:
+    """Held-out reduction of the objective's RMS vs the LMI gain, against the 15 % target
+    with no violation, and the violations, certificate and fallback in one place."""
+    o = _metric(st.sd)
+    held, ref, lmi = ev.held, ev.ref_name, ev.lmi_name
+    improvement = 1.0 - held[ref][f"rms_{o}_mean"] / held[lmi][f"rms_{o}_mean"]
+    return {
+        f"heldout_rms_{o}_reduction_vs_lmi": improvement,
         "target_reduction": 0.15,
-        "target_met": bool(improvement >= 0.15
-                           and held[ref_name]["fraction_violating_any"] == 0.0),
-        "refined_violations_heldout": held[ref_name]["fraction_violating_any"],
+        "target_met": bool(improvement >= 0.15 and held[ref]["fraction_violating_any"] == 0.0),
+        "refined_violations_heldout": held[ref]["fraction_violating_any"],
         "refined_new_violations_where_lmi_feasible":
-            held[ref_name]["fraction_violating_where_lmi_feasible"],
-        "lmi_violations_heldout": held[lmi_name]["fraction_violating_any"],
-        "refined_keeps_lmi_certificate": ver[ref_name]["certified_gamma_holds"],
-        "refined_fallback_applied": fallback["applied"],
-        "refined_fallback_step": fallback["step"],
-        "refinement_seconds": r.opt.seconds,
+            held[ref]["fraction_violating_where_lmi_feasible"],
+        "lmi_violations_heldout": held[lmi]["fraction_violating_any"],
+        "refined_keeps_lmi_certificate": ev.ver[ref]["certified_gamma_holds"],
+        "refined_fallback_applied": rf.fallback["applied"],
+        "refined_fallback_step": rf.fallback["step"],
+        "refinement_seconds": rf.r.opt.seconds,
     }
+
+
+def _case_results(st: CaseSetup, tr: CaseTraining, rf: CaseRefinement, ev: CaseEvaluation,
+                  fam: dict) -> dict:
+    """One case's results entry, shaped like a single experiment's (docs/results.md)."""
+    sd = st.sd
+    out = common.results_skeleton(st.seed, sd["paper"], quick=st.cfg.get("quick", False),
+                                  seed=st.cfg.get("seed", 0))
+    out["seed_id"] = sd["seed_id"]
+    out["plant"] = st.case.describe_plant(st.names, st.plant0)
+    lmi = _lmi_entry(st, ev)
+    out["designs"] = records.design_entries([
+        records.passive_design(), lmi, _refined_entry(st, tr, rf, ev, lmi.get("measured"))])
+    out["scenarios"] = records.scenario_entries(
+        _scenario_entries(st, tr, ev, out["plant"]["params"]))
+    out["envelope"] = _envelope_entry(st, tr, out["scenarios"], rf.fallback)
+    out["by_family"] = fam
+    out["training"] = _training_entry(st, tr, rf)
+    out["comparison"] = _comparison(st, rf, ev)
+    return out
+
+
+def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
+    """One seed: its LMI design refined and compared on the held-out batch (three progress
+    units: batches, refinement, evaluation); returns the case's results entry with its
+    stages' ``timings`` [s]."""
+    tm, lap = _stopwatch()
+    st = case_setup(seed, cfg)
+    lap("lmi_design")
+    tr = case_training(st)
+    lap("batches")
+    progress(1)
+    rf = case_refinement(st, tr, lap)
+    progress(1)
+    ev = case_evaluation(st, tr, rf, lap)
+    progress(1)
+    sd, cfg = st.sd, st.cfg
+    pareto = _pareto(seed, cfg, policy_K0=st.K0, train=tr.train_for, val=tr.val, test=tr.test,
+                     names=st.names, scales=tr.scales,
+                     main=(float(tr.opt["margin"]), ev.held[ev.ref_name]), sd=sd)
+    figs = _figures(seed, out_dir, rf.r, ev.per_sample, ev.traces, st.names, sd, ev.ctrls,
+                    tr.test)
+    fam = by_family(seed, cfg, tr.test, ev.per_sample, ev.lmi_name, ev.ref_name)
+    figs.append(_family_figure(sd, fam, out_dir))
+    out = _case_results(st, tr, rf, ev, fam)
     if pareto:
         out["pareto"] = pareto
-        figs.append(_pareto_figure(sd, pareto, held, lmi_name, out_dir))
+        figs.append(_pareto_figure(sd, pareto, ev.held, ev.lmi_name, out_dir))
     out["figures"] = figs
     lap("figures")
     out["timings"] = tm
@@ -1562,11 +1114,11 @@ def _pareto(seed, cfg, *, policy_K0, train, val, test, names, scales, main, sd):
              "worst_ratio": main[1]["worst_ratio"], "main": True}]
     for mg in [m for m in np.atleast_1d(pc["margins"]).tolist() if m != main[0]]:
         obj = tune.Objective(sd["weights"], sd["constraints"], scales=scales, margin=float(mg))
-        r = tune.refine(_policy(sd, policy_K0), train(float(mg)), obj, names, val=val,
+        r = tune.refine(policy(sd, policy_K0), train(float(mg)), obj, names, val=val,
                         steps=int(pc["steps"]), lr=float(oc["lr"]),
                         inner_steps=int(oc["inner_steps"]), val_every=int(oc["val_every"]),
                         patience=int(oc["patience"]), rel_floor=float(oc["rel_floor"]))
-        h, _ = _test_metrics(_controller(sd, r.params), test, names, sd["constraints"], cfg,
+        h, _ = _test_metrics(controller(sd, r.params), test, names, sd["constraints"], cfg,
                              _metric(sd))
         rows.append({"margin": float(mg), key: h[key],
                      "fraction_violating_any": h["fraction_violating_any"],

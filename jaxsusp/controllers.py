@@ -1,18 +1,18 @@
 """Controllers as pure ``(init, step)`` pairs over pytrees of parameters.
 
-A controller is a frozen dataclass registered as a pytree: its array fields are the
-parameters (``grad`` reaches every gain), its static fields configure it. Two methods:
-
-- ``init(n_batch) -> state``: the controller's internal state (``()`` if stateless);
-- ``step(state, y, t) -> (state, u)``: ``y`` is the measurement, shape ``(n, B)`` (the plant
-  state; output feedback picks its rows), ``t`` the time [s], ``u`` the commanded input,
-  shape ``(m, B)`` [N or rad].
+A controller is a frozen dataclass registered as a pytree
+(:func:`jaxsusp.pytree.pytree_dataclass`): its array fields are the parameters (``grad``
+reaches every gain), its static fields configure it. The contract, ``init(n_batch) ->
+state`` and ``step(state, y, t) -> (state, u)`` with ``y`` ``(n, B)`` and ``u`` ``(m, B)``
+[N or rad], is :class:`jaxsusp.protocols.Controller`; a user's own class that keeps it runs
+in :func:`jaxsusp.simulate.simulate` like these (``docs/extending.md``).
 
 Layout: inside the simulator every signal has the batch as its **last** axis (structure of
 arrays), so that XLA emits vector loops over the batch. Users give per-sample parameters with
 *leading* batch axes like the plant's (for example ``K`` of shape ``S + (m, n)``); the class
-attribute ``event_ndims`` states the rank of one sample's parameter, so :func:`batch_last`
-can move the batch axes of exactly those fields to the end.
+attribute ``event_ndims`` states the rank of one sample's parameter, so
+:func:`jaxsusp.pytree.batch_last` (also importable from here) moves the batch axes of exactly
+those fields to the end.
 """
 from __future__ import annotations
 
@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsusp._checks import check_range, is_concrete
+from jaxsusp.pytree import (batch_last, batched_field, pytree_dataclass,  # noqa: F401
+                            static)  # batch_last, static: public here too
 
 
 def _given(v) -> bool:
@@ -85,19 +87,6 @@ def _check_rows_fit(rows, y) -> None:
                          f"has {y.shape[0]} states (indices 0..{y.shape[0] - 1})")
 
 
-def _pytree(cls):
-    fields = [f.name for f in dataclasses.fields(cls)]
-    static = [f.name for f in dataclasses.fields(cls) if f.metadata.get("static")]
-    jax.tree_util.register_dataclass(
-        cls, data_fields=[f for f in fields if f not in static], meta_fields=static
-    )
-    return cls
-
-
-def static(default=dataclasses.MISSING, **kw):
-    return dataclasses.field(default=default, metadata={"static": True}, **kw)
-
-
 def matvec(M, x):
     """``M x`` over a batch: ``M`` ``(r, c)`` (shared) or ``(r, c, B)``; ``x`` ``(c, B)`` -> ``(r, B)``.
 
@@ -114,50 +103,10 @@ def matvec(M, x):
                       if c > 1 else M[i, 0] * x[0] for i in range(r)])
 
 
-def _leaf_batch_last(leaf, event_ndim: int, batch_shape: tuple[int, ...]):
-    leaf = jnp.asarray(leaf)
-    if leaf.ndim <= event_ndim:
-        return leaf  # shared by all samples
-    lead = leaf.shape[: leaf.ndim - event_ndim]
-    try:
-        jnp.broadcast_shapes(lead, batch_shape)
-    except ValueError:
-        raise ValueError(f"parameter batch axes {lead} do not match the plant batch {batch_shape}")
-    ev = leaf.shape[leaf.ndim - event_ndim :]
-    full = jnp.broadcast_to(leaf, tuple(batch_shape) + ev)
-    flat = full.reshape((math.prod(batch_shape),) + ev)
-    return jnp.moveaxis(flat, 0, -1)
-
-
-def batch_last(obj, batch_shape: tuple[int, ...]):
-    """Move the leading batch axes of every per-sample field of ``obj`` to a single last axis.
-
-    ``obj`` is a controller, an :class:`Actuator`, or any dataclass with ``event_ndims``;
-    nested dataclasses are converted recursively. Array fields missing from ``event_ndims``
-    are treated as per-sample scalars (event rank 0); Python scalars and static fields are
-    shared and left alone.
-    """
-    if not dataclasses.is_dataclass(obj):
-        return obj
-    ev = getattr(obj, "event_ndims", {})
-    changes = {}
-    for f in dataclasses.fields(obj):
-        if f.metadata.get("static"):
-            continue
-        v = getattr(obj, f.name)
-        if v is None:
-            continue
-        if dataclasses.is_dataclass(v):
-            changes[f.name] = batch_last(v, batch_shape)
-        elif isinstance(v, (jax.Array, np.ndarray)):
-            changes[f.name] = _leaf_batch_last(v, ev.get(f.name, 0), batch_shape)
-    return dataclasses.replace(obj, **changes)
-
-
 # --------------------------------------------------------------------------------------
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class Passive:
     """No control: ``u = 0`` for ``n_inputs`` actuators."""
@@ -165,9 +114,11 @@ class Passive:
     n_inputs: int = static(1)
 
     def init(self, n_batch):
+        """State for ``n_batch`` samples; see :class:`~jaxsusp.protocols.Controller`."""
         return ()
 
     def step(self, state, y, t):
+        """One step, ``y (n, B) -> u (m, B)``; see :class:`~jaxsusp.protocols.Controller`."""
         return state, jnp.zeros((self.n_inputs, y.shape[-1]), y.dtype)
 
     def state_gain(self, n_states: int):
@@ -175,7 +126,7 @@ class Passive:
         return jnp.zeros((self.n_inputs, n_states))
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class StateFeedback:
     """``u = K x``; ``K`` ``(m, n)`` or ``S + (m, n)`` [SI: N per state unit]."""
@@ -187,9 +138,11 @@ class StateFeedback:
         _check_gain_array("K", self.K, 2, "an (m, n) gain matrix or S + (m, n)")
 
     def init(self, n_batch):
+        """State for ``n_batch`` samples; see :class:`~jaxsusp.protocols.Controller`."""
         return ()
 
     def step(self, state, y, t):
+        """One step, ``y (n, B) -> u (m, B)``; see :class:`~jaxsusp.protocols.Controller`."""
         return state, matvec(self.K, y)
 
     def state_gain(self, n_states: int):
@@ -197,7 +150,7 @@ class StateFeedback:
         return jnp.asarray(self.K)
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class OutputFeedback:
     """``u = K y`` with ``y = x[rows]``; ``K`` ``(m, len(rows))`` or ``S + (m, len(rows))``."""
@@ -213,9 +166,11 @@ class OutputFeedback:
         _check_rows(self.rows, width)
 
     def init(self, n_batch):
+        """State for ``n_batch`` samples; see :class:`~jaxsusp.protocols.Controller`."""
         return ()
 
     def step(self, state, y, t):
+        """One step, ``y (n, B) -> u (m, B)``; see :class:`~jaxsusp.protocols.Controller`."""
         _check_rows_fit(self.rows, y)
         return state, matvec(self.K, y[jnp.asarray(self.rows)])
 
@@ -225,7 +180,7 @@ class OutputFeedback:
         return _scatter_columns(K, self.rows, n_states)
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class FuzzyStateFeedback:
     """Parallel distributed compensation ``u = sum_j g_j(xi) K_j x`` over ``r`` rules.
@@ -263,9 +218,11 @@ class FuzzyStateFeedback:
             check_range("premise", self.premise)
 
     def init(self, n_batch):
+        """State for ``n_batch`` samples; see :class:`~jaxsusp.protocols.Controller`."""
         return ()
 
     def step(self, state, y, t):
+        """One step, ``y (n, B) -> u (m, B)``; see :class:`~jaxsusp.protocols.Controller`."""
         if self.grades is None:
             raise ValueError("FuzzyStateFeedback needs grades (e.g. linear_grades(lo, hi))")
         if self.premise is None and self.premise_from_state is None:
@@ -312,7 +269,7 @@ def linear_grades(lo, hi):
     return f
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class NonFragile:
     """Non-fragile gain perturbation ``K -> (I + H F(t) E) K`` applied to ``inner``'s output.
@@ -329,16 +286,18 @@ class NonFragile:
     event_ndims: ClassVar[dict] = {"H": 2, "E": 2}
 
     def init(self, n_batch):
+        """State for ``n_batch`` samples; see :class:`~jaxsusp.protocols.Controller`."""
         return self.inner.init(n_batch)
 
     def step(self, state, y, t):
+        """One step, ``y (n, B) -> u (m, B)``; see :class:`~jaxsusp.protocols.Controller`."""
         state, u = self.inner.step(state, y, t)
         HFE = self.H @ jnp.atleast_2d(self.F(t)) @ self.E if self.H.ndim == 2 else (
             jnp.einsum("mrb,rs,skb->mkb", self.H, jnp.atleast_2d(self.F(t)), self.E))
         return state, u + matvec(HFE, u)
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class Actuator:
     """What the actuator does to the (delayed) command: ``u = effectiveness * clip(u_cmd,
@@ -355,9 +314,7 @@ class Actuator:
 
     def __call__(self, u):
         """``u`` ``(m, B)`` -> applied ``(m, B)``."""
-        um, eff = jnp.asarray(self.u_max), jnp.asarray(self.effectiveness)
-        um = um if um.ndim > 1 else um.reshape(-1, 1)
-        eff = eff if eff.ndim > 1 else eff.reshape(-1, 1)
+        um, eff = batched_field(self, "u_max"), batched_field(self, "effectiveness")
         return eff * jnp.clip(u, -um, um)
 
 
@@ -468,7 +425,7 @@ def _filter_step(C_t, K_t, zeta, rel, dt):
     return e * zeta + (-jnp.expm1(-C_t * dt)) / C_t * K_t * rel
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class SkyhookTarget:
     """Target dynamics of the model-reaching laws, ``x'' + C_t x' + K_t (x - x0) = 0``.
@@ -523,7 +480,7 @@ class SkyhookTarget:
         return xs[:, 0], xs[:, 1]
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class ModelReachingAdaptive:
     """Zuo-Slotine-Nayfeh model-reaching adaptive law (Burkan et al., Eqs. 1-16).
@@ -585,8 +542,8 @@ class ModelReachingAdaptive:
                    K_t=jnp.asarray(K_t, float), a0=jnp.asarray(a0, float), dt=float(dt))
 
     def init(self, n_batch):
-        a0 = jnp.asarray(self.a0)
-        a0 = a0[:, None] if a0.ndim == 1 else a0
+        """State for ``n_batch`` samples; see :class:`~jaxsusp.protocols.Controller`."""
+        a0 = batched_field(self, "a0")
         return {"zeta": jnp.zeros((n_batch,), a0.dtype),
                 "a_hat": jnp.broadcast_to(a0, (3, n_batch))}
 
@@ -595,6 +552,7 @@ class ModelReachingAdaptive:
         return _manifold(self.C_t, self.K_t, state["zeta"], y)
 
     def step(self, state, y, t):
+        """One step, ``y (n, B) -> u (m, B)``; see :class:`~jaxsusp.protocols.Controller`."""
         s, Y = self.manifold(state, y)
         a_hat = state["a_hat"]
         u = jnp.sum(Y * a_hat, axis=0) - self.K_D * s
@@ -603,7 +561,7 @@ class ModelReachingAdaptive:
         return {"zeta": zeta_next, "a_hat": a_next}, u[None, :]
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class AdaptiveRobust:
     """Burkan's adaptive-robust law (Burkan et al., Eqs. 17-36).
@@ -676,6 +634,7 @@ class AdaptiveRobust:
                    gamma=v3(gamma), eta=jnp.asarray(eta, float), dt=float(dt), robust=robust)
 
     def init(self, n_batch):
+        """State for ``n_batch`` samples; see :class:`~jaxsusp.protocols.Controller`."""
         a0 = jnp.asarray(self.a0)
         z3 = jnp.zeros((3, n_batch), a0.dtype)
         return {"zeta": jnp.zeros((n_batch,), a0.dtype), "psi": z3, "theta": z3}
@@ -697,16 +656,15 @@ class AdaptiveRobust:
                          -(self.rho / self.eps) * w)
 
     def step(self, state, y, t):
+        """One step, ``y (n, B) -> u (m, B)``; see :class:`~jaxsusp.protocols.Controller`."""
         s, Y = self.manifold(state, y)
         w = Y * s[None, :]
         da1 = self.robust_term(w)
-        da2 = self.alpha[..., None] * jnp.sin(2 * state["psi"]) if self.alpha.ndim == 1 else (
-            self.alpha * jnp.sin(2 * state["psi"]))
-        beta = self.beta[..., None] if self.beta.ndim == 1 else self.beta
-        gamma = self.gamma[..., None] if self.gamma.ndim == 1 else self.gamma
+        da2 = batched_field(self, "alpha") * jnp.sin(2 * state["psi"])
+        beta, gamma = batched_field(self, "beta"), batched_field(self, "gamma")
         rho_hat = beta * (1 - jnp.cos(state["theta"]))
         da3 = -rho_hat * w / (jnp.abs(w) + self.eta)
-        a0 = self.a0[:, None] if self.a0.ndim == 1 else self.a0
+        a0 = batched_field(self, "a0")
         u = jnp.sum(Y * (a0 + da1 + da2 + da3), axis=0) - self.K_D * s
         new = {
             "zeta": _filter_step(self.C_t, self.K_t, state["zeta"], y[0], self.dt),
@@ -753,7 +711,7 @@ def _discretise(Ak, Bk, Ck, Dk, dt, method):
     return Ad, Bd, Cd, Dk + 0.5 * Cd @ Bk * dt
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class DynamicOutputFeedback:
     """Linear controller with internal state (an H-inf output-feedback controller), sampled at
@@ -789,12 +747,12 @@ class DynamicOutputFeedback:
     State: ``xi`` ``(nk, B)``, zero at ``t = 0``.
     """
 
-    Ad: jax.Array
-    Bd: jax.Array
-    Cd: jax.Array
-    Dd: jax.Array
-    C_y: jax.Array
-    dt: float = static()
+    Ad: jax.Array             # (nk, nk) or S + (nk, nk)
+    Bd: jax.Array             # (nk, ny), per unit of the measured signal
+    Cd: jax.Array             # (nu, nk)
+    Dd: jax.Array             # (nu, ny) [N or rad per unit of the measured signal]
+    C_y: jax.Array            # (ny, n): the measured combinations of the plant state
+    dt: float = static()      # s, the simulator's step
     method: str = static("tustin")
     event_ndims: ClassVar[dict] = {"Ad": 2, "Bd": 2, "Cd": 2, "Dd": 2, "C_y": 2}
 
@@ -859,9 +817,11 @@ class DynamicOutputFeedback:
         return cls.from_continuous(*K, C_y, dt, method=method)
 
     def init(self, n_batch):
+        """State for ``n_batch`` samples; see :class:`~jaxsusp.protocols.Controller`."""
         return jnp.zeros((self.Ad.shape[0], n_batch), jnp.asarray(self.Ad).dtype)
 
     def step(self, state, y, t):
+        """One step, ``y (n, B) -> u (m, B)``; see :class:`~jaxsusp.protocols.Controller`."""
         if self.C_y.shape[1] != y.shape[0]:
             # matvec would silently read only the first columns' states
             raise ValueError(f"C_y has {self.C_y.shape[1]} columns but the plant has "

@@ -5,8 +5,9 @@ delay, states for a state delay). Its layout is *structure of arrays*: ``data`` 
 ``(capacity,) + value_shape`` with the batch as the last axis of ``value_shape``, so reads and
 writes are contiguous vector operations over the batch.
 
-A delay process says, at every simulation step, how many steps back the actuator (or the
-delayed dynamics) reads. :meth:`DelayProcess.offsets` returns either a time-invariant array of
+A delay process (the contract: :class:`jaxsusp.protocols.DelayProcess`) says, at every
+simulation step, how many steps back the actuator (or the delayed dynamics) reads.
+:meth:`~jaxsusp.protocols.DelayProcess.offsets` returns either a time-invariant array of
 shape ``batch_shape`` (or a scalar) or a per-step array of shape ``(n_steps,) + batch_shape``
 (time first: the layout the scan reads; a user's history for :class:`TimeVarying` is given
 batch-first, ``batch_shape + (n_steps,)``, like every other signal),
@@ -24,13 +25,14 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Callable
+from typing import Callable, ClassVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxsusp._checks import as_key, check_key_shape
+from jaxsusp.protocols import DelayProcess
 
 
 # --------------------------------------------------------------------------------------
@@ -50,6 +52,7 @@ class RingBuffer:
 
     @property
     def capacity(self) -> int:
+        """Number of slots: reads reach at most ``capacity - 1`` pushes back."""
         return self.data.shape[0]
 
 
@@ -168,12 +171,20 @@ class Fixed:
 
     seconds: jax.Array | float
     max_seconds: float | None = None
+    random: ClassVar[bool] = False
 
     def __post_init__(self):
         _check_seconds("seconds", self.seconds)
         _check_bound(self.seconds, self.max_seconds)
 
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """``()``: one delay shared by every sample."""
+        return ()
+
     def max_delay(self) -> float:
+        """``max_seconds``, else the concrete delay [s]; see
+        :class:`~jaxsusp.protocols.DelayProcess`."""
         if self.max_seconds is not None:
             return float(self.max_seconds)
         m = _concrete_max(self.seconds)
@@ -182,6 +193,8 @@ class Fixed:
         return m
 
     def offsets(self, dt, n_steps, batch_shape, key=None):
+        """``(seconds / dt, False)``: time-invariant [steps]; see
+        :class:`~jaxsusp.protocols.DelayProcess`."""
         # concrete seconds stay NumPy, so the simulator can check them even inside jit
         return _array(self.seconds) / dt, False
 
@@ -190,7 +203,14 @@ class Fixed:
 class PerSample(Fixed):
     """Time-invariant delay per sample: ``seconds`` of shape ``batch_shape`` [s]."""
 
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """The shape of ``seconds``: one delay per sample."""
+        return tuple(jnp.shape(self.seconds))
+
     def offsets(self, dt, n_steps, batch_shape, key=None):
+        """``(seconds / dt`` broadcast to ``batch_shape, False)`` [steps]; see
+        :class:`~jaxsusp.protocols.DelayProcess`."""
         s = _array(self.seconds)
         bc = np.broadcast_to if isinstance(s, np.ndarray) else jnp.broadcast_to
         return bc(s / dt, batch_shape), False
@@ -206,6 +226,7 @@ class TimeVarying:
 
     seconds: jax.Array | Callable | None = None
     max_seconds: float | None = None
+    random: ClassVar[bool] = False
 
     def __post_init__(self):
         if self.seconds is None:
@@ -220,7 +241,14 @@ class TimeVarying:
             return _array(self.seconds(np.arange(n_steps) * dt))
         return _array(self.seconds)
 
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """Batch axes ``S'`` of a history ``S' + (n_steps,)``; ``()`` for a function of t."""
+        return () if callable(self.seconds) else tuple(jnp.shape(self.seconds))[:-1]
+
     def max_delay(self) -> float:
+        """``max_seconds``, else the history's concrete maximum [s]; see
+        :class:`~jaxsusp.protocols.DelayProcess`."""
         if self.max_seconds is not None:
             return float(self.max_seconds)
         if callable(self.seconds):
@@ -232,6 +260,8 @@ class TimeVarying:
         return m
 
     def offsets(self, dt, n_steps, batch_shape, key=None):
+        """``((n_steps,) + batch_shape`` delays [steps]``, True)``; see
+        :class:`~jaxsusp.protocols.DelayProcess`."""
         v = self._values(dt, n_steps)
         if v.ndim == 0 or v.shape[-1] != n_steps:
             raise ValueError(f"the delay history (seconds) has shape {v.shape}; it needs "
@@ -322,6 +352,7 @@ class BernoulliTwoInterval:
     phi_l: float
     phi_u: float
     update_every: int = 1
+    random: ClassVar[bool] = True
 
     def __post_init__(self):
         if not 0.0 <= float(self.beta) <= 1.0:
@@ -332,7 +363,13 @@ class BernoulliTwoInterval:
         if int(self.update_every) < 1:
             raise ValueError(f"update_every must be >= 1 step, got {self.update_every!r}")
 
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """``()``: one process for every sample (each sample draws its own path)."""
+        return ()
+
     def max_delay(self) -> float:
+        """``phi_u`` [s], the upper end of the upper interval."""
         return float(self.phi_u)
 
     def _draws(self, key, n_updates, batch_shape):
@@ -379,6 +416,7 @@ class MarkovChain:
     transition: tuple[tuple[float, ...], ...]
     initial: tuple[float, ...] | None = None
     update_every: int = 1
+    random: ClassVar[bool] = True
 
     def __post_init__(self):
         v = np.asarray(self.values, float)
@@ -392,7 +430,13 @@ class MarkovChain:
             if p0.shape != v.shape or np.any(p0 < 0) or not np.isclose(p0.sum(), 1):
                 raise ValueError("initial must be a probability vector over the values")
 
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """``()``: one chain for every sample (each sample draws its own path)."""
+        return ()
+
     def max_delay(self) -> float:
+        """The largest delay value [s]."""
         return float(max(self.values))
 
     def sample_states(self, key, n_updates, batch_shape):
@@ -426,18 +470,26 @@ class MarkovChain:
         return _stochastic_offsets(self, n_upd, batch_shape, key, finish), True
 
 
-DelayProcess = Fixed | PerSample | TimeVarying | BernoulliTwoInterval | MarkovChain
+BUILT_IN = (Fixed, PerSample, TimeVarying, BernoulliTwoInterval, MarkovChain)
+"""The delay processes of this module; a user's own class needs only to satisfy
+:class:`~jaxsusp.protocols.DelayProcess` (``DelayProcess`` is re-exported here)."""
 
 
 def as_process(delay, *, name: str = "delay") -> DelayProcess | None:
     """``None`` -> no delay; a number [s] (Python, NumPy or JAX scalar) -> :class:`Fixed`;
-    an array of shape ``batch_shape`` [s] -> :class:`PerSample`; a process is returned
+    an array of shape ``batch_shape`` [s] -> :class:`PerSample`; a process (any object
+    satisfying :class:`~jaxsusp.protocols.DelayProcess`, built in or not) is returned
     unchanged. Anything else (a bool, a string, a complex number) raises ``TypeError``
-    naming ``name``."""
+    naming ``name``; an object with ``offsets`` and ``max_delay`` that lacks the rest of the
+    protocol raises ``TypeError`` naming what it lacks."""
     if delay is None:
         return None
-    if isinstance(delay, (Fixed, TimeVarying, BernoulliTwoInterval, MarkovChain)):
+    if isinstance(delay, DelayProcess):
         return delay
+    if hasattr(delay, "offsets") and hasattr(delay, "max_delay"):
+        missing = [a for a in ("batch_shape", "random") if not hasattr(delay, a)]
+        raise TypeError(f"{name} = {type(delay).__name__}(...) looks like a delay process but "
+                        f"lacks {', '.join(missing)} (see jaxsusp.protocols.DelayProcess)")
     if isinstance(delay, (bool, np.bool_, str, bytes)):
         raise TypeError(f"{name} must be seconds (a number or an array) or a delay process, "
                         f"got {delay!r}")

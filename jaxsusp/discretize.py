@@ -53,6 +53,15 @@ def _check_AB(A, B):
                          f"(the states of A), got shape {jnp.shape(B)}")
 
 
+def _hold_inputs(A, B, dt):
+    """Checked ``A`` ``S + (n, n)`` [1/s], ``B`` ``S + (n, m)`` broadcast to their common batch
+    shape ``S``, and ``S``, for a hold discretisation with step ``dt`` [s] (> 0)."""
+    _check_AB(A, B)
+    check_range("dt", dt, lo=0.0, unit="s")
+    S = jnp.broadcast_shapes(A.shape[:-2], B.shape[:-2])
+    return jnp.broadcast_to(A, S + A.shape[-2:]), jnp.broadcast_to(B, S + B.shape[-2:]), S
+
+
 def zoh(A, B, dt):
     """Zero-order-hold discretisation via ``expm`` of the augmented matrix.
 
@@ -65,12 +74,8 @@ def zoh(A, B, dt):
     Returns:
         ``(Phi, Gamma)`` of shapes ``S + (n, n)``, ``S + (n, m)``.
     """
-    _check_AB(A, B)
-    check_range("dt", dt, lo=0.0, unit="s")
+    A, B, S = _hold_inputs(A, B, dt)
     n, m = A.shape[-1], B.shape[-1]
-    S = jnp.broadcast_shapes(A.shape[:-2], B.shape[:-2])
-    A = jnp.broadcast_to(A, S + A.shape[-2:])
-    B = jnp.broadcast_to(B, S + B.shape[-2:])
     top = jnp.concatenate([A, B], axis=-1)
     M = jnp.concatenate([top, jnp.zeros(S + (m, n + m), A.dtype)], axis=-2) * dt
     E = _batched_expm(M)
@@ -90,12 +95,8 @@ def foh(A, B, dt):
     Returns:
         ``(Phi, Gamma0, Gamma1)`` of shapes ``S + (n, n)``, ``S + (n, q)``, ``S + (n, q)``.
     """
-    _check_AB(A, B)
-    check_range("dt", dt, lo=0.0, unit="s")
+    A, B, S = _hold_inputs(A, B, dt)
     n, q = A.shape[-1], B.shape[-1]
-    S = jnp.broadcast_shapes(A.shape[:-2], B.shape[:-2])
-    A = jnp.broadcast_to(A, S + A.shape[-2:])
-    B = jnp.broadcast_to(B, S + B.shape[-2:])
     Z = lambda r, c: jnp.zeros(S + (r, c), A.dtype)  # noqa: E731
     eye = jnp.broadcast_to(jnp.eye(q, dtype=A.dtype), S + (q, q))
     M = jnp.concatenate(

@@ -45,6 +45,7 @@ import numpy as np
 from jaxsusp._checks import check_range, check_step
 from jaxsusp.controllers import matvec
 from jaxsusp.plants import LIMITS
+from jaxsusp.pytree import pytree_dataclass, static
 
 G = 9.81  # m/s^2
 
@@ -58,18 +59,6 @@ TYRES = ("dugoff", "pacejka")
 # Jin et al. Table 1, plus assumed values the paper does not print (docs/reproduction.md)
 PAPER = dict(m=1000.0, Iz=781.6, lf=1.1, lr=1.3, Cf=25325.0, Cr=27280.0, h=0.5, T_act=0.05,
              mu=1.0)
-
-
-def _pytree(cls):
-    fields = [f.name for f in dataclasses.fields(cls)]
-    static = [f.name for f in dataclasses.fields(cls) if f.metadata.get("static")]
-    jax.tree_util.register_dataclass(
-        cls, data_fields=[f for f in fields if f not in static], meta_fields=static)
-    return cls
-
-
-def _static(default=dataclasses.MISSING):
-    return dataclasses.field(default=default, metadata={"static": True})
 
 
 # --------------------------------------------------------------------------------------
@@ -127,7 +116,7 @@ def static_loads(m, lf, lr):
 # plant
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class SingleTrack:
     """Nonlinear single-track vehicle, the simulator's nonlinear-plant protocol.
@@ -152,17 +141,18 @@ class SingleTrack:
     T_act: jax.Array
     k_speed: jax.Array
     bounds: jax.Array
-    tyre: str = _static("dugoff")
-    mf_C: float = _static(1.3)
-    mf_E: float = _static(-1.0)
-    dt: float = _static(1e-3)
-    n_substeps: int = _static(1)
-    output_names: tuple[str, ...] = _static(OUTPUT_NAMES)
+    tyre: str = static("dugoff")
+    mf_C: float = static(1.3)
+    mf_E: float = static(-1.0)
+    dt: float = static(1e-3)
+    n_substeps: int = static(1)
+    output_names: tuple[str, ...] = static(OUTPUT_NAMES)
     event_ndims: ClassVar[dict] = {"bounds": 1}
     n_states: ClassVar[int] = 4
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
+        """Leading batch axes ``S`` of the scalar parameters (broadcast together)."""
         shapes = [jnp.shape(getattr(self, f)) for f in
                   ("m", "Iz", "lf", "lr", "h", "Cf", "Cr", "mu", "vx_target", "T_act", "k_speed")]
         return tuple(jnp.broadcast_shapes(*shapes))
@@ -293,7 +283,7 @@ def initial_state(vx, batch_shape=()):
 # yaw-rate tracking controller (Jin et al.)
 
 
-@_pytree
+@pytree_dataclass
 @dataclasses.dataclass(frozen=True)
 class YawTracking:
     """``u = K (x - x_ref)``, ``x = [beta, r]``, ``x_ref = [0, r_ref(t)]`` (AFS correction).
@@ -310,14 +300,16 @@ class YawTracking:
 
     K: jax.Array
     r_ref: jax.Array
-    dt: float = _static(1e-3)
-    state: str = _static("beta_r")
+    dt: float = static(1e-3)
+    state: str = static("beta_r")
     event_ndims: ClassVar[dict] = {"K": 2, "r_ref": 1}
 
     def init(self, n_batch):
+        """State for ``n_batch`` samples; see :class:`~jaxsusp.protocols.Controller`."""
         return ()
 
     def step(self, state, y, t):
+        """One step, ``y (n, B) -> u (m, B)``; see :class:`~jaxsusp.protocols.Controller`."""
         n = self.r_ref.shape[0]
         k = jnp.clip(jnp.round(t / self.dt).astype(jnp.int32), 0, n - 1)
         r_ref = self.r_ref[k]

@@ -7,9 +7,9 @@ Three small pieces, each with one job:
    :class:`Normal`, :class:`TruncatedNormal`, :class:`LatinHypercube` (one stratified
    marginal per name; several names together form a Latin-hypercube design, see
    :func:`latin_hypercube`), :class:`Grid` (deterministic, full product over all grid names)
-   and :class:`Fixed`. Values are in the SI units of the parameter they feed (kg, N/m,
-   N s/m, s for delays, m and m/s for road settings ...). Every name draws from its own key,
-   ``fold_in(key, crc32(name))``, so adding or removing a parameter never changes the draws
+   and :class:`Constant` (``Fixed``, its old name, still works). Values are in the SI units
+   of the parameter they feed (kg, N/m, N s/m, s for delays, m and m/s for road settings
+   ...). Every name draws from its own key, ``fold_in(key, crc32(name))``, so adding or removing a parameter never changes the draws
    of the others; the same key always gives the same numbers.
 2. **Running** — :func:`run` evaluates a user function ``fn(params_chunk, key) -> metrics``
    over ``N`` samples in chunks of ``chunk_size`` (the last chunk padded, so there is one
@@ -72,11 +72,12 @@ from jaxsusp.atomic import remove_stale_temps, write_atomic
 Array = Any
 
 __all__ = [
-    "Distribution", "Uniform", "Normal", "TruncatedNormal", "LatinHypercube", "Grid", "Fixed",
+    "Distribution", "Uniform", "Normal", "TruncatedNormal", "LatinHypercube", "Grid", "Constant",
+    "Fixed",
     "sample", "latin_hypercube", "grid_shape", "as_key", "sample_keys", "batch_sharding",
     "run", "Progress", "CheckpointMismatchError", "CheckpointWarning", "fingerprint",
     "fn_fingerprint", "summarize",
-    "constraint_stats", "peak_ratios",
+    "constraint_stats", "peak_ratios", "map_chunks",
 ]
 
 
@@ -158,9 +159,12 @@ class Distribution:
     naming the parameter when the distribution's own numbers are invalid)."""
 
     def check(self, name: str) -> None:  # pragma: no cover - overridden
-        pass
+        """Raise ``ValueError`` naming parameter ``name`` (str) when this distribution's own
+        numbers are invalid; returns None. The base class accepts everything."""
 
     def draw(self, key, n: int, dtype) -> jax.Array:  # pragma: no cover - overridden
+        """``n`` samples, shape ``(n,)``, dtype ``dtype``, in the units of the parameter they
+        are drawn for; ``key`` is a typed PRNG key. Subclasses implement it."""
         raise NotImplementedError
 
 
@@ -172,9 +176,12 @@ class Uniform(Distribution):
     hi: float
 
     def check(self, name):
+        """``ValueError`` naming parameter ``name`` (str) unless ``lo < hi``, both finite."""
         _check_interval(name, "Uniform", self.lo, self.hi)
 
     def draw(self, key, n, dtype):
+        """``n`` draws, shape ``(n,)``, dtype ``dtype``, in the parameter's units; ``key`` is a
+        typed PRNG key (one per parameter name). Here: uniform on ``[lo, hi)``."""
         return jax.random.uniform(key, (n,), dtype, self.lo, self.hi)
 
 
@@ -187,12 +194,16 @@ class Normal(Distribution):
     std: float
 
     def check(self, name):
+        """``ValueError`` naming parameter ``name`` (str) unless ``mean`` is finite and
+        ``std > 0`` finite."""
         _finite(name, "mean", self.mean)
         std = _finite(name, "std", self.std)
         if not std > 0:
             raise ValueError(f"parameter {name!r}: Normal needs std > 0, got std={std!r}")
 
     def draw(self, key, n, dtype):
+        """``n`` draws, shape ``(n,)``, dtype ``dtype``, in the parameter's units; ``key`` is a
+        typed PRNG key (one per parameter name). Here: ``mean + std * N(0, 1)``."""
         return self.mean + self.std * jax.random.normal(key, (n,), dtype)
 
 
@@ -209,6 +220,8 @@ class TruncatedNormal(Distribution):
     hi: float
 
     def check(self, name):
+        """``ValueError`` naming parameter ``name`` (str) unless ``std > 0``, ``lo < hi`` (all
+        finite) and ``[lo, hi]`` lies within 30 ``std`` of ``mean``."""
         mean = _finite(name, "mean", self.mean)
         std = _finite(name, "std", self.std)
         lo, hi = _finite(name, "lo", self.lo), _finite(name, "hi", self.hi)
@@ -222,6 +235,9 @@ class TruncatedNormal(Distribution):
                              f"std from the mean {mean!r}; no usable probability mass")
 
     def draw(self, key, n, dtype):
+        """``n`` draws, shape ``(n,)``, dtype ``dtype``, in the parameter's units; ``key`` is a
+        typed PRNG key (one per parameter name). Here: Normal(``mean``, ``std``) conditioned on,
+        and clipped to, ``[lo, hi]``."""
         a = (self.lo - self.mean) / self.std
         b = (self.hi - self.mean) / self.std
         z = jax.random.truncated_normal(key, a, b, (n,), dtype)
@@ -240,9 +256,14 @@ class LatinHypercube(Distribution):
     hi: float
 
     def check(self, name):
+        """``ValueError`` naming parameter ``name`` (str) unless the interval is valid:
+        ``lo < hi``, both finite."""
         _check_interval(name, "LatinHypercube", self.lo, self.hi)
 
     def draw(self, key, n, dtype):
+        """``n`` draws, shape ``(n,)``, dtype ``dtype``, in the parameter's units; ``key`` is a
+        typed PRNG key (one per parameter name). Here: one draw per stratum of ``[lo, hi)``,
+        strata in random order."""
         kp, ku = jax.random.split(key)
         strata = jax.random.permutation(kp, n)
         u = jax.random.uniform(ku, (n,), dtype)
@@ -268,6 +289,8 @@ class Grid(Distribution):
         object.__setattr__(self, "values", tuple(np.asarray(values).tolist()))
 
     def check(self, name):
+        """``ValueError`` naming parameter ``name`` (str) unless ``values`` is non-empty and
+        holds finite numbers only."""
         v = np.asarray(self.values)
         if v.size == 0:
             raise ValueError(f"parameter {name!r}: Grid needs at least one value")
@@ -280,6 +303,9 @@ class Grid(Distribution):
         return jnp.asarray(v) if v.dtype.kind in "iu" else jnp.asarray(v, dtype)
 
     def draw(self, key, n, dtype):  # a lone grid: tiled in blocks, see sample()
+        """``n`` samples, shape ``(n,)``: each of the ``len(values)`` grid values repeated
+        ``n / len(values)`` times in a contiguous block (``key`` unused). Integer values keep
+        their integer dtype, others get ``dtype``. ValueError when ``n`` is not a multiple."""
         v = self._array(dtype)
         if n % v.shape[0]:
             raise ValueError(f"n={n} is not a multiple of the grid size {v.shape[0]}")
@@ -287,12 +313,16 @@ class Grid(Distribution):
 
 
 @dataclasses.dataclass(frozen=True)
-class Fixed(Distribution):
-    """The same ``value`` for every sample (may be ``inf``, e.g. ``u_max``; never NaN)."""
+class Constant(Distribution):
+    """The same ``value`` for every sample (may be ``inf``, e.g. ``u_max``; never NaN), in
+    the parameter's units. Called ``Fixed`` before (that name is a deprecated alias; it
+    clashed with :class:`jaxsusp.delays.Fixed`, a constant input delay)."""
 
     value: float
 
     def check(self, name):
+        """``ValueError`` naming parameter ``name`` (str) unless ``value`` is a real scalar
+        that is not NaN (``inf`` is allowed)."""
         if np.ndim(self.value) != 0:
             raise ValueError(f"parameter {name!r}: Fixed value must be a scalar, got shape "
                              f"{np.shape(self.value)}")
@@ -301,8 +331,15 @@ class Fixed(Distribution):
             raise ValueError(f"parameter {name!r}: Fixed value is NaN")
 
     def draw(self, key, n, dtype):
+        """``n`` copies of ``value``, shape ``(n,)`` (``key`` unused); integer and bool values
+        keep their dtype, others get ``dtype``."""
         v = np.asarray(self.value)
         return jnp.full((n,), v, v.dtype if v.dtype.kind in "iub" else dtype)
+
+
+Fixed = Constant
+"""Deprecated alias of :class:`Constant` (the same class; the error messages still say
+"Fixed value"). Use ``Constant``: ``jaxsusp.delays.Fixed`` is a different thing."""
 
 
 def _as_distribution(name, d) -> Distribution:
@@ -311,9 +348,9 @@ def _as_distribution(name, d) -> Distribution:
     if isinstance(d, Distribution):
         return d
     if isinstance(d, (int, float, np.number)):
-        return Fixed(d)
+        return Constant(d)
     raise TypeError(f"parameter {name!r}: expected a Distribution (Uniform, Normal, "
-                    f"TruncatedNormal, LatinHypercube, Grid, Fixed) or a number, got {d!r}")
+                    f"TruncatedNormal, LatinHypercube, Grid, Constant) or a number, got {d!r}")
 
 
 def _validated(spec: Mapping[str, Any]) -> dict[str, Distribution]:
@@ -345,7 +382,7 @@ def sample(key, spec: Mapping[str, Any], n: int, *, dtype=None) -> dict[str, jax
         key: int seed, typed key or legacy key data. Parameter ``name`` uses
             ``fold_in(key, crc32(name))``: its draws depend only on ``key``, its distribution
             and ``n``, never on the other entries of ``spec``.
-        spec: ``name -> Distribution`` (a plain number means :class:`Fixed`), values in the
+        spec: ``name -> Distribution`` (a plain number means :class:`Constant`), values in the
             SI units of the parameter.
         n: number of samples (Python int >= 1); a multiple of ``prod(grid_shape(spec))``
             when the spec has grids.
@@ -397,6 +434,38 @@ def latin_hypercube(key, ranges: Mapping[str, tuple[float, float]], n: int, *,
     Same as ``sample(key, {k: LatinHypercube(lo, hi)}, n)``; returns ``name -> (n,)``."""
     return sample(key, {k: LatinHypercube(*map(float, r)) for k, r in ranges.items()}, n,
                   dtype=dtype)
+
+
+def map_chunks(fn, args, *, chunk: int, axis_out: int = -1):
+    """``fn(*args)`` over the leading axis of ``args`` in fixed-size chunks, concatenated.
+
+    Args:
+        fn: ``(*parts) -> pytree of arrays``; each part has shape ``(chunk,) + x.shape[1:]``
+            (a jitted ``fn`` compiles once, whatever the number of samples).
+        args: sequence of arrays sharing the leading (sample) axis ``N``.
+        chunk: samples per call (int >= 1); the last chunk is padded by repeating its last
+            entry and the padding dropped from the output.
+        axis_out: axis of ``fn``'s outputs that holds the samples.
+
+    Returns:
+        the pytree of ``fn``'s outputs with ``N`` samples along ``axis_out`` (jax arrays).
+        Slicing and concatenation happen in numpy: eager jax ops would compile a kernel for
+        every new batch size, which costs more than the work itself.
+    """
+    args = [np.asarray(x) for x in args]
+    n = int(args[0].shape[0])
+    outs = []
+    for a in range(0, n, chunk):
+        b = min(a + chunk, n)
+        pad = chunk - (b - a)
+        part = [x[a:b] if not pad else np.concatenate([x[a:b], np.repeat(x[b - 1:b], pad,
+                                                                            axis=0)])
+                for x in args]
+        o = jax.tree_util.tree_map(np.asarray, fn(*part))
+        outs.append(jax.tree_util.tree_map(
+            lambda y: np.take(y, np.arange(b - a), axis=axis_out), o))
+    return jax.tree_util.tree_map(lambda *ys: jnp.asarray(np.concatenate(ys, axis=axis_out)),
+                                  *outs)
 
 
 # --------------------------------------------------------------------------------------

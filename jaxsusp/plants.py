@@ -69,18 +69,22 @@ class LinearPlant:
 
     @property
     def n_states(self) -> int:
+        """Number of states ``n`` (last axis of ``A``)."""
         return self.A.shape[-1]
 
     @property
     def n_inputs(self) -> int:
+        """Number of control inputs ``m`` (last axis of ``B_u``)."""
         return self.B_u.shape[-1]
 
     @property
     def n_disturbances(self) -> int:
+        """Number of disturbance inputs ``q`` (last axis of ``B_w``)."""
         return self.B_w.shape[-1]
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
+        """Leading batch axes ``S`` shared by every array field; ``()`` for a single plant."""
         return tuple(self.A.shape[:-2])
 
     def output_index(self, name: str) -> int:

@@ -15,11 +15,22 @@ from jaxsusp import plants
 
 @dataclasses.dataclass(frozen=True)
 class Preset:
+    """One named parameter set of a paper.
+
+    Fields: ``model``, the constructor's name in :mod:`jaxsusp.plants` (``"half_car"``,
+    ``"quarter_car"``, ...); ``params``, its keyword arguments (read-only mapping, SI units:
+    kg, kg m^2, m, N/m, N s/m, N, m/s); ``source``, where the numbers come from.
+    """
+
     model: str
     params: MappingProxyType
     source: str
 
     def build(self, **overrides):
+        """The plant built from ``params`` with ``overrides`` replacing some of them (SI units;
+        an array override of shape ``S`` gives a batch of plants with batch shape ``S``).
+        Returns a :class:`~jaxsusp.plants.LinearPlant` (for ``bicycle_lateral`` the pair
+        ``(plant, uncertainty)``); ``KeyError`` lists the valid names for an unknown one."""
         unknown = set(overrides) - set(self.params)
         if unknown:
             raise KeyError(f"unknown parameter(s) {sorted(unknown)} for model {self.model}; "

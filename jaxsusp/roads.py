@@ -39,14 +39,16 @@ PSD in temporal frequency is ``G(f) = G_q n0^2 v / (f^2 + (n00 v)^2)`` [m^2/Hz]
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxsusp._checks import as_key, check_range, check_step, is_concrete
+from jaxsusp.montecarlo import map_chunks
 
 G = 9.81  # m/s^2, standard gravity
 
@@ -803,6 +805,19 @@ def half_car_bump(t, height, length, speed, a, b, start=0.0):
 # steering manoeuvres and yaw-rate reference (seed 004)
 
 
+def _steering_args(t, amplitude_sw, start, duration: tuple, ratio) -> tuple:
+    """Checked float arrays ``(t [s], amplitude_sw [rad], start [s], duration [s], ratio [-])``
+    of a steering manoeuvre; ``duration`` is ``(name, value)``, ``> 0`` (the ramp of a step
+    steer, the period of a lane change). ``ValueError`` naming the argument otherwise."""
+    name, value = duration
+    _check("t", t, positive=False, unit="s")
+    _check("amplitude_sw", amplitude_sw, positive=False, unit="rad")
+    _check("start", start, positive=False, unit="s")
+    _check(name, value, unit="s")
+    _check("ratio", ratio, unit="-")
+    return tuple(_float(x) for x in (t, amplitude_sw, start, value, ratio))
+
+
 def step_steer(t, amplitude_sw=float(np.deg2rad(15.0)), start=2.0, ramp=0.2,
                ratio=STEERING_RATIO):
     """Step-steer manoeuvre of seed 004 (Fig. 2/3): driver's front road-wheel angle [rad].
@@ -824,12 +839,7 @@ def step_steer(t, amplitude_sw=float(np.deg2rad(15.0)), start=2.0, ramp=0.2,
     Road-wheel angle `delta_drv` [rad], shape `broadcast(t, ...)` (batch-first: `t` of shape
     `(T,)` with parameters of shape `(c, 1)` gives `(c, T)`).
     """
-    _check("t", t, positive=False, unit="s")
-    _check("amplitude_sw", amplitude_sw, positive=False, unit="rad")
-    _check("start", start, positive=False, unit="s")
-    _check("ramp", ramp, unit="s")
-    _check("ratio", ratio, unit="-")
-    return _step_core(*(_float(x) for x in (t, amplitude_sw, start, ramp, ratio)))
+    return _step_core(*_steering_args(t, amplitude_sw, start, ("ramp", ramp), ratio))
 
 
 @jax.jit
@@ -858,12 +868,7 @@ def single_lane_change(t, amplitude_sw=float(np.deg2rad(40.0)), start=2.0, perio
     `(T,)` with parameters of shape `(c, 1)` gives `(c, T)`); zero from `start + period`
     (6 s by default) on.
     """
-    _check("t", t, positive=False, unit="s")
-    _check("amplitude_sw", amplitude_sw, positive=False, unit="rad")
-    _check("start", start, positive=False, unit="s")
-    _check("period", period, unit="s")
-    _check("ratio", ratio, unit="-")
-    return _slc_core(*(_float(x) for x in (t, amplitude_sw, start, period, ratio)))
+    return _slc_core(*_steering_args(t, amplitude_sw, start, ("period", period), ratio))
 
 
 @jax.jit
@@ -927,11 +932,244 @@ def yaw_rate_reference(delta, vx, lf, lr, kus, mu=None):
     return jnp.clip(r, -r_max, r_max)
 
 
+# --------------------------------------------------------------------------------------
+# training scenarios: sampled mixes of bumps and ISO roads (jaxsusp.tune.make_batch)
+
+
+def _check_count(name: str, v) -> int:
+    """A Python / numpy int (not a bool) >= 1 (a number of samples)."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise TypeError(f"{name} must be an int in [1, inf), got {type(v).__name__} {v!r}")
+    if v < 1:
+        raise ValueError(f"{name} = {v} is out of range; it must be an int in [1, inf)")
+    return int(v)
+
+
+def _range(name, v, unit=""):
+    """``(lo, hi)`` of a positive value (``lo == hi``) or of a range ``(lo, hi)``, in ``unit``;
+    ``ValueError`` naming ``name`` otherwise."""
+    check_range(name, v, lo=0.0, unit=unit, why="a value or a range (lo, hi)")
+    if np.ndim(v) not in (0, 1) or (np.ndim(v) == 1 and np.shape(v)[0] != 2):
+        raise ValueError(f"{name} must be a positive value or a range (lo, hi) in {unit}, "
+                         f"got {v!r}")
+    lo, hi = (float(v), float(v)) if np.ndim(v) == 0 else (float(v[0]), float(v[1]))
+    if hi < lo:
+        raise ValueError(f"{name} = {v!r} {unit}: a range (lo, hi) needs 0 < lo <= hi")
+    return lo, hi
+
+
+def _check_scenarios(scenarios, dt, horizon, n_steps):
+    """Events inside the horizon and resolved by the grid (checked before any tracing: the
+    road kernel is jitted, and a bump after the horizon would simply read as zero)."""
+    t_last = (n_steps - 1) * dt
+    for i, sc in enumerate(scenarios):
+        if isinstance(sc, BumpScenario):
+            check_range(f"scenarios[{i}].start", sc.start, lo=0.0, lo_open=False, unit="s")
+            if float(sc.start) >= t_last:
+                raise ValueError(f"scenarios[{i}].start = {float(sc.start):g} s is at or after "
+                                 f"the end of the time grid ({t_last:g} s); a scenario event "
+                                 "must lie inside the horizon")
+            l_lo = _range(f"scenarios[{i}].length", sc.length, "m")[0]
+            v_hi = _range(f"scenarios[{i}].speed", sc.speed, "m/s")[1]
+            if l_lo / v_hi < 2 * dt:
+                raise ValueError(f"scenarios[{i}]: the shortest bump lasts length/speed = "
+                                 f"{l_lo / v_hi:g} s, under two steps (2 dt = {2 * dt:g} s): "
+                                 "not resolved; use a smaller dt or a longer bump")
+        elif isinstance(sc, RandomRoadScenario):
+            v_hi = _range(f"scenarios[{i}].speed", sc.speed, "m/s")[1]
+            adt = 2 * np.pi * N00 * v_hi * dt
+            if adt >= 2.0:
+                raise ValueError(f"dt = {dt:g} s is too coarse for scenarios[{i}].speed "
+                                 f"{v_hi:g} m/s: the ISO road recursion needs "
+                                 f"2 pi n00 v dt = {adt:g} < 2")
+
+
+@dataclasses.dataclass(frozen=True)
+class BumpScenario:
+    """(1 - cos) bump (:func:`bump`): ``height`` [m], ``length`` [m], ``speed``
+    [m/s] each a value or a uniform range ``(lo, hi)``; reached at ``start`` [s]."""
+
+    height: Any = 0.1
+    length: Any = 2.0
+    speed: Any = 8.33
+    start: float = 0.2
+
+    def describe(self):
+        """JSON-ready dict of the scenario: ``kind`` ``"bump"``, ``height`` [m], ``length``
+        [m], ``speed`` [m/s] (each a value or a ``(lo, hi)`` range), ``start`` [s] and the
+        profile formula."""
+        return {"kind": "bump", "height": self.height, "length": self.length,
+                "speed": self.speed, "start": self.start,
+                "profile": "(h/2)(1-cos(2 pi v (t-start)/l)), ranges sampled uniformly"}
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomRoadScenario:
+    """ISO 8608 road (:func:`iso_road`, stationary start, one-sided unit-PSD
+    white noise ``omega_k ~ N(0, 1/(2 dt))``) of class ``road_class`` at ``speed`` [m/s]
+    (value or uniform range)."""
+
+    road_class: str = "C"
+    speed: Any = 15.0
+
+    def describe(self):
+        """JSON-ready dict of the scenario: ``kind`` ``"iso8608"``, ``road_class``, ``speed``
+        [m/s] (value or ``(lo, hi)`` range), ``G_q_n0`` [m^3] (PSD at ``n0``), ``n0``,
+        ``n00`` [1/m] and how the road is generated."""
+        return {"kind": "iso8608", "road_class": self.road_class, "speed": self.speed,
+                "G_q_n0": float(iso_gq(self.road_class)), "n0": N0,
+                "n00": N00, "init": "stationary", "method": "euler",
+                "noise": "omega_k ~ N(0, 1/(2 dt))"}
+
+
+_CHUNK = 32  # samples per jitted road kernel call (one compilation for any n)
+
+
+def _rng(key) -> np.random.Generator:
+    """A numpy generator seeded from a jax key (host-side draws of a few numbers per sample
+    do not compile anything)."""
+    return np.random.default_rng(np.asarray(jax.random.key_data(key)).astype(np.uint64))
+
+
+def scenario_mix(key, n: int, *, dt: float, horizon: float, scenarios: Sequence,
+                 weights: Sequence[float] | None = None, wheelbase: tuple | None = None):
+    """Road velocities of ``n`` samples from a mix of scenarios.
+
+    Args:
+        key: ``jax.random`` key (or int seed).
+        n: samples; scenario ``i`` gets ``round(n w_i / sum w)`` consecutive samples (the last
+            one the rest), so small batches keep the stated proportions.
+        dt, horizon: step and duration [s].
+        scenarios: :class:`BumpScenario` / :class:`RandomRoadScenario` instances
+            (``tune.Bump`` / ``tune.RandomRoad``).
+        weights: relative shares (default equal).
+        wheelbase: ``(a, b)`` [m] for a half car: the rear wheel sees the front profile
+            ``(a + b)/v`` later (``q = 2``); ``None``: one wheel (``q = 1``).
+
+    Returns:
+        ``(w, info)``: ``w`` ``(n, T, q)`` [m/s]; ``info`` with ``scenario`` ``(n,)`` int index,
+        ``speed`` ``(n,)`` [m/s], ``height`` ``(n,)`` [m] (NaN for random roads).
+    """
+    if not scenarios:
+        raise ValueError("scenarios must name at least one Bump or RandomRoad")
+    _check_count("n", n)
+    for i, sc in enumerate(scenarios):
+        if not isinstance(sc, (BumpScenario, RandomRoadScenario)):
+            raise TypeError(f"scenario {i}: expected Bump or RandomRoad, got {sc!r}")
+    t_grid = time_grid(dt, horizon)  # validates dt and horizon
+    dt, horizon = float(dt), float(horizon)
+    _check_scenarios(scenarios, dt, horizon, int(t_grid.shape[0]))
+    if wheelbase is not None:
+        if np.shape(wheelbase) != (2,):
+            raise ValueError(f"wheelbase must be (a, b) in m, got {wheelbase!r}")
+        check_range("wheelbase", wheelbase, lo=0.0, hi=100.0, unit="m")
+    if weights is not None:
+        check_range("weights", weights, lo=0.0, lo_open=False, unit="-")
+    wts = np.ones(len(scenarios)) if weights is None else np.asarray(weights, float)
+    if wts.shape != (len(scenarios),) or np.any(wts < 0) or wts.sum() <= 0:
+        raise ValueError(f"weights must be {len(scenarios)} non-negative numbers, got {weights!r}")
+    counts = np.floor(n * wts / wts.sum() + 0.5).astype(int)
+    counts[-1] = n - counts[:-1].sum()
+    if counts[-1] < 0:
+        raise ValueError(f"n={n} too small for the weights {weights!r}")
+    key = as_key(key)
+    T = int(t_grid.shape[0])
+    # per-sample settings, drawn with each scenario's own key (fold_in(key, i))
+    kind, h, ln, v, gq, keys = [], [], [], [], [], []
+    for i, (sc, c) in enumerate(zip(scenarios, counts)):
+        if c == 0:
+            continue
+        g = _rng(jax.random.fold_in(key, i))
+
+        def uni(rng, g=g, c=c):
+            return g.uniform(rng[0], rng[1], c) if rng[1] > rng[0] else np.full(c, rng[0])
+
+        keys.append(g.integers(0, 2**32, size=(c, 2), dtype=np.uint32))
+        if isinstance(sc, BumpScenario):
+            kind.append(np.zeros(c, int))
+            h.append(uni(_range("Bump.height", sc.height, "m")))
+            ln.append(uni(_range("Bump.length", sc.length, "m")))
+            v.append(uni(_range("Bump.speed", sc.speed, "m/s")))
+            gq.append(np.full(c, iso_gq("A")))
+        else:
+            kind.append(np.ones(c, int))
+            h.append(np.full(c, np.nan))
+            ln.append(np.ones(c))
+            v.append(uni(_range("RandomRoad.speed", sc.speed, "m/s")))
+            gq.append(np.full(c, float(iso_gq(sc.road_class))))
+    kind = np.concatenate(kind)
+    args = (np.concatenate(keys), kind, np.concatenate(h), np.concatenate(ln),
+            np.concatenate(v), np.concatenate(gq))
+    starts = tuple(float(sc.start) if isinstance(sc, BumpScenario) else 0.0 for sc in scenarios)
+    idx = np.concatenate([np.full(c, i) for i, c in enumerate(counts) if c])
+    st = np.asarray(starts)[idx]
+    w = map_chunks(lambda *a: _road_chunk(*a, dt=float(dt), n_steps=T, wheelbase=wheelbase),
+                   args + (st,), chunk=_CHUNK, axis_out=0)
+    return w, {"scenario": idx, "speed": args[4], "height": args[2]}
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "wheelbase"))
+def _road_chunk(keys, kind, h, ln, v, gq, start, *, dt, n_steps, wheelbase):
+    """Road velocities ``(c, T, q)`` of one chunk: bump where ``kind == 0``, ISO road where
+    ``kind == 1`` (both computed, one selected: a single compilation for any mix)."""
+    keys = jax.random.wrap_key_data(keys)
+    t = jnp.arange(n_steps) * dt
+    hb, ln, vc, st = (a[:, None] for a in (jnp.where(kind == 0, h, 0.01), ln, v, start))
+    if wheelbase is None:
+        _, wb = bump(t, hb, ln, vc, start=st)                                # (c, T)
+        wb = wb[..., None]
+        wr, _ = iso_road(keys, dt, n_steps, v, None, gq=gq, init="stationary")
+    else:
+        _, wb = half_car_bump(t, hb, ln, vc, *wheelbase, start=st)
+        wr, _ = half_car_iso_road(keys, dt, n_steps, v, None, *wheelbase, gq=gq,
+                                  init="stationary")
+    return jnp.where((kind == 0)[:, None, None], wb, wr)                   # (c, T, q)
+
+
+HALF_CAR_ROAD_CHANNELS = ("road_vel_front", "road_vel_rear")
+"""Disturbance names of a plant driven at its front and rear wheel (:func:`half_car_road`
+layout, e.g. :func:`jaxsusp.plants.half_car`): the rear sees the front road ``(a + b) / v``
+later."""
+
+
+def scenario_wheelbase(plant, params, *, sampled=()) -> tuple[float, float] | None:
+    """The ``wheelbase`` argument of :func:`scenario_mix` that fits ``plant``.
+
+    Args:
+        plant: the built plant (a :class:`~jaxsusp.plants.LinearPlant`; its
+            ``disturbance_names`` and ``n_disturbances`` decide the road layout).
+        params: the plant's parameters (SI), read for ``a`` and ``b`` [m] (CG to front and
+            rear axle) when the plant has two wheels.
+        sampled: names of parameters sampled per plant (the wheelbase must not be: one road
+            lag serves the whole batch).
+
+    Returns:
+        ``(a, b)`` [m] for a plant whose disturbances are :data:`HALF_CAR_ROAD_CHANNELS`
+        (``q = 2``); ``None`` for one wheel (``q = 1``, e.g. a quarter car).
+
+    Raises:
+        ValueError for a sampled ``a`` or ``b``, or any other layout (``q != 1``).
+    """
+    names = tuple(plant.disturbance_names or ())
+    if names == HALF_CAR_ROAD_CHANNELS:
+        if "a" in sampled or "b" in sampled:
+            raise ValueError("a half car's wheelbase (a, b) sets the rear road lag: fix it "
+                             "(fixed= or the constructor), do not sample it")
+        return float(params["a"]), float(params["b"])
+    q = int(plant.n_disturbances)
+    if q == 1:
+        return None
+    raise ValueError(f"plant (model {plant.model!r}) has {q} disturbance "
+                     f"channels {names}; the scenario roads drive one wheel (q = 1) or a front "
+                     f"and a rear wheel (disturbances {HALF_CAR_ROAD_CHANNELS}, q = 2)")
+
+
 __all__ = [
     "N0", "N00", "ISO_CLASSES", "ISO_GQ", "Profile", "RandomRoad", "BumpParams", "PAPER_BUMPS",
     "PAPER_SINES",
     "STEERING_RATIO", "time_grid", "bump", "sine_road", "road_class_index", "iso_gq",
     "iso_psd", "iso_spatial_psd", "iso_variance", "iso_road", "wheelbase_delay", "rear_lag",
     "half_car_road", "half_car_iso_road", "half_car_bump", "step_steer", "single_lane_change",
-    "understeer_gradient", "yaw_rate_reference",
+    "understeer_gradient", "yaw_rate_reference", "BumpScenario", "RandomRoadScenario",
+    "scenario_mix", "HALF_CAR_ROAD_CHANNELS", "scenario_wheelbase",
 ]

@@ -35,9 +35,14 @@ import numpy as np
 from jaxsusp import delays as _delays
 from jaxsusp._checks import as_key, check_key_shape, check_range, check_step
 from jaxsusp import stability as _stability
-from jaxsusp.controllers import Actuator, batch_last
+from jaxsusp.controllers import Actuator
 from jaxsusp.discretize import DiscretePlant, discretize
+from jaxsusp.options import Delays, Execution, Save, from_flags
 from jaxsusp.plants import LinearPlant
+from jaxsusp.protocols import NONLINEAR_PLANT_MEMBERS, Controller, LinearController
+from jaxsusp.pytree import batch_last, event_ndim, per_sample_leaves
+
+__all__ = ["simulate", "SimResult", "bounded_outputs", "Save", "Execution", "Delays"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,7 +134,10 @@ def _delay_setup(delay, dt, n_steps, batch_shape, key, fractional, rounding, cap
         max_steps = float(np.round(max_steps))
     cap = capacity or _delays.capacity_for(max_steps, fractional=fractional)
     _delays.check_capacity(max_steps, cap, fractional=fractional, name=name)
-    off, varying = proc.offsets(dt, n_steps, batch_shape, key)
+    if proc.random and key is None:
+        raise ValueError(f"{type(proc).__name__} needs a jax.random key: key= an int seed, a "
+                         "jax.random.key(...) or per-sample keys of the batch shape")
+    off, varying = proc.offsets(dt, n_steps, batch_shape, key if proc.random else None)
     if not fractional and rounding == "exact":
         _check_whole_steps(off, dt, name)
     off = jnp.asarray(off)
@@ -188,15 +196,45 @@ def _read(buf, off, fractional):
     return _delays.read_fractional(buf, off) if fractional else _delays.read(buf, off)
 
 
-def _run(ops, cfg):
+@dataclasses.dataclass(frozen=True)
+class _ScanConfig:
+    """Everything static about one compiled loop (hashable: the ``jit`` compile key).
+
+    ``dt`` [s]; ``n_steps``; ``in_var``/``st_var``: the input/state delay varies per step;
+    ``in_cap``/``st_cap``: ring-buffer slots (0: no delay); ``fractional``: interpolated
+    delay reads; ``foh``: first-order hold of ``w``; ``save_every`` (0: metrics only);
+    ``remat``; ``unroll``; ``bound``: divergence bound (state units); ``dtype``; ``growth``:
+    run the growth-rate probe; ``block``: samples per block (0: one block);
+    ``per_sample``: for each leaf of the operands, whether it carries the batch last.
+    """
+
+    dt: float
+    n_steps: int
+    in_var: bool
+    st_var: bool
+    in_cap: int
+    st_cap: int
+    fractional: bool
+    foh: bool
+    save_every: int
+    remat: bool
+    unroll: int
+    bound: float
+    dtype: Any
+    growth: bool
+    block: int = 0
+    per_sample: tuple[bool, ...] = ()
+
+
+def _run(ops, cfg: _ScanConfig):
     """The scan over time on batch-last operands (batch ``B`` = ``x_init.shape[-1]``)."""
     plant_b, ctrl_b, act_b, x_init, w_b, in_off, st_off, bounds_b = ops
-    dt, n_steps, dtype = cfg["dt"], cfg["n_steps"], cfg["dtype"]
-    in_var, st_var, fractional_delay = cfg["in_var"], cfg["st_var"], cfg["fractional"]
-    save_every, remat, unroll = cfg["save_every"], cfg["remat"], cfg["unroll"]
-    divergence_bound = cfg["bound"]
+    dt, n_steps, dtype = cfg.dt, cfg.n_steps, cfg.dtype
+    in_var, st_var, fractional_delay = cfg.in_var, cfg.st_var, cfg.fractional
+    save_every, remat, unroll = cfg.save_every, cfg.remat, cfg.unroll
+    divergence_bound = cfg.bound
     B = x_init.shape[-1]
-    in_cap, st_cap = cfg["in_cap"], cfg["st_cap"]
+    in_cap, st_cap = cfg.in_cap, cfg.st_cap
     ctrl_state0 = ctrl_b.init(B)
     _, u_probe = jax.eval_shape(lambda: ctrl_b.step(ctrl_state0, x_init, jnp.zeros((), dtype)))
     m = u_probe.shape[0]
@@ -211,7 +249,7 @@ def _run(ops, cfg):
         diverged=jnp.zeros((B,), bool),
         diverged_at=jnp.full((B,), n_steps, jnp.int32),
     )
-    growth = cfg["growth"]
+    growth = cfg.growth
     if growth:
         # a probe: the same loop from a state perturbed by PROBE_EPS, same disturbance and
         # delays; the peak of the separation per window of the last half of the horizon
@@ -223,7 +261,7 @@ def _run(ops, cfg):
         acc0["probe"] = (x2_init, ctrl_state0, ubuf0,
                          _delays.ring_buffer(st_cap, x2_init) if st_off is not None else None)
         acc0["win_d"] = jnp.zeros((_stability.GROWTH_WINDOWS, B), dtype)
-    w_next_b = jnp.concatenate([w_b[1:], w_b[-1:]], axis=0) if cfg["foh"] else None
+    w_next_b = jnp.concatenate([w_b[1:], w_b[-1:]], axis=0) if cfg.foh else None
 
     xs = dict(k=jnp.arange(n_steps, dtype=jnp.int32), w=w_b)
     if w_next_b is not None:
@@ -312,24 +350,36 @@ def _run(ops, cfg):
     return acc, zs, us, xs_saved
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def _run_compiled(ops, cfg_items, block):
-    cfg = dict(cfg_items)
-    if block:
-        return _run_blocked(ops, cfg, ops[3].shape[-1], block)
+@functools.partial(jax.jit, static_argnums=(1,))
+def _run_compiled(ops, cfg: _ScanConfig):
+    if cfg.block:
+        return _run_blocked(ops, cfg, ops[3].shape[-1], cfg.block)
     return _run(ops, cfg)
 
 
-def _run_blocked(ops, cfg, B, bs):
+def _per_sample_operands(plant_b, ctrl_b, act_b, w_per_sample, in_off, st_off):
+    """Which leaves of the operands ``(plant_b, ctrl_b, act_b, x_init, w_b, in_off, st_off,
+    bounds_b)`` carry the batch last, in ``tree_leaves`` order: what the plant, controller
+    and actuator declare (``event_ndims``, :func:`jaxsusp.pytree.per_sample_leaves`), and
+    what this module laid out itself (``x_init``, ``bounds_b`` always; ``w_b`` for a
+    per-sample road; a delay offset per sample or per step)."""
+    off = lambda o: () if o is None else (o.ndim >= 1,)  # noqa: E731
+    return (per_sample_leaves(plant_b) + per_sample_leaves(ctrl_b) + per_sample_leaves(act_b)
+            + (True, bool(w_per_sample)) + off(in_off) + off(st_off) + (True,))
+
+
+def _run_blocked(ops, cfg: _ScanConfig, B, bs):
     """:func:`_run` over blocks of ``bs`` samples in sequence (``lax.map``).
 
     A block's per-sample matrices stay in cache for the whole horizon, where one pass over a
-    batch of thousands streams them from memory at every step. Per-sample operands are
-    recognised by a trailing axis of length ``B``; they are padded (repeating the last
-    sample) to a multiple of ``bs``, split, and the padding is dropped afterwards.
+    batch of thousands streams them from memory at every step. The per-sample operands
+    (``cfg.per_sample``, declared, see :func:`_per_sample_operands`) are padded (repeating
+    the last sample) to a multiple of ``bs``, split, and the padding is dropped afterwards.
     """
     leaves, treedef = jax.tree_util.tree_flatten(ops)
-    per = [hasattr(a, "shape") and a.ndim >= 1 and a.shape[-1] == B for a in leaves]
+    per = cfg.per_sample
+    if len(per) != len(leaves):
+        raise AssertionError(f"{len(per)} per-sample flags for {len(leaves)} operand leaves")
     nb = -(-B // bs)
     pad = nb * bs - B
 
@@ -347,7 +397,7 @@ def _run_blocked(ops, cfg, B, bs):
 
     # without the outer checkpoint, reverse mode through lax.map kept every step's
     # residuals of every block (memory linear in the horizon, remat or not)
-    out = jax.lax.map(jax.checkpoint(one) if cfg["remat"] else one, mapped)
+    out = jax.lax.map(jax.checkpoint(one) if cfg.remat else one, mapped)
     merge = lambda a: jnp.moveaxis(a, 0, -2).reshape(a.shape[1:-1] + (nb * bs,))[..., :B]  # noqa: E731
     return jax.tree_util.tree_map(merge, out)
 
@@ -366,23 +416,32 @@ def simulate(
     state_delay=None,
     actuator: Actuator | None = None,
     key=None,
-    fractional_delay: bool = False,
-    delay_rounding: str = "exact",
+    fractional_delay: bool | None = None,
+    delay_rounding: str | None = None,
     delay_capacity: int | None = None,
     disturbance_hold: str = "zoh",
-    save_every: int = 0,
-    save_states: bool = False,
+    save_every: int | None = None,
+    save_states: bool | None = None,
     divergence_bound: float = 1e3,
     stability_test: str = "auto",
     dtype=None,
-    unroll: int = 1,
-    remat: bool = False,
+    unroll: int | None = None,
+    remat: bool | None = None,
     block_size: int | None = None,
+    delays: Delays | None = None,
+    save: Save | None = None,
+    execution: Execution | None = None,
 ) -> SimResult:
     """Simulate a sampled-data loop; see the module docstring for the step order.
 
     Every argument is checked before anything is traced (``ValueError`` / ``TypeError``
     naming the argument, its value and the allowed range).
+
+    The delay, saving and execution settings come either as keyword flags or as the
+    configuration objects ``delays=`` :class:`~jaxsusp.options.Delays`, ``save=``
+    :class:`~jaxsusp.options.Save`, ``execution=`` :class:`~jaxsusp.options.Execution`
+    (the flags build the same objects: identical results); an object and one of its flags
+    together raise ``TypeError``. A flag left at ``None`` takes the default stated below.
 
     Args:
         plant: a continuous :class:`~jaxsusp.plants.LinearPlant` (discretised here, exact
@@ -417,14 +476,15 @@ def simulate(
             state delay draw from independent streams of each key. A key array whose shape
             does not broadcast to ``S`` raises ``ValueError``.
         fractional_delay: interpolate between neighbouring buffer slots (differentiable in
-            the delay) instead of reading whole steps.
+            the delay) instead of reading whole steps (default ``False``).
         delay_rounding: ``"exact"`` (default): a delay must be a whole number of steps
             (within 1e-6 step), else ``ValueError``; ``"nearest"``: round it to the nearest
             step (what a stochastic process with continuous values needs).
         delay_capacity: ring-buffer size (slots); by default the smallest that fits.
         disturbance_hold: ``"zoh"`` or ``"foh"`` (linear plants).
         save_every: keep every ``save_every``-th sample of ``z``, ``u`` (and ``x`` when
-            ``save_states``); 0 keeps metrics only (memory ``O(B)``, not ``O(B n_steps)``).
+            ``save_states``, default ``False``); 0 (default) keeps metrics only (memory
+            ``O(B)``, not ``O(B n_steps)``).
         divergence_bound: ``|x_i|`` above this (state units, m, m/s, rad) counts as divergence;
             ``> 0``, ``inf`` allowed (then only non-finite states count).
         stability_test: how ``SimResult.unstable`` is decided (:mod:`jaxsusp.stability`):
@@ -433,16 +493,38 @@ def simulate(
             growth-rate test on the trajectory; ``"growth"`` always the trajectory tests;
             ``"trajectory"`` divergence only (fastest, for inner loops of an optimiser).
         dtype: computation dtype, ``float32`` (speed) or ``float64`` (default).
-        unroll: ``lax.scan`` unroll factor (int >= 1).
+        unroll: ``lax.scan`` unroll factor (int >= 1, default 1).
         remat: checkpoint the scan in chunks (of ``save_every`` steps, or about
             ``sqrt(n_steps)``) so that reverse-mode gradients need memory
             ``O(sqrt(n_steps) B)`` rather than ``O(n_steps B)``, at the price of one more
-            forward pass.
+            forward pass (default ``False``).
         block_size: run the batch in blocks of this many samples, one after the other, so
             each block's matrices stay in cache (about 2x faster on CPU for thousands of
-            samples, same results). Per-sample operands are recognised by their trailing batch
-            axis, so no shared parameter may have an axis as long as the batch.
+            samples, same results). The blocks split the per-sample operands the plant,
+            controller and actuator declare (``event_ndims``, :mod:`jaxsusp.protocols`).
+        delays: :class:`~jaxsusp.options.Delays` (``input``, ``state``, ``fractional``,
+            ``rounding``, ``capacity``), instead of ``input_delay``, ``state_delay``,
+            ``fractional_delay``, ``delay_rounding``, ``delay_capacity``.
+        save: :class:`~jaxsusp.options.Save` (``every``, ``states``), instead of
+            ``save_every``, ``save_states``.
+        execution: :class:`~jaxsusp.options.Execution` (``dtype``, ``unroll``, ``remat``,
+            ``block_size``), instead of the flags of those names.
     """
+    dl = from_flags(delays, Delays, {
+        "input_delay": ("input", input_delay), "state_delay": ("state", state_delay),
+        "fractional_delay": ("fractional", fractional_delay),
+        "delay_rounding": ("rounding", delay_rounding),
+        "delay_capacity": ("capacity", delay_capacity)})
+    sv = from_flags(save, Save, {"save_every": ("every", save_every),
+                                 "save_states": ("states", save_states)})
+    ex = from_flags(execution, Execution, {
+        "dtype": ("dtype", dtype), "unroll": ("unroll", unroll), "remat": ("remat", remat),
+        "block_size": ("block_size", block_size)})
+    input_delay, state_delay = dl.input, dl.state
+    fractional_delay, delay_rounding, delay_capacity = dl.fractional, dl.rounding, dl.capacity
+    save_every, save_states = sv.every, sv.states
+    unroll, remat, block_size = ex.unroll, ex.remat, ex.block_size
+
     linear_in = isinstance(plant, LinearPlant)
     _check_plant(plant)
     _check_controller_type(controller)
@@ -472,22 +554,14 @@ def simulate(
         # the loop would have no delayed state to feed A_d x(t - tau): say so, do not guess
         raise ValueError("the plant has a state-delay matrix A_d but state_delay is None; give "
                          "state_delay = tau [s] (0 for an undelayed A_d, or a delay process)")
-    save_every = _count("save_every", save_every, lo=0)
-    unroll = _count("unroll", unroll, lo=1)
-    if block_size is not None:
-        block_size = _count("block_size", block_size, lo=1)
     key = None if key is None else as_key(key, name="key", batch=True)
-    if delay_rounding not in ("exact", "nearest"):
-        raise ValueError(f"delay_rounding must be 'exact' or 'nearest', got {delay_rounding!r}")
     if stability_test not in _STABILITY_TESTS:
         raise ValueError(f"stability_test must be one of {_STABILITY_TESTS}, got "
                          f"{stability_test!r}")
     check_range("divergence_bound", divergence_bound, lo=0.0, allow_inf=True,
                 unit="state units (m, m/s, rad)")
     divergence_bound = float(divergence_bound)
-    dtype = jnp.dtype(dtype or jnp.result_type(float))
-    if dtype not in (jnp.dtype("float32"), jnp.dtype("float64")):
-        raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+    dtype = ex.resolved_dtype()
 
     n = plant.Phi.shape[-1] if isinstance(plant, DiscretePlant) else int(plant.n_states)
     m = plant.Gamma_u.shape[-1] if isinstance(plant, DiscretePlant) else None
@@ -538,7 +612,7 @@ def simulate(
 
     gain = None
     if (stability_test == "auto" and isinstance(plant, DiscretePlant) and not in_var
-            and not st_var and hasattr(controller, "state_gain")):
+            and not st_var and isinstance(controller, LinearController)):
         gain = controller.state_gain(n)
     radius = None
     if gain is not None:
@@ -551,15 +625,17 @@ def simulate(
         plant_b.bounds if plant_b.bounds.ndim > 1 else plant_b.bounds[:, None],
         (plant_b.bounds.shape[0], B)).astype(dtype)
     ops = (plant_b, ctrl_b, act_b, x_init, w_b, in_off, st_off, bounds_b)
-    cfg = dict(dt=dt, n_steps=n_steps, in_var=in_var, st_var=st_var, in_cap=in_cap,
-               st_cap=st_cap, fractional=fractional_delay, foh=disturbance_hold == "foh",
-               save_every=int(save_every), remat=remat, unroll=unroll,
-               bound=divergence_bound, dtype=dtype, growth=growth)
+    block = int(block_size) if block_size and B > block_size else 0
+    cfg = _ScanConfig(
+        dt=dt, n_steps=n_steps, in_var=in_var, st_var=st_var, in_cap=in_cap, st_cap=st_cap,
+        fractional=fractional_delay, foh=disturbance_hold == "foh", save_every=int(save_every),
+        remat=remat, unroll=unroll, bound=divergence_bound, dtype=dtype, growth=growth,
+        block=block,
+        per_sample=_per_sample_operands(plant_b, ctrl_b, act_b, w.ndim > 2, in_off, st_off)
+        if block else ())
     # one compiled loop per configuration and operand shapes: an eager call would trace and
     # compile the scan body afresh every time (a new closure each call)
-    acc, zs, us, xs_saved = _run_compiled(ops, tuple(sorted(cfg.items())),
-                                          int(block_size) if block_size and B > block_size
-                                          else 0)
+    acc, zs, us, xs_saved = _run_compiled(ops, cfg)
 
     back = lambda a: _from_batch_last(a, S)  # noqa: E731
     diverged = back(acc["diverged"])
@@ -602,12 +678,6 @@ def simulate(
 # checks at the boundary: every message names the argument, its value and the allowed range
 
 
-def _count(name, v, *, lo) -> int:
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < lo:
-        raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
-    return int(v)
-
-
 def _check_finite(name, a):
     if isinstance(a, jax.core.Tracer):
         return
@@ -622,7 +692,7 @@ def _check_finite(name, a):
 def _check_plant(plant):
     if isinstance(plant, (LinearPlant, DiscretePlant)):
         return
-    need = ("dt", "bounds", "output_names", "n_states", "batch_shape", "step", "outputs")
+    need = NONLINEAR_PLANT_MEMBERS   # jaxsusp.protocols.NonlinearPlant
     missing = [a for a in need if not hasattr(plant, a)]
     if missing:
         raise TypeError(f"plant must be a LinearPlant, a DiscretePlant or a nonlinear plant with "
@@ -630,10 +700,10 @@ def _check_plant(plant):
 
 
 def _check_controller_type(controller):
-    if not (callable(getattr(controller, "init", None))
-            and callable(getattr(controller, "step", None))):
+    if not (isinstance(controller, Controller) and callable(controller.init)
+            and callable(controller.step)):
         raise TypeError(f"controller must have init(n_batch) and step(state, y, t) methods "
-                        f"(see jaxsusp.controllers), got {type(controller).__name__}")
+                        f"(see jaxsusp.protocols.Controller), got {type(controller).__name__}")
 
 
 def _check_w(w, q):
@@ -684,7 +754,6 @@ def _lead_shapes(obj, name):
     """``(label, batch axes)`` of every per-sample field of a controller or actuator."""
     if not dataclasses.is_dataclass(obj):
         return []
-    ev = getattr(obj, "event_ndims", {})
     out = []
     for f in dataclasses.fields(obj):
         if f.metadata.get("static"):
@@ -693,7 +762,7 @@ def _lead_shapes(obj, name):
         if dataclasses.is_dataclass(v):
             out += _lead_shapes(v, f"{name}.{f.name}")
         elif isinstance(v, (jax.Array, np.ndarray)):
-            e = ev.get(f.name, 0)
+            e = event_ndim(obj, f.name)      # the field's declared rank (jaxsusp.pytree)
             if v.ndim > e:
                 out.append((f"{name}.{f.name}", tuple(v.shape[:v.ndim - e])))
     return out
@@ -704,14 +773,10 @@ def _batch_shape(plant, w, x0, input_delay, state_delay, controller, actuator):
     if x0 is not None:
         shapes.append(("x0", tuple(x0.shape[:-1])))
     for name, d in (("input_delay", input_delay), ("state_delay", state_delay)):
-        if isinstance(d, _delays.PerSample):
-            shapes.append((name, tuple(jnp.shape(d.seconds))))
-        elif isinstance(d, _delays.TimeVarying) and not callable(d.seconds):
-            shapes.append((name, tuple(jnp.shape(d.seconds))[:-1]))   # S' + (n_steps,)
-        elif d is not None and not isinstance(d, (_delays.Fixed, _delays.TimeVarying,
-                                                  _delays.BernoulliTwoInterval,
-                                                  _delays.MarkovChain)):
-            shapes.append((name, tuple(jnp.shape(d))))
+        if isinstance(d, _delays.DelayProcess):
+            shapes.append((name, tuple(d.batch_shape)))       # the process declares it
+        elif d is not None:
+            shapes.append((name, tuple(jnp.shape(d))))        # seconds: a scalar or S
     shapes += _lead_shapes(controller, "controller")
     if actuator is not None:
         shapes += _lead_shapes(actuator, "actuator")
@@ -728,7 +793,7 @@ def _check_controller(controller, n, m, S) -> int:
     The widths are checked for the gain controllers (those with ``state_gain``, whose ``K`` or
     ``rule_gains`` act on the state or its measured ``rows``); any other controller is checked
     by tracing one step."""
-    for field in ("K", "rule_gains") if hasattr(controller, "state_gain") else ():
+    for field in ("K", "rule_gains") if isinstance(controller, LinearController) else ():
         K = getattr(controller, field, None)
         if K is None or not hasattr(K, "shape"):
             continue

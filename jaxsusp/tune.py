@@ -3,10 +3,12 @@
 Small pieces that compose (each usable alone):
 
 1. **Training data** — :func:`scenario_mix` draws road velocities for a mix of scenarios
-   (:class:`Bump`, :class:`RandomRoad`) and :func:`make_batch` pairs them with sampled plants,
-   input delays and actuator effectiveness (:mod:`jaxsusp.montecarlo` distributions) into a
-   :class:`Batch` pytree (the plant already discretised: it does not depend on the gain);
-   :func:`with_delay_history` fixes one draw of a stochastic network delay per sample.
+   (:class:`Bump`, :class:`RandomRoad`; defined in :mod:`jaxsusp.roads` as
+   ``scenario_mix``, ``BumpScenario`` and ``RandomRoadScenario``) and :func:`make_batch`
+   pairs them with sampled plants, input delays and actuator effectiveness
+   (:mod:`jaxsusp.montecarlo` distributions) into a :class:`Batch` pytree (the plant
+   already discretised: it does not depend on the gain); :func:`with_delay_history` fixes
+   one draw of a stochastic network delay per sample.
 2. **Policies** — :class:`Policy` = trainable parameter pytree + ``make(params, batch) ->
    controller`` (+ optional ``gains(params, batch) -> (N, m, n)`` effective state-feedback
    gains for the stability guard): :func:`state_feedback_policy`,
@@ -50,28 +52,23 @@ from jaxsusp._checks import check_range, check_step, is_concrete
 from jaxsusp.discretize import DiscretePlant, discretize
 from jaxsusp.simulate import simulate
 
+# The training scenarios live in jaxsusp.roads; these names stay here for existing callers.
+Bump = roads.BumpScenario
+RandomRoad = roads.RandomRoadScenario
+scenario_mix = roads.scenario_mix
+
 __all__ = [
     "Bump", "RandomRoad", "scenario_mix", "Batch", "make_batch", "with_delay_history", "Policy",
     "state_feedback_policy", "output_feedback_policy", "fuzzy_policy", "Objective",
     "simulate_batch", "evaluate", "smooth_max", "spectral_radius", "MinimizeResult",
-    "minimize", "RefineResult", "refine", "make_sensitivity", "sensitivity", "central_difference",
+    "minimize", "AugmentedLagrangian", "EarlyStopping", "adam_direction", "RefineResult",
+    "refine", "make_sensitivity", "sensitivity", "central_difference",
     "InfeasibleStartError", "ParameterError",
 ]
 
 
 # --------------------------------------------------------------------------------------
-# scenarios
-
-
-def _range(name, v, unit=""):
-    check_range(name, v, lo=0.0, unit=unit, why="a value or a range (lo, hi)")
-    if np.ndim(v) not in (0, 1) or (np.ndim(v) == 1 and np.shape(v)[0] != 2):
-        raise ValueError(f"{name} must be a positive value or a range (lo, hi) in {unit}, "
-                         f"got {v!r}")
-    lo, hi = (float(v), float(v)) if np.ndim(v) == 0 else (float(v[0]), float(v[1]))
-    if hi < lo:
-        raise ValueError(f"{name} = {v!r} {unit}: a range (lo, hi) needs 0 < lo <= hi")
-    return lo, hi
+# plant sources (a preset name or a constructor)
 
 
 def _check_int(name: str, v, lo: int, hi: int | None = None) -> int:
@@ -176,192 +173,10 @@ def _check_required(src: _PlantSource, given) -> None:
                              "neither fixed (fixed=) nor sampled (spec)")
 
 
-def _check_scenarios(scenarios, dt, horizon, n_steps):
-    """Events inside the horizon and resolved by the grid (checked before any tracing: the
-    road kernel is jitted, and a bump after the horizon would simply read as zero)."""
-    t_last = (n_steps - 1) * dt
-    for i, sc in enumerate(scenarios):
-        if isinstance(sc, Bump):
-            check_range(f"scenarios[{i}].start", sc.start, lo=0.0, lo_open=False, unit="s")
-            if float(sc.start) >= t_last:
-                raise ValueError(f"scenarios[{i}].start = {float(sc.start):g} s is at or after "
-                                 f"the end of the time grid ({t_last:g} s); a scenario event "
-                                 "must lie inside the horizon")
-            l_lo = _range(f"scenarios[{i}].length", sc.length, "m")[0]
-            v_hi = _range(f"scenarios[{i}].speed", sc.speed, "m/s")[1]
-            if l_lo / v_hi < 2 * dt:
-                raise ValueError(f"scenarios[{i}]: the shortest bump lasts length/speed = "
-                                 f"{l_lo / v_hi:g} s, under two steps (2 dt = {2 * dt:g} s): "
-                                 "not resolved; use a smaller dt or a longer bump")
-        elif isinstance(sc, RandomRoad):
-            v_hi = _range(f"scenarios[{i}].speed", sc.speed, "m/s")[1]
-            adt = 2 * np.pi * roads.N00 * v_hi * dt
-            if adt >= 2.0:
-                raise ValueError(f"dt = {dt:g} s is too coarse for scenarios[{i}].speed "
-                                 f"{v_hi:g} m/s: the ISO road recursion needs "
-                                 f"2 pi n00 v dt = {adt:g} < 2")
-
-
-@dataclasses.dataclass(frozen=True)
-class Bump:
-    """(1 - cos) bump (:func:`jaxsusp.roads.bump`): ``height`` [m], ``length`` [m], ``speed``
-    [m/s] each a value or a uniform range ``(lo, hi)``; reached at ``start`` [s]."""
-
-    height: Any = 0.1
-    length: Any = 2.0
-    speed: Any = 8.33
-    start: float = 0.2
-
-    def describe(self):
-        return {"kind": "bump", "height": self.height, "length": self.length,
-                "speed": self.speed, "start": self.start,
-                "profile": "(h/2)(1-cos(2 pi v (t-start)/l)), ranges sampled uniformly"}
-
-
-@dataclasses.dataclass(frozen=True)
-class RandomRoad:
-    """ISO 8608 road (:func:`jaxsusp.roads.iso_road`, stationary start, one-sided unit-PSD
-    white noise ``omega_k ~ N(0, 1/(2 dt))``) of class ``road_class`` at ``speed`` [m/s]
-    (value or uniform range)."""
-
-    road_class: str = "C"
-    speed: Any = 15.0
-
-    def describe(self):
-        return {"kind": "iso8608", "road_class": self.road_class, "speed": self.speed,
-                "G_q_n0": float(roads.iso_gq(self.road_class)), "n0": roads.N0,
-                "n00": roads.N00, "init": "stationary", "method": "euler",
-                "noise": "omega_k ~ N(0, 1/(2 dt))"}
-
-
-_CHUNK = 32
-
-
-def _chunked(fn, args, *, chunk, axis_out=-1):
-    """``fn(*args)`` over the leading axis of ``args`` in fixed-size chunks (the last one
-    padded by repeating its last entry), concatenated along ``axis_out``. Slicing and
-    concatenation happen in numpy: eager jax ops would compile a kernel for every new batch
-    size, which cost more than the roads themselves."""
-    args = [np.asarray(x) for x in args]
-    n = int(args[0].shape[0])
-    outs = []
-    for a in range(0, n, chunk):
-        b = min(a + chunk, n)
-        pad = chunk - (b - a)
-        part = [x[a:b] if not pad else np.concatenate([x[a:b], np.repeat(x[b - 1:b], pad,
-                                                                            axis=0)])
-                for x in args]
-        o = jax.tree_util.tree_map(np.asarray, fn(*part))
-        outs.append(jax.tree_util.tree_map(
-            lambda y: np.take(y, np.arange(b - a), axis=axis_out), o))
-    return jax.tree_util.tree_map(lambda *ys: jnp.asarray(np.concatenate(ys, axis=axis_out)),
-                                  *outs)
-
-
-def _rng(key) -> np.random.Generator:
-    """A numpy generator seeded from a jax key (host-side draws of a few numbers per sample
-    do not compile anything)."""
-    return np.random.default_rng(np.asarray(jax.random.key_data(key)).astype(np.uint64))
-
-
-def scenario_mix(key, n: int, *, dt: float, horizon: float, scenarios: Sequence,
-                 weights: Sequence[float] | None = None, wheelbase: tuple | None = None):
-    """Road velocities of ``n`` samples from a mix of scenarios.
-
-    Args:
-        key: ``jax.random`` key (or int seed).
-        n: samples; scenario ``i`` gets ``round(n w_i / sum w)`` consecutive samples (the last
-            one the rest), so small batches keep the stated proportions.
-        dt, horizon: step and duration [s].
-        scenarios: :class:`Bump` / :class:`RandomRoad` instances.
-        weights: relative shares (default equal).
-        wheelbase: ``(a, b)`` [m] for a half car: the rear wheel sees the front profile
-            ``(a + b)/v`` later (``q = 2``); ``None``: one wheel (``q = 1``).
-
-    Returns:
-        ``(w, info)``: ``w`` ``(n, T, q)`` [m/s]; ``info`` with ``scenario`` ``(n,)`` int index,
-        ``speed`` ``(n,)`` [m/s], ``height`` ``(n,)`` [m] (NaN for random roads).
-    """
-    if not scenarios:
-        raise ValueError("scenarios must name at least one Bump or RandomRoad")
-    _check_int("n", n, 1)
-    for i, sc in enumerate(scenarios):
-        if not isinstance(sc, (Bump, RandomRoad)):
-            raise TypeError(f"scenario {i}: expected Bump or RandomRoad, got {sc!r}")
-    t_grid = roads.time_grid(dt, horizon)  # validates dt and horizon
-    dt, horizon = float(dt), float(horizon)
-    _check_scenarios(scenarios, dt, horizon, int(t_grid.shape[0]))
-    if wheelbase is not None:
-        if np.shape(wheelbase) != (2,):
-            raise ValueError(f"wheelbase must be (a, b) in m, got {wheelbase!r}")
-        check_range("wheelbase", wheelbase, lo=0.0, hi=100.0, unit="m")
-    if weights is not None:
-        check_range("weights", weights, lo=0.0, lo_open=False, unit="-")
-    wts = np.ones(len(scenarios)) if weights is None else np.asarray(weights, float)
-    if wts.shape != (len(scenarios),) or np.any(wts < 0) or wts.sum() <= 0:
-        raise ValueError(f"weights must be {len(scenarios)} non-negative numbers, got {weights!r}")
-    counts = np.floor(n * wts / wts.sum() + 0.5).astype(int)
-    counts[-1] = n - counts[:-1].sum()
-    if counts[-1] < 0:
-        raise ValueError(f"n={n} too small for the weights {weights!r}")
-    key = mc.as_key(key)
-    T = int(t_grid.shape[0])
-    # per-sample settings, drawn with each scenario's own key (fold_in(key, i))
-    kind, h, ln, v, gq, keys = [], [], [], [], [], []
-    for i, (sc, c) in enumerate(zip(scenarios, counts)):
-        if not isinstance(sc, (Bump, RandomRoad)):
-            raise TypeError(f"scenario {i}: expected Bump or RandomRoad, got {sc!r}")
-        if c == 0:
-            continue
-        g = _rng(jax.random.fold_in(key, i))
-
-        def uni(rng, g=g, c=c):
-            return g.uniform(rng[0], rng[1], c) if rng[1] > rng[0] else np.full(c, rng[0])
-
-        keys.append(g.integers(0, 2**32, size=(c, 2), dtype=np.uint32))
-        if isinstance(sc, Bump):
-            kind.append(np.zeros(c, int))
-            h.append(uni(_range("Bump.height", sc.height, "m")))
-            ln.append(uni(_range("Bump.length", sc.length, "m")))
-            v.append(uni(_range("Bump.speed", sc.speed, "m/s")))
-            gq.append(np.full(c, roads.iso_gq("A")))
-        else:
-            kind.append(np.ones(c, int))
-            h.append(np.full(c, np.nan))
-            ln.append(np.ones(c))
-            v.append(uni(_range("RandomRoad.speed", sc.speed, "m/s")))
-            gq.append(np.full(c, float(roads.iso_gq(sc.road_class))))
-    kind = np.concatenate(kind)
-    args = (np.concatenate(keys), kind, np.concatenate(h), np.concatenate(ln),
-            np.concatenate(v), np.concatenate(gq))
-    starts = tuple(float(sc.start) if isinstance(sc, Bump) else 0.0 for sc in scenarios)
-    idx = np.concatenate([np.full(c, i) for i, c in enumerate(counts) if c])
-    st = np.asarray(starts)[idx]
-    w = _chunked(lambda *a: _road_chunk(*a, dt=float(dt), n_steps=T, wheelbase=wheelbase),
-                 args + (st,), chunk=_CHUNK, axis_out=0)
-    return w, {"scenario": idx, "speed": args[4], "height": args[2]}
-
-
-@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "wheelbase"))
-def _road_chunk(keys, kind, h, ln, v, gq, start, *, dt, n_steps, wheelbase):
-    """Road velocities ``(c, T, q)`` of one chunk: bump where ``kind == 0``, ISO road where
-    ``kind == 1`` (both computed, one selected: a single compilation for any mix)."""
-    keys = jax.random.wrap_key_data(keys)
-    t = jnp.arange(n_steps) * dt
-    hb, ln, vc, st = (a[:, None] for a in (jnp.where(kind == 0, h, 0.01), ln, v, start))
-    if wheelbase is None:
-        _, wb = roads.bump(t, hb, ln, vc, start=st)                          # (c, T)
-        wb = wb[..., None]
-        wr, _ = roads.iso_road(keys, dt, n_steps, v, None, gq=gq, init="stationary")
-    else:
-        _, wb = roads.half_car_bump(t, hb, ln, vc, *wheelbase, start=st)
-        wr, _ = roads.half_car_iso_road(keys, dt, n_steps, v, None, *wheelbase, gq=gq,
-                                        init="stationary")
-    return jnp.where((kind == 0)[:, None, None], wb, wr)                   # (c, T, q)
-
-
 # --------------------------------------------------------------------------------------
 # batches
+
+_CHUNK = 32  # samples per jitted plant-building call (one compilation for any n)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -391,10 +206,12 @@ class Batch:
 
     @property
     def n(self) -> int:
+        """Number of samples ``N`` (leading axis of ``w``)."""
         return int(self.w.shape[0])
 
     @property
     def n_steps(self) -> int:
+        """Number of time steps ``T`` of the horizon (second axis of ``w``; step ``dt`` [s])."""
         return int(self.w.shape[1])
 
 
@@ -432,8 +249,8 @@ def make_batch(key, preset, spec: Mapping[str, Any], n: int, *, dt: float,
             :func:`inspect.signature` (for a partial: the remaining and the bound keywords);
             only what is given (bound, ``fixed``, ``spec``) and the constructor's own defaults
             apply: nothing is borrowed from a preset. The road (one wheel, or two with the rear
-            lagging by ``(a + b) / speed`` when ``plant.model == "half_car"``) follows the built
-            plant.
+            lagging by ``(a + b) / speed`` for a front/rear plant such as a half car, see
+            :func:`jaxsusp.roads.scenario_wheelbase`) follows the built plant.
         spec: ``name -> distribution`` (:mod:`jaxsusp.montecarlo`) over the plant's
             parameters (SI), plus ``"input_delay"`` [s] and ``"effectiveness"`` [-].
         n, dt, horizon, scenarios, weights: as :func:`scenario_mix`.
@@ -483,10 +300,9 @@ def make_batch(key, preset, spec: Mapping[str, Any], n: int, *, dt: float,
     names_s = tuple(sampled)
     if pre is not None:
         fixed_t = tuple(sorted((k, float(x)) for k, x in (fixed or {}).items()))
-        dplant = _chunked(lambda *a: _plant_chunk(*a, preset=preset, names=names_s,
-                                                  fixed=fixed_t, dt=float(dt)),
-                          tuple(sampled[k] for k in names_s), chunk=_CHUNK, axis_out=0)
-        wb = (float(allp["a"]), float(allp["b"])) if pre.model == "half_car" else None
+        dplant = mc.map_chunks(lambda *a: _plant_chunk(*a, preset=preset, names=names_s,
+                                                        fixed=fixed_t, dt=float(dt)),
+                               tuple(sampled[k] for k in names_s), chunk=_CHUNK, axis_out=0)
     else:
         from jaxsusp.plants import LinearPlant
         if not isinstance(plant0, LinearPlant):
@@ -495,23 +311,15 @@ def make_batch(key, preset, spec: Mapping[str, Any], n: int, *, dt: float,
         fixed_t = tuple(sorted((k, x if isinstance(x, (str, bool)) else float(x))
                                for k, x in (fixed or {}).items()))
         if names_s:
-            dplant = _chunked(lambda *a: _ctor_chunk(*a, build=src.build, names=names_s,
-                                                     fixed=fixed_t, dt=float(dt)),
-                              tuple(sampled[k] for k in names_s), chunk=_CHUNK, axis_out=0)
+            dplant = mc.map_chunks(lambda *a: _ctor_chunk(*a, build=src.build, names=names_s,
+                                                          fixed=fixed_t, dt=float(dt)),
+                                   tuple(sampled[k] for k in names_s), chunk=_CHUNK,
+                                   axis_out=0)
         else:  # one plant for all, broadcast to the sample axis
             d1 = _ctor_chunk(build=src.build, names=(), fixed=fixed_t, dt=float(dt))
             dplant = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), d1)
-        if plant0.model == "half_car":
-            if "a" in sampled or "b" in sampled:
-                raise ValueError("a half car's wheelbase (a, b) sets the rear road lag: fix it "
-                                 "(fixed= or the constructor), do not sample it")
-            wb = (float(allp["a"]), float(allp["b"]))
-        elif plant0.n_disturbances == 1:
-            wb = None
-        else:
-            raise ValueError(f"plant {src.label} (model {plant0.model!r}) has "
-                             f"{plant0.n_disturbances} disturbance channels; make_batch's roads "
-                             "drive one wheel (q = 1) or a half car (model 'half_car', q = 2)")
+    # the plant says how the road reaches it: one wheel, or front and rear on its wheelbase
+    wb = roads.scenario_wheelbase(plant0, allp, sampled=names_s)
     w, info = scenario_mix(jax.random.fold_in(key, 1), n, dt=dt, horizon=horizon,
                            scenarios=scenarios, weights=weights, wheelbase=wb)
     delay = p.get(DELAY_KEY)
@@ -835,13 +643,107 @@ def _phr(g, lam, mu):
     return jnp.sum(jnp.maximum(0.0, lam + mu * g) ** 2 - lam ** 2) / (2.0 * mu)
 
 
+@dataclasses.dataclass(frozen=True)
+class AugmentedLagrangian:
+    """Penalty schedule of :func:`minimize`'s augmented Lagrangian (all dimensionless).
+
+    ``inner_steps``: iterations between multiplier updates (int >= 1); ``mu0`` (> 0): initial
+    penalty; ``mu_growth`` (>= 1): factor applied while the worst violation does not halve
+    between multiplier updates; ``mu_max`` (>= ``mu0``): cap of the penalty.
+    ``ValueError`` / ``TypeError`` naming the field for a value out of range.
+    """
+
+    inner_steps: int = 10
+    mu0: float = 10.0
+    mu_growth: float = 2.0
+    mu_max: float = 1e4
+
+    def __post_init__(self):
+        _check_int("inner_steps", self.inner_steps, 1)
+        check_range("mu0", self.mu0, lo=0.0)
+        check_range("mu_growth", self.mu_growth, lo=1.0, lo_open=False)
+        check_range("mu_max", self.mu_max, lo=float(self.mu0), lo_open=False, why="at least mu0")
+
+
+@dataclasses.dataclass(frozen=True)
+class EarlyStopping:
+    """Early stopping of :func:`minimize` on its validation function.
+
+    ``val_every``: validation period [iterations] (int >= 1); ``patience``: validation checks
+    without a relative improvement of at least ``min_delta`` (in ``[0, 1)``) before stopping
+    (int >= 1). ``ValueError`` / ``TypeError`` naming the field for a value out of range.
+    """
+
+    val_every: int = 5
+    patience: int = 8
+    min_delta: float = 1e-4
+
+    def __post_init__(self):
+        _check_int("val_every", self.val_every, 1)
+        _check_int("patience", self.patience, 1)
+        check_range("min_delta", self.min_delta, lo=0.0, lo_open=False, hi=1.0, hi_open=True)
+
+
+def adam_direction(clip: float | None = 1.0) -> optax.GradientTransformation:
+    """:func:`minimize`'s default optimizer: Adam's update direction for a unit learning rate,
+    ``optax.chain(optax.clip_by_global_norm(clip), optax.scale_by_adam(), optax.scale(-1))``
+    (the clip left out for ``clip=None``). ``clip`` > 0 bounds the global norm of the
+    gradient in the scaled coordinates (dimensionless)."""
+    check_range("clip", clip, lo=0.0, optional=True, why="or None for no clipping")
+    chain = [optax.clip_by_global_norm(clip)] if clip else []
+    return optax.chain(*chain, optax.scale_by_adam(), optax.scale(-1.0))
+
+
+class _NotGiven:
+    """Default of a :func:`minimize` keyword that also lives in a configuration object: tells
+    "not given" apart from any value a caller could pass (``clip=None`` means "no clip")."""
+
+    def __repr__(self):
+        return "<default>"
+
+
+_NOT_GIVEN = _NotGiven()
+
+
+def _config(cls, obj, name: str, given: Mapping[str, Any]):
+    """``obj`` (an instance of ``cls``, or None) or a ``cls`` built from the keywords actually
+    given; ``TypeError`` naming both when a caller gives the object and some of its keywords."""
+    given = {k: v for k, v in given.items() if v is not _NOT_GIVEN}
+    if obj is None:
+        return cls(**given)
+    if not isinstance(obj, cls):
+        raise TypeError(f"{name} must be a tune.{cls.__name__} or None, got "
+                        f"{type(obj).__name__}")
+    if given:
+        raise TypeError(f"give either {name}= or its keyword(s) {sorted(given)}, not both")
+    return obj
+
+
+def _optimizer(optimizer, clip):
+    """The optax transformation :func:`minimize` uses (see its ``optimizer`` argument)."""
+    if optimizer is None:
+        return adam_direction(1.0 if clip is _NOT_GIVEN else clip)
+    if clip is not _NOT_GIVEN:
+        raise TypeError("give either optimizer= or clip= (which only shapes the default Adam "
+                        "optimizer), not both; clip inside your own optax chain instead")
+    if not (callable(getattr(optimizer, "init", None))
+            and callable(getattr(optimizer, "update", None))):
+        raise TypeError(f"optimizer must be an optax.GradientTransformation, got "
+                        f"{type(optimizer).__name__}")
+    return optimizer
+
+
 def minimize(fn: Callable, params0, *, lr: float | Callable = 0.02, steps: int = 300,
-             inner_steps: int = 10, mu0: float = 10.0, mu_growth: float = 2.0,
-             mu_max: float = 1e4, rel_floor: float = 0.05, accept: Callable | None = None,
-             val_fn: Callable | None = None, val_every: int = 5, patience: int = 8,
-             min_delta: float = 1e-4, require_feasible: bool = False,
-             progress: bool | Callable = False, desc: str = "refine",
-             clip: float | None = 1.0) -> MinimizeResult:
+             inner_steps: int = _NOT_GIVEN, mu0: float = _NOT_GIVEN,
+             mu_growth: float = _NOT_GIVEN, mu_max: float = _NOT_GIVEN,
+             rel_floor: float = 0.05, accept: Callable | None = None,
+             val_fn: Callable | None = None, val_every: int = _NOT_GIVEN,
+             patience: int = _NOT_GIVEN, min_delta: float = _NOT_GIVEN,
+             require_feasible: bool = False, progress: bool | Callable = False,
+             desc: str = "refine", clip: float | None = _NOT_GIVEN,
+             optimizer: optax.GradientTransformation | None = None,
+             augmented_lagrangian: AugmentedLagrangian | None = None,
+             early_stopping: EarlyStopping | None = None) -> MinimizeResult:
     """Minimise ``f(p)`` subject to ``g(p) <= 0`` (every entry) by an augmented Lagrangian.
 
     Args:
@@ -850,21 +752,34 @@ def minimize(fn: Callable, params0, *, lr: float | Callable = 0.02, steps: int =
             dict of arrays (``aux["bad"]`` True marks an iterate to reject and step back from,
             e.g. a diverged simulation).
         params0: starting pytree (the warm start).
-        lr: Adam learning rate in units of the per-leaf scale ``|p0| + rel_floor max|p0|``
-            (a float, or a schedule ``iteration -> rate``).
-        steps: iteration budget; ``inner_steps``: multiplier update period.
-        mu0, mu_growth, mu_max: penalty parameter schedule (grows while the worst violation
-            does not halve between multiplier updates).
+        lr: learning rate in units of the per-leaf scale ``|p0| + rel_floor max|p0|`` (a
+            float, or a schedule ``iteration -> rate``); it multiplies the optimizer's update,
+            together with the backtracking factor (1, or less after a rejected step).
+        steps: iteration budget.
+        optimizer: an ``optax.GradientTransformation`` turning the gradient in the scaled
+            coordinates ``theta`` (``p = p0 + scale * theta``) into the update for a unit
+            learning rate (a descent direction: sign included). ``None`` (default):
+            :func:`adam_direction` ``(clip)``, Adam as always. A transformation that carries
+            its own rate (``optax.sgd(0.1)``) wants ``lr=1.0``. Its state is rewound with the
+            iterate on a backtrack.
+        augmented_lagrangian: :class:`AugmentedLagrangian` (``inner_steps``, ``mu0``,
+            ``mu_growth``, ``mu_max``: multiplier update period and penalty schedule); the
+            four keywords of those names build one (defaults 10, 10, 2, 1e4). Giving the
+            object and any of the keywords is a ``TypeError``.
+        inner_steps, mu0, mu_growth, mu_max: see ``augmented_lagrangian``.
         accept: host-side extra feasibility test ``p -> bool`` (e.g. a spectral-radius guard),
             called only on iterates with ``g <= 0``.
         val_fn: ``p -> (val_objective, val_ok)`` for early stopping (``val_ok`` False: the
             iterate is not eligible); without it the training objective selects.
-        val_every: validation period (iterations); ``patience``: validation checks without an
-            improvement of ``min_delta`` (relative) before stopping.
+        early_stopping: :class:`EarlyStopping` (``val_every``, ``patience``, ``min_delta``);
+            the three keywords of those names build one (defaults 5, 8, 1e-4). Giving the
+            object and any of the keywords is a ``TypeError``.
+        val_every, patience, min_delta: see ``early_stopping``.
         require_feasible: raise :class:`InfeasibleStartError` if no iterate was feasible.
         progress: True for a tqdm bar (objective, worst constraint, step size), or a callable
             receiving each history record.
-        clip: global-norm clip of the scaled gradient (``None``: off).
+        clip: global-norm clip of the scaled gradient in the default optimizer (default 1.0;
+            ``None``: off); a ``TypeError`` together with ``optimizer``.
 
     Returns a :class:`MinimizeResult`; its ``params`` is always an accepted (feasible)
     iterate when ``feasible`` is True, never a merely penalised one.
@@ -875,15 +790,12 @@ def minimize(fn: Callable, params0, *, lr: float | Callable = 0.02, steps: int =
         check_range("lr", lr, lo=0.0, hi=10.0, unit="-",
                     why="relative to the per-leaf scale |p0| + rel_floor max|p0|")
     _check_int("steps", steps, 1)
-    _check_int("inner_steps", inner_steps, 1)
-    _check_int("val_every", val_every, 1)
-    _check_int("patience", patience, 1)
-    check_range("mu0", mu0, lo=0.0)
-    check_range("mu_growth", mu_growth, lo=1.0, lo_open=False)
-    check_range("mu_max", mu_max, lo=float(mu0), lo_open=False, why="at least mu0")
+    al = _config(AugmentedLagrangian, augmented_lagrangian, "augmented_lagrangian",
+                 dict(inner_steps=inner_steps, mu0=mu0, mu_growth=mu_growth, mu_max=mu_max))
+    es = _config(EarlyStopping, early_stopping, "early_stopping",
+                 dict(val_every=val_every, patience=patience, min_delta=min_delta))
     check_range("rel_floor", rel_floor, lo=0.0)
-    check_range("min_delta", min_delta, lo=0.0, lo_open=False, hi=1.0, hi_open=True)
-    check_range("clip", clip, lo=0.0, optional=True, why="or None for no clipping")
+    opt = _optimizer(optimizer, clip)
     for name, f in (("accept", accept), ("val_fn", val_fn)):
         if f is not None and not callable(f):
             raise TypeError(f"{name} must be a callable or None, got {type(f).__name__}")
@@ -913,12 +825,10 @@ def minimize(fn: Callable, params0, *, lr: float | Callable = 0.02, steps: int =
         return out, grad, fin
 
     vg = jax.jit(_vg)
-    chain = [optax.clip_by_global_norm(clip)] if clip else []
-    opt = optax.chain(*chain, optax.scale_by_adam(), optax.scale(-1.0))
     opt_state = opt.init(theta)
     _, (f0, g0, _) = jax.eval_shape(lambda th: lag(th, 0.0, 1.0), theta)
     lam = jnp.zeros(g0.shape, float)
-    mu = float(mu0)
+    mu = float(al.mu0)
     step_scale = 1.0
     best = dict(params=params0, f=math.nan, val=math.inf, it=-1)
     feasible_found, accepted, hist = False, 0, []
@@ -959,19 +869,19 @@ def minimize(fn: Callable, params0, *, lr: float | Callable = 0.02, steps: int =
             if val_fn is None:
                 if f < best["val"]:
                     best = dict(params=p_now, f=f, val=f, it=it)
-            elif it % val_every == 0 or best["it"] < 0:
+            elif it % es.val_every == 0 or best["it"] < 0:
                 v, v_ok = val_fn(p_now)
                 v = float(v)
                 rec["val"] = v
-                if bool(v_ok) and v < best["val"] * (1 - min_delta):
+                if bool(v_ok) and v < best["val"] * (1 - es.min_delta):
                     best, bad_val = dict(params=p_now, f=f, val=v, it=it), 0
                 else:
                     bad_val += 1
-                if bad_val >= patience:
+                if bad_val >= es.patience:
                     status = "early_stop"
                     hist.append(rec)
                     break
-        # Adam step in scaled coordinates
+        # optimizer step in scaled coordinates (Adam by default)
         updates, opt_state = opt.update(grad, opt_state, theta)
         lr_t = float(lr(it)) if callable(lr) else float(lr)
         updates = jax.tree_util.tree_map(lambda u: lr_t * step_scale * u, updates)
@@ -979,11 +889,11 @@ def minimize(fn: Callable, params0, *, lr: float | Callable = 0.02, steps: int =
         rec["step"] = float(optax.tree.norm(updates))
         # slowly restore the step after successful iterations
         step_scale = min(1.0, step_scale * 1.1)
-        if (it + 1) % inner_steps == 0:
+        if (it + 1) % al.inner_steps == 0:
             lam = jnp.maximum(0.0, lam + mu * g)
             viol = max(gmax, 0.0)
             if viol > 0.5 * last_viol:
-                mu = min(mu * mu_growth, mu_max)
+                mu = min(mu * al.mu_growth, al.mu_max)
             last_viol = viol
         hist.append(rec)
         if bar is not None:
@@ -1024,7 +934,9 @@ def refine(policy: Policy, train: Batch, objective: Objective, output_names: Seq
            val: Batch | None = None, spectral_guard: bool = True, remat: bool = False,
            block_size: int | None = None, val_margin: float | None = 0.0,
            **kw) -> RefineResult:
-    """Refine ``policy.params`` on ``train`` (see :func:`minimize` for ``kw``).
+    """Refine ``policy.params`` on ``train`` (see :func:`minimize` for ``kw``: ``lr``,
+    ``steps``, ``optimizer``, ``augmented_lagrangian``, ``early_stopping`` and the old
+    keywords, passed through unchanged).
 
     Feasible means, on **every** training sample: every constrained peak ratio ``<= 1 -
     objective.margin``, no divergence, and (``spectral_guard`` and a policy with ``gains``)

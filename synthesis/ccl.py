@@ -74,6 +74,9 @@ class CCLStep:
     detail: Any = None
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of every field but ``detail`` (scalars: ``iteration``, ``objective``,
+        ``trace_gap``, ``inverse_error`` [-], ``certified``, ``status``, ``seconds`` and
+        ``certify_seconds`` [s])."""
         d = dataclasses.asdict(self)
         d.pop("detail")
         return d
@@ -101,6 +104,9 @@ class CCLResult:
     lmi_seconds: list[float] = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict:
+        """JSON-ready summary: ``converged``, ``iterations``, ``status``, ``seconds`` [s],
+        ``max_lmi_solve_seconds`` [s] (``None`` if no SDP ran), and per iterate lists
+        ``trace_gap`` [-] and ``certified`` (length ``iterations + 1``)."""
         return {"converged": self.converged, "iterations": self.iterations,
                 "status": self.status, "seconds": self.seconds,
                 "max_lmi_solve_seconds": max(self.lmi_seconds) if self.lmi_seconds else None,
@@ -143,7 +149,10 @@ def inverse_pair_certify(pairs: Sequence[tuple[str, str]], tol: float = 1e-6):
     return certify
 
 
-def _solve(prob: cp.Problem, solver: str, options: Mapping[str, Any]) -> tuple[str, float]:
+def solve_status(prob: cp.Problem, solver: str, options: Mapping[str, Any]) -> tuple[str, float]:
+    """Solve ``prob`` with ``solver`` (Clarabel gets :data:`CLARABEL_DEFAULTS` under
+    ``options``) and return ``(status, seconds)`` instead of raising: a solver error comes
+    back as ``"solver_error: ..."``, so that the iterative drivers can record it and stop."""
     opts = dict(options)
     if solver.upper() == "CLARABEL":
         opts = {**CLARABEL_DEFAULTS, **opts}
@@ -244,7 +253,7 @@ def ccl(
     point = None
     detail = None
     for it in range(max_iter + 1):
-        status, secs = _solve(prob, solver, opts)
+        status, secs = solve_status(prob, solver, opts)
         lmi_seconds.append(secs)
         if status not in _OK:
             kind = "infeasible" if "infeasible" in status and it == 0 else "solver_error"
@@ -302,6 +311,7 @@ class LineSearchResult:
 
     @property
     def evaluations(self) -> int:
+        """Number of ``evaluate`` calls made (length of ``history``)."""
         return len(self.history)
 
 

@@ -119,6 +119,8 @@ class DelayData:
         return self.scaling.gain_to_physical(K_scaled)
 
     def gain_to_scaled(self, K) -> np.ndarray:
+        """``(2, 8)`` gain in the scaled coordinates of the LMIs from the physical ``K``
+        [N per state unit] (inverse of :meth:`gain_to_physical`)."""
         return self.scaling.gain_to_scaled(K)
 
 
@@ -374,6 +376,7 @@ class SynthesisResult:
 
     @property
     def feasible(self) -> bool:
+        """True when the synthesis returned a certified :class:`Design` (``design`` set)."""
         return self.design is not None
 
 
@@ -544,7 +547,7 @@ def synthesize(params: Mapping | None = None, *, tau_bar: float = PAPER["tau_bar
 
     def evaluate(e):
         eta.value, eta2.value = e, e * e
-        status, s = _ccl._solve(prob, "CLARABEL", {})
+        status, s = _ccl.solve_status(prob, "CLARABEL", {})
         lmi_secs.append(s)
         if status not in ("optimal", "optimal_inaccurate") or v["L"].value is None:
             return math.inf, None
@@ -577,6 +580,24 @@ def _logged(log: list, key: str, value: float, **synth_kw):
     log.append({key: value, "feasible": r.feasible, "iterations": r.iterations,
                 "seconds": r.seconds, "max_lmi_seconds": r.max_lmi_seconds, "status": r.status})
     return r
+
+
+def _bisect(attempt, ok: float, fail: float, best, *, ok_above: bool, rtol: float, log: list,
+            max_solves: int):
+    """Geometric bisection between a feasible value ``ok`` (design ``best``) and an
+    infeasible ``fail`` (``gamma`` [-] or ``tau_bar`` [s]): ``attempt(sqrt(ok fail))``
+    replaces whichever end it matches, until the ratio of the upper to the lower end
+    (``ok / fail`` when ``ok_above``, else ``fail / ok``) is at most ``1 + rtol`` or ``log``
+    holds ``max_solves`` attempts. Returns ``(ok, best)``, the last feasible value and its
+    :class:`SynthesisResult`."""
+    while ((ok / fail) if ok_above else (fail / ok)) > 1 + rtol and len(log) < max_solves:
+        mid = math.sqrt(ok * fail)
+        r = attempt(mid)
+        if r.feasible:
+            best, ok = r, mid
+        else:
+            fail = mid
+    return ok, best
 
 
 def minimise_gamma(params: Mapping | None = None, *, tau_bar: float = PAPER["tau_bar"],
@@ -612,14 +633,9 @@ def minimise_gamma(params: Mapping | None = None, *, tau_bar: float = PAPER["tau
         else:
             hi_fail = g
             break
-    lo_ok = best.design.info["design_gamma"]
-    while hi_fail is not None and lo_ok / hi_fail > 1 + rtol and len(log) < max_solves:
-        mid = math.sqrt(lo_ok * hi_fail)
-        r = attempt(mid)
-        if r.feasible:
-            best, lo_ok = r, mid
-        else:
-            hi_fail = mid
+    if hi_fail is not None:  # feasible above, infeasible below
+        _, best = _bisect(attempt, best.design.info["design_gamma"], hi_fail, best,
+                          ok_above=True, rtol=rtol, log=log, max_solves=max_solves)
     return best, log
 
 
@@ -642,17 +658,11 @@ def max_tau_bar(params: Mapping | None = None, *, gamma: float, gamma2: float = 
     best = attempt(tau_lo)
     if not best.feasible:
         raise SynthesisError(f"no design at tau_bar = {tau_lo} s, gamma = {gamma}")
-    lo, hi = tau_lo, tau_hi
-    r = attempt(hi)
+    r = attempt(tau_hi)
     if r.feasible:
-        return hi, r, log
-    while hi / lo > 1 + rtol and len(log) < max_solves:
-        mid = math.sqrt(lo * hi)
-        r = attempt(mid)
-        if r.feasible:
-            best, lo = r, mid
-        else:
-            hi = mid
+        return tau_hi, r, log
+    lo, best = _bisect(attempt, tau_lo, tau_hi, best, ok_above=False, rtol=rtol, log=log,
+                       max_solves=max_solves)  # feasible below, infeasible above
     return lo, best, log
 
 

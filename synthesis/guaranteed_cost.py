@@ -61,7 +61,8 @@ PHI0 = np.array([0.02, 0.1])
 # data and validation
 
 
-def _mat(name, X, shape):
+def check_matrix(name, X, shape):
+    """``X`` as a float array of exactly ``shape``, finite; else ``ValueError`` naming ``name``."""
     X = np.asarray(X, dtype=float)
     if X.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {X.shape}")
@@ -109,18 +110,18 @@ def lateral_data(plant, unc) -> dict[str, np.ndarray]:
 
 def _check_data(A, Ad, B, Aa, Adt, Bu):
     n = np.asarray(A).shape[0]
-    A = _mat("A", A, (n, n))
-    Aa = _mat("Aa", Aa, (n, n))
-    B = _mat("B", B, (n, np.asarray(B).reshape(n, -1).shape[1]))
+    A = check_matrix("A", A, (n, n))
+    Aa = check_matrix("Aa", Aa, (n, n))
+    B = check_matrix("B", B, (n, np.asarray(B).reshape(n, -1).shape[1]))
     m = B.shape[1]
-    Bu = _mat("Bu", Bu, (n, m))
-    Ad = None if Ad is None else _mat("Ad", Ad, (n, n))
-    Adt = None if Adt is None else _mat("Adt", Adt, (n, n))
+    Bu = check_matrix("Bu", Bu, (n, m))
+    Ad = None if Ad is None else check_matrix("Ad", Ad, (n, n))
+    Adt = None if Adt is None else check_matrix("Adt", Adt, (n, n))
     return A, Ad, B, Aa, Adt, Bu
 
 
 def _check_phi_tau(phi0, tau, n):
-    phi0 = _mat("phi0", np.asarray(phi0, float).reshape(-1), (n,))
+    phi0 = check_matrix("phi0", np.asarray(phi0, float).reshape(-1), (n,))
     if isinstance(tau, (bool, np.bool_)):
         raise TypeError(f"tau must be a number of seconds >= 0, not a bool ({tau!r})")
     tau = float(tau)
@@ -144,16 +145,20 @@ def _objective_scale(Q, phi0, objective_scale):
 # Theorem 1 / 2 (RGCSC) and the delay-free baseline (RGCC)
 
 
-def _lmi13(d, Qi, Ri):
+def lmi13_builder(d, Qi, Ri, K=None):
     """Builder of Theorem 1's LMI (13) (19x19 for n = 2, m = 1) plus Theorem 2's two cost
-    blocks. ``d``: data of :func:`_data`; ``Qi = Q^-1``, ``Ri = R^-1``."""
+    blocks. ``d``: the data dict (``A``, ``Ad``, ``B``, ``Aa``, ``Adt``, ``Bu`` SI, ``phi0``
+    ``(n,)``, ``N`` ``(n, 1)``); ``Qi = Q^-1``, ``Ri = R^-1``. With ``K`` ``(m, n)`` given the
+    gain is fixed (``W = K Z``, still linear in ``Z``: the analysis form of
+    :mod:`jaxsusp.synthesis.fixed_gain`); else ``W`` is a variable."""
     A, Ad, B, Aa, Adt, Bu = (d[k] for k in ("A", "Ad", "B", "Aa", "Adt", "Bu"))
     phi, N = d["phi0"][:, None], d["N"]
     n, m = B.shape
     In, Im = eye(n), eye(m)
 
     def build(v):
-        Z, H, W = v["Z"], v["H"], v["W"]
+        Z, H = v["Z"], v["H"]
+        W = v["W"] if K is None else K @ Z
         e1, e2, e3 = v["e1"], v["e2"], v["e3"]
         Xi = sym(A @ Z + B @ W)
         # block rows: x, x(t-tau), [Aa|Lam_a Z] (eps1), [Ad~|Lam_d H] (eps2), [Bu|Lam_u W]
@@ -182,15 +187,17 @@ def _lmi13(d, Qi, Ri):
     return build
 
 
-def _lmi27(d, Qi, Ri):
-    """Builder of the delay-free RGCC LMI (Eq. 27) and its cost block."""
+def lmi27_builder(d, Qi, Ri, K=None):
+    """Builder of the delay-free RGCC LMI (Eq. 27) and its cost block (arguments as
+    :func:`lmi13_builder`; ``K`` fixes the gain)."""
     A, B, Aa, Bu = (d[k] for k in ("A", "B", "Aa", "Bu"))
     phi = d["phi0"][:, None]
     n, m = B.shape
     In, Im = eye(n), eye(m)
 
     def build(v):
-        Z, W, e1, e3 = v["Z"], v["W"], v["e1"], v["e3"]
+        Z, e1, e3 = v["Z"], v["e1"], v["e3"]
+        W = v["W"] if K is None else K @ Z
         Xi = sym(A @ Z + B @ W)
         lmi = sym_bmat([
             # x      e1 Aa     Lam_a Z   e3 Bu     Lam_u W   Q^-1   R^-1
@@ -257,7 +264,7 @@ def rgcsc(A, Ad, B, Aa, Adt, Bu, *, Q, R, phi0=PHI0, tau: float = 0.08, vx: floa
          "W": cp.Variable((m, n)), "e1": cp.Variable(), "e2": cp.Variable(),
          "e3": cp.Variable(), "alpha": cp.Variable(), "M": cp.Variable((1, 1), symmetric=True)}
     problem = LMIProblem(
-        variables=V, build=_lmi13(d, Qi, Ri),
+        variables=V, build=lmi13_builder(d, Qi, Ri),
         objective=lambda v: c * (v["alpha"] + cp.trace(v["M"])),
         bounds=lambda p: {"guaranteed_cost": float(p["alpha"] + np.trace(p["M"])),
                           "alpha": float(p["alpha"]), "trace_M": float(np.trace(p["M"]))},
@@ -293,7 +300,7 @@ def rgcc(A, B, Aa, Bu, *, Q, R, phi0=PHI0, vx: float | None = None, name: str = 
     V = {"Z": cp.Variable((n, n), symmetric=True), "W": cp.Variable((m, n)),
          "e1": cp.Variable(), "e3": cp.Variable(), "alpha": cp.Variable()}
     problem = LMIProblem(
-        variables=V, build=_lmi27(d, Qi, Ri), objective=lambda v: c * v["alpha"],
+        variables=V, build=lmi27_builder(d, Qi, Ri), objective=lambda v: c * v["alpha"],
         bounds=lambda p: {"guaranteed_cost": float(p["alpha"]), "alpha": float(p["alpha"]),
                           "trace_M": 0.0},
         rel_margin=rel_margin)
@@ -331,12 +338,12 @@ def delay_independent_lmi_feasible(A, Ad, Aa=None, Adt=None) -> bool:
     which is why the RGCSC gain does not vanish as ``R`` grows).
     """
     n = np.asarray(A).shape[0]
-    A = _mat("A", A, (n, n))
-    Ad = _mat("Ad", Ad, (n, n))
+    A = check_matrix("A", A, (n, n))
+    Ad = check_matrix("Ad", Ad, (n, n))
     robust = Aa is not None
     if robust:
-        Aa = _mat("Aa", Aa, (n, n))
-        Adt = _mat("Adt", np.zeros((n, n)) if Adt is None else Adt, (n, n))
+        Aa = check_matrix("Aa", Aa, (n, n))
+        Adt = check_matrix("Adt", np.zeros((n, n)) if Adt is None else Adt, (n, n))
     In = eye(n)
     V = {"Z": cp.Variable((n, n), symmetric=True), "H": cp.Variable((n, n), symmetric=True)}
     if robust:

@@ -322,26 +322,32 @@ class GeneralizedPlant:
     # sizes -----------------------------------------------------------------------------
     @property
     def n(self) -> int:
+        """Number of plant states ``n`` (rows of ``A``)."""
         return self.A.shape[0]
 
     @property
     def nw(self) -> int:
+        """Number of disturbance inputs ``nw`` (columns of ``B1``)."""
         return self.B1.shape[1]
 
     @property
     def nu(self) -> int:
+        """Number of control inputs ``nu`` (columns of ``B2``)."""
         return self.B2.shape[1]
 
     @property
     def nz(self) -> int:
+        """Number of H-inf performance outputs ``nz`` (rows of ``C1``)."""
         return self.C1.shape[0]
 
     @property
     def ny(self) -> int:
+        """Number of measurements ``ny`` (rows of ``C2``)."""
         return self.C2.shape[0]
 
     @property
     def npk(self) -> int:
+        """Number of peak-bounded outputs ``np`` (rows of ``C3``; 0 without them)."""
         return self.C3.shape[0]
 
     # constructors ----------------------------------------------------------------------
@@ -575,6 +581,8 @@ class OutputFeedbackScaling:
         return cls(tx, tu, ty, w0)
 
     def check(self, gp: GeneralizedPlant) -> None:
+        """``ValueError`` unless ``x`` has ``gp.n``, ``u`` ``gp.nu`` and ``y`` ``gp.ny``
+        entries (the scaling must fit the plant ``gp``); returns None."""
         for name, k in (("x", gp.n), ("u", gp.nu), ("y", gp.ny)):
             if getattr(self, name).shape != (k,):
                 raise ValueError(f"scaling.{name} has {getattr(self, name).shape[0]} entries; "

@@ -636,6 +636,7 @@ class FeaspResult:
 
     @property
     def feasible(self) -> bool:
+        """True when the LMIs are strictly feasible (optimal ``t < 0``)."""
         return self.t < 0
 
 

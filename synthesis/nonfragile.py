@@ -162,10 +162,13 @@ class DelaySpec:
 
     @property
     def phi_m(self) -> float:
+        """Width ``phi_u - phi_l`` [s] of the upper delay interval ``(phi_l, phi_u]``."""
         return float(self.phi_u) - float(self.phi_l)
 
     @property
     def delta(self) -> float:
+        """Standard deviation ``sqrt(beta (1 - beta))`` [-] of the Bernoulli indicator that the
+        delay lies in the lower interval."""
         return float(np.sqrt(self.beta * (1.0 - self.beta)))
 
 
@@ -531,9 +534,23 @@ def _peak_margins(blocks) -> dict[str, float]:
     return out
 
 
-def _solve(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y_ROWS,
-           scaling=None, fuzzy=True, nonfragile="vertex", rel_margin=1e-7, solver_options=None,
-           tau=None, eps=1.0, gamma_bound=None):
+def synthesize(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y_ROWS,
+               scaling=None, fuzzy=True, nonfragile="vertex", rel_margin=1e-7,
+               solver_options=None, tau=None, eps=1.0, gamma_bound=None):
+    """The one LMI solve behind :func:`state_feedback` (``structure="state"``, Theorem 2) and
+    :func:`output_feedback` (``structure="output"``, Theorem 3, with ``L`` ``(n - p, p)``),
+    with every option exposed.
+
+    Beyond those two functions' arguments: ``rel_margin`` the strictness margin of every
+    block relative to its scale; ``solver_options`` Clarabel settings; ``tau`` [s] the
+    sampling interval of the delay bound (``None``: the continuous-time form); ``eps`` the
+    scalar of the Z-bound; ``gamma_bound`` solves the feasibility problem at
+    ``gamma <= gamma_bound`` instead of minimising gamma (see the comment below).
+
+    Returns an object with ``design`` (a :class:`Design` with a verified certificate) and
+    ``P_scaled`` ``(n, n)`` (the Lyapunov matrix in the solver's scaled units). Raises
+    :class:`SynthesisError` if infeasible or inaccurately solved.
+    """
     st = _setup(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure=structure, L=L,
                 rows=rows, scaling=scaling, fuzzy=fuzzy, nonfragile=nonfragile, tau=tau, eps=eps)
     if gamma_bound is None:
@@ -627,7 +644,7 @@ def state_feedback(rules, *, delay: DelaySpec = DelaySpec(), he: float = 0.0, rh
     Returns a :class:`Design` (gains ``(1, 4)`` SI: N/m, N s/m, N/m, N s/m, ``rule_gains`` one
     per rule in rule order). Raises :class:`SynthesisError` if infeasible.
     """
-    s = _solve(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure="state", name=name,
+    s = synthesize(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure="state", name=name,
                fuzzy=fuzzy, scaling=scaling, nonfragile=nonfragile)
     s.design.info["P_scaled"] = s.P_scaled.tolist()
     return s.design
@@ -639,7 +656,7 @@ def output_feedback(rules, *, L, delay: DelaySpec = DelaySpec(), he: float = 0.0
     """Theorem 3: output feedback ``u = sum_j k_j f K_j y(t - phi)``, ``y = x[rows]``, for a
     fixed ``L`` ``(n - p, p)`` (in the solver's scaled state units; see :func:`algorithm1`).
     Gains ``(1, 3)`` SI (N/m, N s/m, N s/m)."""
-    return _solve(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure="output",
+    return synthesize(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure="output",
                   name=name, L=L, fuzzy=fuzzy, scaling=scaling, rows=rows,
                   nonfragile=nonfragile).design
 
@@ -653,7 +670,7 @@ def algorithm1(rules, *, delay: DelaySpec = DelaySpec(), he: float = 0.0, rho: f
     state-feedback ``P`` is the scaled ``Q^-1`` of Theorem 2.
     """
     scaling = scaling if scaling is not None else default_scaling(rules)
-    sf = _solve(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure="state",
+    sf = synthesize(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure="state",
                 name=f"{name}_sf", fuzzy=fuzzy, scaling=scaling, rows=rows, tau=tau,
                 solver_options=solver_options)
     n = rules[0]["A"].shape[0]
@@ -663,7 +680,7 @@ def algorithm1(rules, *, delay: DelaySpec = DelaySpec(), he: float = 0.0, rho: f
     Sn = sl.null_space(C)
     P = sf.P_scaled
     L = np.linalg.pinv(Sn) @ P @ C.T @ np.linalg.inv(C @ P @ C.T)
-    of = _solve(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure="output",
+    of = synthesize(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure="output",
                 name=f"{name}_of", L=L, fuzzy=fuzzy, scaling=scaling, rows=rows, tau=tau,
                 solver_options=solver_options)
     sf.design.info["P_scaled"] = P.tolist()

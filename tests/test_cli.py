@@ -147,8 +147,8 @@ def test_run_all_reports_a_failing_experiment_and_keeps_the_others(tmp_path, mon
                                                              "n_units", "summary_rows")})
     broken.run = broken_run
     monkeypatch.setitem(cli.EXPERIMENTS, "broken", "broken")
-    real = cli._module
-    monkeypatch.setattr(cli, "_module", lambda n: broken if n == "broken" else real(n))
+    real = cli.experiment_module
+    monkeypatch.setattr(cli, "experiment_module", lambda n: broken if n == "broken" else real(n))
     assert main(["run", "passive", "broken", "--quick", "--out", str(tmp_path)]) == 1
     assert (tmp_path / "passive" / "results.json").exists()
     md = (tmp_path / "summary.md").read_text()

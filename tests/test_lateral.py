@@ -86,7 +86,7 @@ def test_transport_delay_and_lag_shift_the_afs_angle():
     n = t.shape[0]
     nl = lateral.single_track(vx=VX, T_act=0.05)
 
-    @controllers._pytree
+    @controllers.pytree_dataclass
     @dataclasses.dataclass(frozen=True)
     class Step:
         def init(self, n_batch):

@@ -224,7 +224,7 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError, match="eps"):
         nf._setup(rules, delay=DELAY, he=0.0, rho=1.0, du_max=1.0, structure="state", eps=0.0)
     with pytest.raises(ValueError, match="gamma_bound"):
-        nf._solve(rules, delay=DELAY, he=0.0, rho=1.0, du_max=1.0, structure="state",
+        nf.synthesize(rules, delay=DELAY, he=0.0, rho=1.0, du_max=1.0, structure="state",
                   name="x", gamma_bound=-1.0)
 
 
@@ -258,7 +258,7 @@ def test_feasibility_at_gamma_bound_is_certified():
     """gamma_bound turns the gamma minimisation into a feasibility problem: the point must
     satisfy gamma <= bound and verify; eps < 1 (the -P Z P bound's scalar) is recorded."""
     rules = [toy(1.0)]
-    s = nf._solve(rules, delay=DELAY, he=0.0, rho=1.0, du_max=1.0, structure="state",
+    s = nf.synthesize(rules, delay=DELAY, he=0.0, rho=1.0, du_max=1.0, structure="state",
                   name="fb", gamma_bound=50.0, eps=0.5)
     d = s.design
     assert d.certified["hinf_gamma"] <= 50.0 * (1 + 1e-7)

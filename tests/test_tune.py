@@ -254,7 +254,7 @@ def test_seed003_case_refined_gain_feasible_on_training_and_heldout_matches_nump
     assert held["u_max"] == 2000.0
 
     # 1. feasible on its own training batch (every sample, with the training margin)
-    train = tv._batch("quarter_adaptive_robust", cfg, "train")
+    train = tv.batch("quarter_adaptive_robust", cfg, "train")
     obj = tune.Objective(sd["weights"], sd["constraints"], margin=cfg["opt"]["margin"])
     ev = tune.evaluate(ctl.StateFeedback(jnp.asarray(K1)), train, obj,
                        presets.build("quarter_burkan2017").output_names)
@@ -262,7 +262,7 @@ def test_seed003_case_refined_gain_feasible_on_training_and_heldout_matches_nump
     assert float(np.max(ev.g)) <= 1e-12
 
     # 2. held-out metrics vs a numpy ZOH loop on the same sampled plants and roads
-    test = tv._batch("quarter_adaptive_robust", cfg, "test")
+    test = tv.batch("quarter_adaptive_robust", cfg, "test")
     prm = {k: np.asarray(v) for k, v in test.params.items()}
     lo = {k: v[0] for k, v in sd["box"].items()}
     hi = {k: v[1] for k, v in sd["box"].items()}
@@ -366,10 +366,10 @@ def test_seed001_case_refined_output_feedback_feasible_under_the_drawn_delays(tm
     assert lmi["verified"]["certified_gamma_holds"] is True
     assert ref["verified"]["certified_gamma_holds"] is None
     K1 = np.asarray(ref["gain"])
-    train = tv._batch("quarter_it2_nonfragile", cfg, "train")
+    train = tv.batch("quarter_it2_nonfragile", cfg, "train")
     assert np.ndim(train.delay) == 2
     obj = tune.Objective(sd["weights"], sd["constraints"], margin=sd["opt"]["margin"])
-    ev = tune.evaluate(tv._controller(sd, K1), train, obj,
+    ev = tune.evaluate(tv.controller(sd, K1), train, obj,
                        presets.build(sd["preset"]).output_names)
     assert not bool(np.any(ev.diverged)) and float(np.max(ev.g)) <= 1e-12
     p = presets.build(sd["preset"])
@@ -411,11 +411,11 @@ def test_seed004_case_refined_afs_gain_feasible_and_heldout_matches_numpy(tmp_pa
     sd = tv.SEEDS["lateral_guaranteed_cost"]
     lmi, ref = case["designs"][1], case["designs"][2]
     assert lmi["name"] == "lmi_rgcsc_100kmh_R1000" and ref["measured_rows"] == [0, 1]
-    ccfg = tv._case_config(sd, cfg)
-    train = tv._batch("lateral_guaranteed_cost", ccfg, "train")
+    ccfg = tv.case_config(sd, cfg)
+    train = tv.batch("lateral_guaranteed_cost", ccfg, "train")
     K1 = np.asarray(ref["gain"])
     obj = tune.Objective(sd["weights"], sd["constraints"], margin=cfg["opt"]["margin"])
-    ev = tune.evaluate(tv._controller(sd, K1), train, obj, tv.LATERAL_OUTPUTS)
+    ev = tune.evaluate(tv.controller(sd, K1), train, obj, q4.LATERAL_LOOP_OUTPUTS)
     assert not bool(np.any(ev.diverged)) and float(np.max(ev.g)) <= 1e-12
 
     lc = q4.default_config(False)
@@ -428,7 +428,7 @@ def test_seed004_case_refined_afs_gain_feasible_and_heldout_matches_numpy(tmp_pa
         B = np.array([[0.0], [0.0], [1 / T_act]])
         return A, B
 
-    test = tv._batch("lateral_guaranteed_cost", ccfg, "test")
+    test = tv.batch("lateral_guaranteed_cost", ccfg, "test")
     prm = {k: np.asarray(v) for k, v in test.params.items()}
     rms = []
     for i in range(test.n):
@@ -501,15 +501,15 @@ def _check_envelope_and_families(tv, case, cfg, per=None):
                 assert m1[k] is not None and m1[k] <= 1.0, (seed, sc["name"], k, m1[k])
 
     fam = case["by_family"]
-    ccfg = tv._case_config(sd, cfg)
-    test = tv._batch(seed, ccfg, "test")
+    ccfg = tv.case_config(sd, cfg)
+    test = tv.batch(seed, ccfg, "test")
     prm = {k: np.asarray(v) for k, v in test.params.items()}
     gains = {d["name"]: (np.zeros_like(np.asarray(case["designs"][1]["gain"]))
                          if d["gain"] is None else np.asarray(d["gain"]))
              for d in case["designs"]}
     if per is None:
         per = {nm: {k: np.asarray(v) for k, v in metrics.summary(tune.simulate_batch(
-            tv._controller(sd, K), test)).items()} for nm, K in gains.items()}
+            tv.controller(sd, K), test)).items()} for nm, K in gains.items()}
     o = fam["metric"]
     var = fam["band_variable"]
     seen = 0
@@ -576,14 +576,14 @@ def test_fallback_backtracks_to_the_largest_step_that_keeps_the_lmi_bounds():
     sd = tv.SEEDS[seed]
     cfg, _ = common.apply_overrides(tv.default_config(True), {
         "seeds": "002", "train.n": 4, "train.horizon": 0.6})
-    design, _ = tv._lmi_design(seed, tv._lmi_settings(cfg))
+    design, _ = tv.lmi_design(seed, tv.lmi_settings(cfg))
     K0 = np.asarray(design.gain, float)
     names = presets.build(sd["preset"]).output_names
     base = tune.Objective(sd["weights"], sd["constraints"])
     ev = jax.jit(lambda K, b: tune.evaluate(ctl.StateFeedback(K), b, base, names))
-    train_for, wcs, _, _ = tv.training_batches(seed, cfg, tv._batch(seed, cfg, "train"), K0,
+    train_for, wcs, _, _ = tv.training_batches(seed, cfg, tv.batch(seed, cfg, "train"), K0,
                                                names, ev)
-    assert wcs[0]["params"] == tv._nominal_params(sd) and wcs[0]["disturbance"]["height"] == 0.1
+    assert wcs[0]["params"] == tv.nominal_params(sd) and wcs[0]["disturbance"]["height"] == 0.1
     train = train_for(0.1)
 
     def g_max(K):  # worst training margin: <= 0 feasible (margin 0.1)
@@ -604,8 +604,8 @@ def test_fallback_backtracks_to_the_largest_step_that_keeps_the_lmi_bounds():
 
     K1 = 2.0 * K0
     assert not keeps(K1)
-    m0, _, _ = tv._nominal_bump(seed, ctl.StateFeedback(jnp.asarray(K0)), cfg)
-    K, info = tv._fallback(seed, cfg, sd, K0, K1, train, 0.1, names, tv._policy(sd, K0), m0,
+    m0, _, _ = tv.nominal_scenario(seed, ctl.StateFeedback(jnp.asarray(K0)), cfg)
+    K, info = tv.fallback(seed, cfg, sd, K0, K1, train, 0.1, names, tv.policy(sd, K0), m0,
                            ev)
     s = info["step"]
     assert info["applied"] and 0 <= s < 1 and "force" in info["breaks_before"]

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from jaxsusp import controllers as ctl
+from jaxsusp import delays
 from jaxsusp import montecarlo as mc
 from jaxsusp import plants, tune
 from jaxsusp.simulate import simulate
@@ -79,7 +80,7 @@ def test_u_max_saturates_training_exactly_as_simulate():
     assert float(jnp.max(jnp.abs(r_sat.u))) <= 2500.0 + 1e-9
     assert float(jnp.max(r_sat.peak[:, FORCE])) <= 2500.0 + 1e-9
     direct = simulate(sat.plant, c, sat.w, dt=DT,
-                      input_delay=tune._delays.PerSample(sat.delay, max_seconds=sat.max_delay),
+                      input_delay=delays.PerSample(sat.delay, max_seconds=sat.max_delay),
                       actuator=ctl.actuator(2500.0), delay_rounding="nearest", save_every=1)
     for f in ("sum_sq", "peak", "u"):
         np.testing.assert_allclose(np.asarray(getattr(r_sat, f)),
