@@ -838,6 +838,8 @@ def summary_rows(res: dict) -> list[dict]:
 # 20 ms, gamma = 12 below the passive norm 14.5, so the control acts) refined on sampled
 # masses, input delays and roads.
 
+import functools as _functools  # noqa: E402  (the section's own cache of Theorem 1's data)
+
 
 def _refinement_lmi_design(settings):
     """``delay_mixed.synthesize`` by CCL at ``settings["halfcar_tau_bar"]`` [s],
@@ -874,6 +876,35 @@ def _refinement_verify(cfg, K, design) -> dict:
                     "margin: min over the three masses"}
 
 
+def _refinement_certify(K, design):
+    """Theorem 1 with ``K`` fixed (:func:`jaxsusp.synthesis.fixed_gain.delay_mixed_fixed_gain`,
+    the CCL driver's analysis LMI) at the design's ``hinf_gamma`` (times ``1 +``
+    :data:`~jaxsusp.experiments.refinement_case.CERTIFY_LEVEL_TOL`), its ``tau_bar`` [s]
+    and mass range; certified only when the smallest ``gamma2`` found there is within the
+    design's own ``gamma2`` (same tolerance): the same peak bounds for the same road energy.
+    ``K`` ``(2, 8)`` [SI]."""
+    from jaxsusp.experiments import refinement_case as _rc
+    from jaxsusp.synthesis import fixed_gain as _fg
+
+    c = design.certified
+    cert = _fg.delay_mixed_fixed_gain(K, gamma=_rc.certify_level(c["hinf_gamma"]),
+                                      tau_bar=c["tau_bar"], data=_refinement_problem_data())
+    g2 = cert.bounds.get("gamma2")
+    if cert and g2 > _rc.certify_level(c["gamma2"]):
+        return _rc.refuse(cert, f"gamma2 = {g2:.6g} above the design's {c['gamma2']:.6g}: "
+                                "the peak bounds would hold for less road energy")
+    return cert
+
+
+@_functools.lru_cache(maxsize=1)
+def _refinement_problem_data():
+    """Theorem 1's data at the paper's parameters and mass spread (cached: every
+    certification of a bisection uses it)."""
+    from jaxsusp.synthesis import delay_mixed as _dm
+
+    return _dm.problem_data()
+
+
 def _refinement_case():
     from jaxsusp.experiments.refinement_case import RefinementCase
 
@@ -889,7 +920,8 @@ def _refinement_case():
               "constraints": ["defl_front", "defl_rear", "tyre_load_front", "tyre_load_rear",
                               "force_front", "force_rear"],
               "paper_bump": "halfcar_mixed_delay"},
-        lmi_design=_refinement_lmi_design, verify=_refinement_verify)
+        lmi_design=_refinement_lmi_design, verify=_refinement_verify,
+        certify=_refinement_certify)
 
 
 REFINEMENT_CASE = _refinement_case()

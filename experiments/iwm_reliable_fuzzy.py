@@ -1352,6 +1352,22 @@ def _refinement_verify(cfg, K, design) -> dict:
     return out
 
 
+def _refinement_certify(K, design):
+    """Corollary 3 with ``K`` fixed (:func:`jaxsusp.synthesis.fixed_gain.hinf_fixed_gain`)
+    on the nominal ``iwm_shao2016`` plant at the design's ``hinf_gamma`` (times ``1 +``
+    :data:`~jaxsusp.experiments.refinement_case.CERTIFY_LEVEL_TOL`), its ``rho`` and its
+    peak bounds [SI] on every peak output; ``K`` ``(1, 4)`` [SI]."""
+    from jaxsusp import presets as _presets
+    from jaxsusp.experiments import refinement_case as _rc
+    from jaxsusp.synthesis import fixed_gain as _fg
+
+    c = design.certified
+    return _fg.hinf_fixed_gain(_presets.build("iwm_shao2016"), K,
+                               gamma=_rc.certify_level(c["hinf_gamma"]), rho=c["rho"],
+                               peak_outputs=list(c["peak_bounds"]),
+                               peak_bounds=c["peak_bounds"])
+
+
 def _refinement_case():
     from jaxsusp.experiments.refinement_case import RefinementCase
 
@@ -1365,7 +1381,8 @@ def _refinement_case():
               "weights": {"body_acc": 1.0},
               "constraints": ["defl", "motor_force", "tyre_load", "force"],
               "paper_bump": "iwm_reliable_fuzzy"},
-        lmi_design=_refinement_lmi_design, verify=_refinement_verify)
+        lmi_design=_refinement_lmi_design, verify=_refinement_verify,
+        certify=_refinement_certify)
 
 
 REFINEMENT_CASE = _refinement_case()

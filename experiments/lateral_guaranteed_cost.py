@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsusp.experiments import common, config, records
-from jaxsusp import controllers, delays, lateral, plants, roads
+from jaxsusp import controllers, delays, lateral, montecarlo, plants, roads
 from jaxsusp.simulate import simulate
 from jaxsusp.synthesis import analysis
 from jaxsusp.synthesis import guaranteed_cost as gc
@@ -394,23 +394,21 @@ def _nl_runner(cfg, tyre):
 
 def _nl_batch(cfg, runner, rows, chunk):
     """Run ``rows`` (list of dicts with plant params, K, r_ref, delta, tau) through
-    ``runner`` in padded chunks of ``chunk``; returns ``z (N, T, p)``, ``diverged (N,)``."""
+    ``runner`` in padded chunks of ``chunk`` (:func:`jaxsusp.montecarlo.map_chunks`);
+    returns ``z (N, T, p)``, ``diverged (N,)``."""
     v = cfg["vehicle"]
-    zs, divs = [], []
-    for s in range(0, len(rows), chunk):
-        part = rows[s:s + chunk]
-        pad = part + [part[-1]] * (chunk - len(part))
-        params = {k: jnp.asarray([r.get(k, v.get(k)) for r in pad], float)
-                  for k in ("m", "Iz", "lf", "lr", "h", "Cf", "Cr", "mu", "vx", "T_act",
-                            "k_speed")}
-        K = jnp.asarray(np.stack([np.asarray(r["K"], float).reshape(1, 2) for r in pad]))
-        r_ref = jnp.asarray(np.stack([r["r_ref"] for r in pad]))
-        w = jnp.asarray(np.stack([np.stack([r["delta"], r["r_ref"]], -1) for r in pad]))
-        tau = jnp.asarray([r["tau"] for r in pad], float)
-        z, div = runner(params, K, r_ref, w, tau)
-        zs.append(np.asarray(z)[:len(part)])
-        divs.append(np.asarray(div)[:len(part)])
-    return np.concatenate(zs), np.concatenate(divs)
+    keys = ("m", "Iz", "lf", "lr", "h", "Cf", "Cr", "mu", "vx", "T_act", "k_speed")
+    args = [np.asarray([r.get(k, v.get(k)) for r in rows], float) for k in keys]
+    args += [np.stack([np.asarray(r["K"], float).reshape(1, 2) for r in rows]),
+             np.stack([r["r_ref"] for r in rows]),
+             np.stack([np.stack([r["delta"], r["r_ref"]], -1) for r in rows]),
+             np.asarray([r["tau"] for r in rows], float)]
+
+    def one(*part):
+        return runner(dict(zip(keys, part[:len(keys)])), *part[len(keys):])
+
+    z, div = montecarlo.map_chunks(one, args, chunk=chunk, axis_out=0)
+    return np.asarray(z), np.asarray(div)
 
 
 # --------------------------------------------------------------------------------------
@@ -1467,6 +1465,26 @@ def _refinement_plant_description(names, plant0) -> dict:
             "bounds": _np.asarray(plant0.bounds).reshape(-1, len(names))[0].tolist()}
 
 
+def _refinement_certify(K, design):
+    """LMI (13) with Theorem 2's cost blocks and ``K`` fixed
+    (:func:`jaxsusp.synthesis.fixed_gain.guaranteed_cost_fixed_gain`: the RGCSC certificate,
+    delay independent, ``|Ne(t)| <= 1``) at the design's guaranteed cost (times ``1 +``
+    :data:`~jaxsusp.experiments.refinement_case.CERTIFY_LEVEL_TOL`) with its ``Q``, ``R``,
+    ``phi0`` and ``tau`` [s]; ``K`` ``(1, 2)`` [rad per rad, rad per rad/s]."""
+    import numpy as _np
+
+    from jaxsusp.experiments import refinement_case as _rc
+    from jaxsusp.synthesis import fixed_gain as _fg
+
+    sd = REFINEMENT_CASE.data
+    d, _, lc = _refinement_lateral_data()
+    dc = lc["design"]
+    return _fg.guaranteed_cost_fixed_gain(
+        d["A"], d["Ad"], d["B"], d["Aa"], d["Adt"], d["Bu"], K, Q=_np.diag(dc["Q_diag"]),
+        R=sd["R"], phi0=_np.asarray(dc["phi0"]), tau=dc["tau"],
+        cost=_rc.certify_level(design.certified["guaranteed_cost"]))
+
+
 def _refinement_case():
     import numpy as _np
 
@@ -1492,7 +1510,7 @@ def _refinement_case():
         make_batch=_refinement_batch, describe_batch=_refinement_describe_batch,
         nominal_scenario=_refinement_nominal, nominal_plant=lambda: refinement_loop_plant([0.0]),
         worst_case_inputs=_refinement_worst_case_inputs, families=_refinement_families,
-        plant_description=_refinement_plant_description)
+        plant_description=_refinement_plant_description, certify=_refinement_certify)
 
 
 REFINEMENT_CASE = _refinement_case()

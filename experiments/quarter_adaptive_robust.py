@@ -1440,6 +1440,23 @@ def _refinement_lmi_entry_extras(design, K0) -> dict:
                             "(common Lyapunov matrix), u_max = 2000 N"}
 
 
+def _refinement_certify(K, design):
+    """The box design's H-inf LMIs with ``K`` fixed
+    (:func:`jaxsusp.synthesis.fixed_gain.hinf_fixed_gain`, one common Lyapunov matrix over
+    the 8 corner plants, so the box's convex hull) at the design's ``hinf_gamma`` (times
+    ``1 +`` :data:`~jaxsusp.experiments.refinement_case.CERTIFY_LEVEL_TOL`), its ``rho`` and
+    peak bounds [SI] on ``defl``, ``tyre_load``, ``force``; ``K`` ``(1, 4)`` [SI]."""
+    from jaxsusp.experiments import refinement_case as _rc
+    from jaxsusp.synthesis import fixed_gain as _fg
+
+    c = design.certified
+    box = REFINEMENT_CASE.data["box"]
+    corners = [_refinement_plant(*p) for p in _refinement_box_corners(box)]
+    return _fg.hinf_fixed_gain(corners, K, gamma=_rc.certify_level(c["hinf_gamma"]),
+                               rho=c["rho"], peak_outputs=list(c["peak_bounds"]),
+                               peak_bounds=c["peak_bounds"])
+
+
 def _refinement_case():
     from jaxsusp import presets as _presets
     from jaxsusp.experiments.refinement_case import RefinementCase
@@ -1461,7 +1478,7 @@ def _refinement_case():
         make_batch=_refinement_batch, describe_batch=_refinement_describe_batch,
         nominal_scenario=_refinement_nominal, nominal_plant=_refinement_nominal_plant,
         worst_case_inputs=_refinement_worst_case_inputs, families=_refinement_families,
-        lmi_entry_extras=_refinement_lmi_entry_extras)
+        lmi_entry_extras=_refinement_lmi_entry_extras, certify=_refinement_certify)
 
 
 REFINEMENT_CASE = _refinement_case()

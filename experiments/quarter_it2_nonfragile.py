@@ -1076,7 +1076,10 @@ def _refinement_case():
               "paper_bump": "quarter_it2_nonfragile"},
         lmi_design=_refinement_lmi_design, verify=_refinement_verify,
         make_batch=_refinement_batch, describe_batch=_refinement_describe_batch,
-        extra_scenarios=_refinement_bump_under_delay)
+        extra_scenarios=_refinement_bump_under_delay,
+        certify_missing="no fixed-gain certificate for this seed yet: Theorem 3 with the "
+                        "output-feedback gain fixed is not implemented "
+                        "(jaxsusp.synthesis.fixed_gain covers seeds 000, 002, 003, 004)")
 
 
 REFINEMENT_CASE = _refinement_case()

@@ -67,6 +67,11 @@ class RefinementCase:
       (default none).
     - `extra_scenarios(cfg, ctrls)`: reported scenarios after the nominal and held-out
       ones (default none).
+    - `certify(K, design)`: the fixed-gain certificate
+      (:class:`jaxsusp.synthesis.fixed_gain.FixedGainCertificate`) of gain ``K``
+      ``(m, n_measured)`` at the LMI design's own level, peak bounds, uncertainty and delay
+      range (``None``: the seed has no fixed-gain certificate, no ``refined_certified``
+      design; `certify_missing` says why).
     """
 
     name: str
@@ -82,6 +87,8 @@ class RefinementCase:
     plant_description: Callable | None = None
     lmi_entry_extras: Callable | None = None
     extra_scenarios: Callable | None = None
+    certify: Callable | None = None
+    certify_missing: str = ""
 
     @property
     def seed_id(self) -> str:
@@ -296,3 +303,26 @@ def describe_preset_plant(data: Mapping, names, plant0) -> dict:
     return {"model": pre.model, "preset": data["preset"],
             "params": {k: float(v) for k, v in pre.params.items()},
             "output_names": list(names), "bounds": bounds}
+
+
+# --------------------------------------------------------------------------------------
+# fixed-gain certification (the refined_certified designs)
+
+CERTIFY_LEVEL_TOL = 1e-4
+"""Relative solver tolerance on a certified level [-]: a case's ``certify`` asks the
+fixed-gain certificate at the LMI design's level times ``1 + CERTIFY_LEVEL_TOL`` (its peak
+bounds, uncertainty and delay range unchanged); the LMI's own gain is accepted there
+(``tests/test_fixed_gain.py``)."""
+
+
+def certify_level(level: float) -> float:
+    """The level a fixed-gain certificate is asked at: ``level (1 + CERTIFY_LEVEL_TOL)``
+    (H-inf gamma or guaranteed cost, the LMI design's units)."""
+    return float(level) * (1.0 + CERTIFY_LEVEL_TOL)
+
+
+def refuse(cert, reason: str):
+    """``cert`` (a :class:`jaxsusp.synthesis.fixed_gain.FixedGainCertificate`) marked not
+    certified with ``reason``: a bound beyond the LMI design's own (``gamma2``) fails the
+    comparison even where the fixed-gain LMIs are feasible."""
+    return dataclasses.replace(cert, certified=False, certificate=None, reason=reason)

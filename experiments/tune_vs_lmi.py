@@ -25,7 +25,13 @@ the modules are :data:`CASE_MODULES`):
    violating any hard constraint, divergences; delay margin and closed-loop H-inf norm at the
    nominal plant, and whether the LMI's certified bound still holds for the refined gain;
 4. sensitivities ``d rms / d tau`` and ``d rms / d ms`` from ``jax.grad`` on the paper's
-   bump, checked against central differences.
+   bump, checked against central differences;
+5. ``refined_certified_<name>`` (:func:`case_certification`, seeds in ``certify.seeds``):
+   the largest step ``s`` along ``K_lmi + s (K_refined - K_lmi)`` that the case's
+   fixed-gain certificate (:mod:`jaxsusp.synthesis.fixed_gain`) accepts at the LMI's own
+   level, peak bounds, uncertainty and delay range, found by bisection; evaluated like the
+   other designs and appended last to ``designs`` (seed 001 has no fixed-gain certificate:
+   ``comparison.refined_certified`` is null with the reason).
 
 Each case declares its operating envelope (:func:`envelope`): the sampled ranges plus the
 paper's disturbance up to the envelope's largest height. Its worst cases join the training
@@ -129,6 +135,11 @@ def default_config(quick: bool) -> dict:
         "by_family": {"bands": 2},
         "sensitivity": {"seed": "iwm_reliable_fuzzy", "n_points": 3 if quick else 9,
                         "horizon": 1.0 if quick else 3.0, "fd_h_tau": 1e-4, "fd_h_ms": 0.5},
+        # refined_certified_<lmi> (case_certification): the seeds certified (quick mode: the
+        # quick seeds; a seed without a fixed-gain certificate reports why), the bisection's
+        # tolerance on the step s and its halvings
+        "certify": {"seeds": list(QUICK_SEEDS) if quick else list(SEEDS), "tol": 1e-3,
+                    "max_iter": 20},
     }
 
 
@@ -139,8 +150,17 @@ def _seeds(v):
     return out
 
 
+def _certify_seeds(v):
+    """Seeds to certify: names or ids as ``seeds``; empty (``[]``, ``""``) for none."""
+    return [] if v in ([], "", None) else resolve_seeds(v)
+
+
 CONFIG_SPEC = {
     "seeds": config.S(what=f"seed experiment names or ids, from {sorted(SEEDS)}", check=_seeds),
+    "certify.seeds": config.S(what="seeds whose refined gain is certified (names or ids; "
+                                   "[] for none)", check=_certify_seeds),
+    "certify.tol": config.S("(0, 1)", "", "bisection tolerance on the step s"),
+    "certify.max_iter": config.S("[1, 60]", "", "bisection halvings"),
     "sensitivity.seed": config.S(what="seed experiment", choices=tuple(SEEDS)),
     "design.halfcar_gamma": config.S("(0, 1e6]", "", "H-infinity level"),
     "opt.lr": config.S("(0, 10]", "", "learning rate"),  # BY_NAME's lr is an axle distance
@@ -870,6 +890,74 @@ def case_refinement(st: CaseSetup, tr: CaseTraining, lap) -> CaseRefinement:
     return CaseRefinement(r, obj, pol, K1, fb)
 
 
+@dataclasses.dataclass(frozen=True)
+class CaseCertification:
+    """The case's ``refined_certified_<lmi>`` design (:func:`case_certification`): its
+    ``name``, gain ``K = K0 + s (K1 - K0)`` ``(m, n_y)`` (``None`` when there is none, with
+    the ``reason``), the bisection's :class:`jaxsusp.synthesis.fixed_gain.StepResult`
+    ``step``, the fixed-gain certificate at ``K`` (``cert``) and the wall time [s]."""
+
+    name: str
+    K: np.ndarray | None
+    step: object = None
+    cert: object = None
+    seconds: float = 0.0
+    reason: str = ""
+
+
+def certify_refined(certify, design, K0, K1, *, tol: float = 1e-3, max_iter: int = 20):
+    """The largest certified step from the LMI gain ``K0`` towards the refined ``K1``.
+
+    **Arguments:**
+
+    - `certify`: the case's ``certify(K, design)`` (fixed-gain certificate at the LMI
+      design's own level, peak bounds, uncertainty and delay range).
+    - `design`: the LMI design; `K0`, `K1`: ``(m, n_y)`` gains [SI].
+    - `tol`, `max_iter`: bisection tolerance on ``s`` and halvings.
+
+    **Returns:**
+
+    :func:`jaxsusp.synthesis.fixed_gain.largest_certified_step`'s ``StepResult``: ``s`` in
+    ``[0, 1]``, the gain ``K0 + s (K1 - K0)``, its certificate (``result``), ``s_fail``,
+    ``evaluations`` (``certify(K0)`` is checked first: the LMI's own point is feasible).
+
+    **Raises:**
+
+    :class:`jaxsusp.synthesis.fixed_gain.BaselineNotCertifiedError` when ``certify(K0)``
+    fails.
+    """
+    from jaxsusp.synthesis import fixed_gain as fg
+
+    return fg.largest_certified_step(np.asarray(K0, float), np.asarray(K1, float),
+                                     lambda K: certify(np.asarray(K, float), design),
+                                     tol=float(tol), max_iter=int(max_iter))
+
+
+def case_certification(st: CaseSetup, rf: CaseRefinement) -> CaseCertification:
+    """The best refined gain that keeps the LMI's own guarantee: :func:`certify_refined`
+    from ``st.K0`` to the kept refined gain ``rf.K1`` (``K`` ``None`` with the reason when
+    the seed has no fixed-gain certificate, is not in ``certify.seeds``, or the LMI gain
+    itself is refused)."""
+    from jaxsusp.synthesis import fixed_gain as fg
+
+    name = f"refined_certified_{st.sd['lmi']}"
+    cc = st.cfg.get("certify", {})
+    if st.case.certify is None:
+        return CaseCertification(name, None, reason=st.case.certify_missing)
+    if st.seed not in _certify_seeds(cc.get("seeds", [])):
+        return CaseCertification(name, None, reason="not certified in this run "
+                                 "(certify.seeds; quick mode: the quick seeds)")
+    t0 = time.perf_counter()
+    try:
+        step = certify_refined(st.case.certify, st.design, st.K0, rf.K1,
+                               tol=cc.get("tol", 1e-3), max_iter=cc.get("max_iter", 20))
+    except fg.BaselineNotCertifiedError as e:
+        return CaseCertification(name, None, seconds=time.perf_counter() - t0,
+                                 reason=f"the LMI gain itself is not certified: {e}")
+    return CaseCertification(name, np.asarray(step.gain, float), step, step.result,
+                             time.perf_counter() - t0)
+
+
 def _violations(held, per_sample, constraints, lmi_name) -> None:
     """Add to each design's held-out statistics the violations the refinement introduced:
     the fraction of the samples on which the LMI gain meets every bound that this design
@@ -882,14 +970,17 @@ def _violations(held, per_sample, constraints, lmi_name) -> None:
         held[nm]["n_violating"] = int(viol[nm].sum())
 
 
-def case_evaluation(st: CaseSetup, tr: CaseTraining, rf: CaseRefinement, lap) -> CaseEvaluation:
-    """Passive, LMI and refined designs on the held-out test batch and the nominal
-    scenario, and each gain's verification."""
+def case_evaluation(st: CaseSetup, tr: CaseTraining, rf: CaseRefinement, lap,
+                    cc: CaseCertification | None = None) -> CaseEvaluation:
+    """Passive, LMI, refined and (when ``cc`` has a gain) refined-certified designs on the
+    held-out test batch and the nominal scenario, and each gain's verification."""
     sd, cfg = st.sd, st.cfg
     lmi_name, ref_name = f"lmi_{sd['lmi']}", f"refined_{sd['lmi']}"
-    # passive as a zero gain: the same controller structure, one compilation for all three
+    # passive as a zero gain: the same controller structure, one compilation for all
     ctrls = {"passive": st.case.controller(np.zeros_like(st.K0)),
              lmi_name: st.case.controller(st.K0), ref_name: st.case.controller(rf.K1)}
+    if cc is not None and cc.K is not None:
+        ctrls[cc.name] = st.case.controller(cc.K)
     held, per_sample = {}, {}
     for nm, c in ctrls.items():
         held[nm], per_sample[nm] = _test_metrics(c, tr.test, st.names, sd["constraints"], cfg,
@@ -900,6 +991,8 @@ def case_evaluation(st: CaseSetup, tr: CaseTraining, rf: CaseRefinement, lap) ->
         bump[nm], bdesc, traces[nm] = st.case.nominal(c, cfg)
     ver = {lmi_name: verify(st.seed, cfg, st.K0, st.design),
            ref_name: verify(st.seed, cfg, rf.K1, st.design)}
+    if cc is not None and cc.K is not None:
+        ver[cc.name] = verify(st.seed, cfg, cc.K, st.design)
     lap("bump_and_verify")
     _violations(held, per_sample, sd["constraints"], lmi_name)
     return CaseEvaluation(lmi_name, ref_name, ctrls, held, per_sample, bump, bdesc, traces, ver)
@@ -947,6 +1040,102 @@ def _refined_entry(st: CaseSetup, tr: CaseTraining, rf: CaseRefinement, ev: Case
     if "speed_kmh" in sd:  # the speed the gain is for (docs/results.md: lateral designs)
         entry["certified"] = {"vx": sd["speed_kmh"] / 3.6}
     return entry
+
+
+SOLVE_DETAIL_KEYS = ("objective_scale",)
+"""LMI certified-block keys that describe the synthesis solve, not what is proven: not
+copied into a refined_certified design's block."""
+
+CERTIFIED_TARGETS = {"000": 0.08, "002": 0.08}
+"""Seed id -> the held-out mean-RMS reduction [-] over the LMI design that its
+refined_certified design should reach (issue 19); other seeds report theirs."""
+
+
+def certified_block(lmi_certified: dict, cert, step) -> dict:
+    """A refined_certified design's ``certified`` block.
+
+    **Arguments:**
+
+    - `lmi_certified`: the LMI design's ``certified`` block (its keys, in its order).
+    - `cert`: the fixed-gain certificate at the certified gain (``bounds``,
+      ``peak_margins``, ``level_name``).
+    - `step`: the bisection's ``StepResult`` (``s``, ``s_fail``, ``evaluations``).
+
+    **Returns:**
+
+    The LMI block's keys with the fixed-gain certificate's values where it proves them
+    (``hinf_gamma`` or ``guaranteed_cost``, ``gamma2``, ``peak_bounds``,
+    ``disturbance_energy``, ``peak_margin``, ...) and the LMI's where they are the setting
+    it was asked at (``rho``, ``tau_bar``, ``vx``, ``Q``, ``R``, ...), then the
+    certificate's other (non-null) bounds and ``level_name``, ``lmi_level``, ``level_tolerance``,
+    ``step`` (s), ``step_rejected``, ``evaluations``, ``method``.
+    """
+    b = dict(cert.bounds)
+    out = {}
+    for k, v in lmi_certified.items():
+        if k == "peak_margin" and cert.peak_margins:
+            out[k] = dict(cert.peak_margins)
+        elif k in b:
+            out[k] = b[k]
+        elif k not in SOLVE_DETAIL_KEYS:
+            out[k] = v
+    # unset bounds (no effectiveness box, no minimum asked) are left out, not null: an
+    # "effectiveness" key would mark a fault design (records)
+    out.update((k, v) for k, v in b.items() if k not in out and v is not None)
+    out.update(level_name=cert.level_name, lmi_level=lmi_certified.get(cert.level_name),
+               level_tolerance=rc.CERTIFY_LEVEL_TOL, step=float(step.s),
+               step_rejected=step.s_fail, evaluations=int(step.evaluations),
+               method="fixed_gain_bisection")
+    return out
+
+
+def _certified_entry(st: CaseSetup, rf: CaseRefinement, ev: CaseEvaluation,
+                     cc: CaseCertification, lmi: dict) -> records.DesignRecord:
+    """The refined_certified design's record: gain ``K0 + s (K1 - K0)``, the fixed-gain
+    certificate's block (:func:`certified_block`), the case's verification."""
+    sd, ver = st.sd, ev.ver[cc.name]
+    solver = {"name": "fixed-gain LMIs of the seed's theorem, bisection on s "
+                      "(jaxsusp.synthesis.fixed_gain.largest_certified_step)",
+              "status": "certified", "seconds": cc.seconds, "iterations": cc.step.evaluations}
+    extra = {"measured_rows": list(sd["rows"]) if "rows" in sd else None,
+             "lmi_certificate_holds": ver["certified_gamma_holds"],
+             "certificate_max_lmi_eig": float(cc.cert.certificate.verify()),
+             "warm_start": ev.lmi_name, "segment_to": ev.ref_name,
+             "design_seconds": st.lmi_secs + rf.r.opt.seconds + cc.seconds}
+    return records.DesignRecord(
+        name=cc.name, structure=rf.policy.structure, gain=cc.K.tolist(), rule_gains=None,
+        certified=certified_block(lmi["certified"], cc.cert, cc.step), verified=ver,
+        measured=lmi.get("measured"), solver=solver, extra=extra,
+        key_order=("name", "structure", "gain", "measured_rows", "measured", "rule_gains",
+                   "certified", "verified", "lmi_certificate_holds"))
+
+
+def _certified_comparison(st: CaseSetup, ev: CaseEvaluation, cc: CaseCertification) -> dict:
+    """``comparison``'s refined_certified keys: ``refined_certified`` (``None`` when the
+    case has none) and ``refined_certified_reason`` (``None`` when it has one)."""
+    if cc.K is None:
+        return {"refined_certified": None, "refined_certified_reason": cc.reason}
+    o = _metric(st.sd)
+    held, lmi, key = ev.held, ev.lmi_name, f"rms_{o}_mean"
+    h = held[cc.name]
+    improvement = 1.0 - h[key] / held[lmi][key]
+    target = CERTIFIED_TARGETS.get(st.sd["seed_id"])
+    reverified = float(cc.cert.certificate.verify()) < 0.0
+    no_worse = h["fraction_violating_any"] <= held[lmi]["fraction_violating_any"]
+    return {"refined_certified": {
+        "name": cc.name, "step": float(cc.step.s), "step_rejected": cc.step.s_fail,
+        "evaluations": int(cc.step.evaluations), "level_name": cc.cert.level_name,
+        "certified_level": float(cc.cert.gamma),
+        "lmi_level": st.design.certified[cc.cert.level_name],
+        f"heldout_rms_{o}_reduction_vs_lmi": improvement,
+        "refined_reduction_vs_lmi": 1.0 - held[ev.ref_name][key] / held[lmi][key],
+        "violations_heldout": h["fraction_violating_any"],
+        "lmi_violations_heldout": held[lmi]["fraction_violating_any"],
+        "n_diverged": h["n_diverged"], "certificate_reverified": reverified,
+        "target_reduction": target,
+        "target_met": None if target is None else bool(improvement >= target and reverified
+                                                       and no_worse),
+        "certification_seconds": cc.seconds}, "refined_certified_reason": None}
 
 
 def _test_conditions(sd, plant_params: dict, tb: dict) -> tuple[dict, dict, dict]:
@@ -1053,7 +1242,7 @@ def _comparison(st: CaseSetup, rf: CaseRefinement, ev: CaseEvaluation) -> dict:
 
 
 def _case_results(st: CaseSetup, tr: CaseTraining, rf: CaseRefinement, ev: CaseEvaluation,
-                  fam: dict) -> dict:
+                  fam: dict, cc: CaseCertification | None = None) -> dict:
     """One case's results entry, shaped like a single experiment's (docs/results.md)."""
     sd = st.sd
     out = common.results_skeleton(st.seed, sd["paper"], quick=st.cfg.get("quick", False),
@@ -1061,14 +1250,19 @@ def _case_results(st: CaseSetup, tr: CaseTraining, rf: CaseRefinement, ev: CaseE
     out["seed_id"] = sd["seed_id"]
     out["plant"] = st.case.describe_plant(st.names, st.plant0)
     lmi = _lmi_entry(st, ev)
-    out["designs"] = records.design_entries([
-        records.passive_design(), lmi, _refined_entry(st, tr, rf, ev, lmi.get("measured"))])
+    designs = [records.passive_design(), lmi,
+               _refined_entry(st, tr, rf, ev, lmi.get("measured"))]
+    if cc is not None and cc.K is not None:  # appended: earlier entries keep their index
+        designs.append(_certified_entry(st, rf, ev, cc, lmi))
+    out["designs"] = records.design_entries(designs)
     out["scenarios"] = records.scenario_entries(
         _scenario_entries(st, tr, ev, out["plant"]["params"]))
     out["envelope"] = _envelope_entry(st, tr, out["scenarios"], rf.fallback)
     out["by_family"] = fam
     out["training"] = _training_entry(st, tr, rf)
     out["comparison"] = _comparison(st, rf, ev)
+    if cc is not None:
+        out["comparison"].update(_certified_comparison(st, ev, cc))
     return out
 
 
@@ -1083,8 +1277,10 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
     lap("batches")
     progress(1)
     rf = case_refinement(st, tr, lap)
+    cc = case_certification(st, rf)
+    lap("certify")
     progress(1)
-    ev = case_evaluation(st, tr, rf, lap)
+    ev = case_evaluation(st, tr, rf, lap, cc)
     progress(1)
     sd, cfg = st.sd, st.cfg
     pareto = _pareto(seed, cfg, policy_K0=st.K0, train=tr.train_for, val=tr.val, test=tr.test,
@@ -1094,7 +1290,7 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
                     tr.test)
     fam = by_family(seed, cfg, tr.test, ev.per_sample, ev.lmi_name, ev.ref_name)
     figs.append(_family_figure(sd, fam, out_dir))
-    out = _case_results(st, tr, rf, ev, fam)
+    out = _case_results(st, tr, rf, ev, fam, cc)
     if pareto:
         out["pareto"] = pareto
         figs.append(_pareto_figure(sd, pareto, ev.held, ev.lmi_name, out_dir))

@@ -105,6 +105,18 @@ def check_range(name: str, value, *, lo=None, hi=None, lo_open=True, hi_open=Fal
                              f"{op} {_num(float(hi))}, in {rng}{tail}")
 
 
+def check_int(name: str, v, lo: int, hi: int | None = None) -> int:
+    """``v`` as an int (a Python or numpy int, not a bool) in ``[lo, hi]`` (``hi=None``: no
+    upper bound); ``TypeError`` for another type, ``ValueError`` out of range, both naming
+    ``name`` and the range."""
+    rng = f"[{lo}, inf)" if hi is None else f"[{lo}, {hi}]"
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise TypeError(f"{name} must be an int in {rng}, got {type(v).__name__} {v!r}")
+    if v < lo or (hi is not None and v > hi):
+        raise ValueError(f"{name} = {v} is out of range; it must be an int in {rng}")
+    return int(v)
+
+
 def check_step(name: str, dt, *, hi=None, unit: str = "s") -> float:
     """A concrete positive finite scalar time step as a Python float.
 

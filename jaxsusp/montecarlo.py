@@ -7,7 +7,7 @@ Three small pieces, each with one job:
    :class:`Normal`, :class:`TruncatedNormal`, :class:`LatinHypercube` (one stratified
    marginal per name; several names together form a Latin-hypercube design, see
    :func:`latin_hypercube`), :class:`Grid` (deterministic, full product over all grid names)
-   and :class:`Constant` (``Fixed``, its old name, still works). Values are in the SI units
+   and :class:`Constant` (``Fixed``, its old name, still works with a ``DeprecationWarning``). Values are in the SI units
    of the parameter they feed (kg, N/m, N s/m, s for delays, m and m/s for road settings
    ...). Every name draws from its own key, ``fold_in(key, crc32(name))``, so adding or removing a parameter never changes the draws
    of the others; the same key always gives the same numbers.
@@ -73,7 +73,6 @@ Array = Any
 
 __all__ = [
     "Distribution", "Uniform", "Normal", "TruncatedNormal", "LatinHypercube", "Grid", "Constant",
-    "Fixed",
     "sample", "latin_hypercube", "grid_shape", "as_key", "sample_keys", "batch_sharding",
     "run", "Progress", "CheckpointMismatchError", "CheckpointWarning", "fingerprint",
     "fn_fingerprint", "summarize",
@@ -315,8 +314,9 @@ class Grid(Distribution):
 @dataclasses.dataclass(frozen=True)
 class Constant(Distribution):
     """The same ``value`` for every sample (may be ``inf``, e.g. ``u_max``; never NaN), in
-    the parameter's units. Called ``Fixed`` before (that name is a deprecated alias; it
-    clashed with :class:`jaxsusp.delays.Fixed`, a constant input delay)."""
+    the parameter's units. Called ``Fixed`` before (that name still resolves, with a
+    ``DeprecationWarning``; it clashed with :class:`jaxsusp.delays.Fixed`, a constant input
+    delay)."""
 
     value: float
 
@@ -324,11 +324,11 @@ class Constant(Distribution):
         """``ValueError`` naming parameter ``name`` (str) unless ``value`` is a real scalar
         that is not NaN (``inf`` is allowed)."""
         if np.ndim(self.value) != 0:
-            raise ValueError(f"parameter {name!r}: Fixed value must be a scalar, got shape "
+            raise ValueError(f"parameter {name!r}: Constant value must be a scalar, got shape "
                              f"{np.shape(self.value)}")
         if not isinstance(self.value, (bool, np.bool_)) and math.isnan(
-                _number(name, "Fixed value", self.value)):
-            raise ValueError(f"parameter {name!r}: Fixed value is NaN")
+                _number(name, "Constant value", self.value)):
+            raise ValueError(f"parameter {name!r}: Constant value is NaN")
 
     def draw(self, key, n, dtype):
         """``n`` copies of ``value``, shape ``(n,)`` (``key`` unused); integer and bool values
@@ -337,9 +337,17 @@ class Constant(Distribution):
         return jnp.full((n,), v, v.dtype if v.dtype.kind in "iub" else dtype)
 
 
-Fixed = Constant
-"""Deprecated alias of :class:`Constant` (the same class; the error messages still say
-"Fixed value"). Use ``Constant``: ``jaxsusp.delays.Fixed`` is a different thing."""
+def __getattr__(name):
+    # ``Fixed``, Constant's old name, clashed with ``jaxsusp.delays.Fixed`` (a constant input
+    # delay); it still resolves, with a DeprecationWarning, so old scripts keep working
+    if name == "Fixed":
+        import warnings
+
+        warnings.warn("jaxsusp.montecarlo.Fixed is deprecated: use montecarlo.Constant "
+                      "(jaxsusp.delays.Fixed is a delay, a different thing)",
+                      DeprecationWarning, stacklevel=2)
+        return Constant
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _as_distribution(name, d) -> Distribution:

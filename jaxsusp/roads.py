@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsusp._checks import as_key, check_range, check_step, is_concrete
+from jaxsusp._checks import as_key, check_int, check_range, check_step, is_concrete
 from jaxsusp.montecarlo import map_chunks
 
 G = 9.81  # m/s^2, standard gravity
@@ -936,15 +936,6 @@ def yaw_rate_reference(delta, vx, lf, lr, kus, mu=None):
 # training scenarios: sampled mixes of bumps and ISO roads (jaxsusp.tune.make_batch)
 
 
-def _check_count(name: str, v) -> int:
-    """A Python / numpy int (not a bool) >= 1 (a number of samples)."""
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
-        raise TypeError(f"{name} must be an int in [1, inf), got {type(v).__name__} {v!r}")
-    if v < 1:
-        raise ValueError(f"{name} = {v} is out of range; it must be an int in [1, inf)")
-    return int(v)
-
-
 def _range(name, v, unit=""):
     """``(lo, hi)`` of a positive value (``lo == hi``) or of a range ``(lo, hi)``, in ``unit``;
     ``ValueError`` naming ``name`` otherwise."""
@@ -1052,7 +1043,7 @@ def scenario_mix(key, n: int, *, dt: float, horizon: float, scenarios: Sequence,
     """
     if not scenarios:
         raise ValueError("scenarios must name at least one Bump or RandomRoad")
-    _check_count("n", n)
+    check_int("n", n, 1)
     for i, sc in enumerate(scenarios):
         if not isinstance(sc, (BumpScenario, RandomRoadScenario)):
             raise TypeError(f"scenario {i}: expected Bump or RandomRoad, got {sc!r}")

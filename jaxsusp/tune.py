@@ -48,7 +48,7 @@ from jaxsusp import controllers as ctl
 from jaxsusp import delays as _delays
 from jaxsusp import montecarlo as mc
 from jaxsusp import presets, roads
-from jaxsusp._checks import check_range, check_step, is_concrete
+from jaxsusp._checks import check_int, check_range, check_step, is_concrete
 from jaxsusp.discretize import DiscretePlant, discretize
 from jaxsusp.simulate import simulate
 
@@ -69,16 +69,6 @@ __all__ = [
 
 # --------------------------------------------------------------------------------------
 # plant sources (a preset name or a constructor)
-
-
-def _check_int(name: str, v, lo: int, hi: int | None = None) -> int:
-    """A Python / numpy int (not a bool) in ``[lo, hi]``."""
-    rng = f"[{lo}, {hi if hi is not None else 'inf'})" if hi is None else f"[{lo}, {hi}]"
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
-        raise TypeError(f"{name} must be an int in {rng}, got {type(v).__name__} {v!r}")
-    if v < lo or (hi is not None and v > hi):
-        raise ValueError(f"{name} = {v} is out of range; it must be an int in {rng}")
-    return int(v)
 
 
 def _check_preset(preset) -> "presets.Preset":
@@ -270,7 +260,7 @@ def make_batch(key, preset, spec: Mapping[str, Any], n: int, *, dt: float,
     """
     src = _plant_source(preset)
     pre = src.preset
-    _check_int("n", n, 1)
+    check_int("n", n, 1)
     dt = check_step("dt", dt)
     roads.time_grid(dt, horizon)
     if not scenarios:
@@ -401,7 +391,7 @@ def state_feedback_policy(K0) -> Policy:
 def output_feedback_policy(K0, rows: Sequence[int], n_states: int) -> Policy:
     """``u = K x[rows]``; ``K0`` ``(m, len(rows))``."""
     K0 = jnp.asarray(K0, dtype=float)
-    n_states = _check_int("n_states", n_states, 1)
+    n_states = check_int("n_states", n_states, 1)
     rows = tuple(rows)
     ctl.OutputFeedback(K0, rows)  # rank, finiteness, rows >= 0 and width
     if K0.ndim != 2:
@@ -659,7 +649,7 @@ class AugmentedLagrangian:
     mu_max: float = 1e4
 
     def __post_init__(self):
-        _check_int("inner_steps", self.inner_steps, 1)
+        check_int("inner_steps", self.inner_steps, 1)
         check_range("mu0", self.mu0, lo=0.0)
         check_range("mu_growth", self.mu_growth, lo=1.0, lo_open=False)
         check_range("mu_max", self.mu_max, lo=float(self.mu0), lo_open=False, why="at least mu0")
@@ -679,8 +669,8 @@ class EarlyStopping:
     min_delta: float = 1e-4
 
     def __post_init__(self):
-        _check_int("val_every", self.val_every, 1)
-        _check_int("patience", self.patience, 1)
+        check_int("val_every", self.val_every, 1)
+        check_int("patience", self.patience, 1)
         check_range("min_delta", self.min_delta, lo=0.0, lo_open=False, hi=1.0, hi_open=True)
 
 
@@ -789,7 +779,7 @@ def minimize(fn: Callable, params0, *, lr: float | Callable = 0.02, steps: int =
     if not callable(lr):
         check_range("lr", lr, lo=0.0, hi=10.0, unit="-",
                     why="relative to the per-leaf scale |p0| + rel_floor max|p0|")
-    _check_int("steps", steps, 1)
+    check_int("steps", steps, 1)
     al = _config(AugmentedLagrangian, augmented_lagrangian, "augmented_lagrangian",
                  dict(inner_steps=inner_steps, mu0=mu0, mu_growth=mu_growth, mu_max=mu_max))
     es = _config(EarlyStopping, early_stopping, "early_stopping",

@@ -24,9 +24,9 @@ from jaxsusp import montecarlo as mc
     ({"mu": mc.TruncatedNormal(40.0, 1.0, None, 45.0)}, r"'mu'.*lo must be a real number.*None"),
     ({"tau": mc.LatinHypercube(0.02, 0.02)}, r"'tau'.*LatinHypercube needs lo < hi"),
     ({"cls": mc.Grid([True, False])}, r"'cls'.*Grid values must be finite numbers"),
-    ({"h": mc.Fixed(None)}, r"'h'.*Fixed value must be a real number.*None"),
-    ({"h": mc.Fixed("0.05")}, r"'h'.*Fixed value must be a real number.*'0.05'"),
-    ({"h": mc.Fixed([0.05, 0.06])}, r"'h'.*Fixed value must be a scalar.*\(2,\)"),
+    ({"h": mc.Constant(None)}, r"'h'.*Constant value must be a real number.*None"),
+    ({"h": mc.Constant("0.05")}, r"'h'.*Constant value must be a real number.*'0.05'"),
+    ({"h": mc.Constant([0.05, 0.06])}, r"'h'.*Constant value must be a scalar.*\(2,\)"),
 ])
 def test_invalid_distribution_parameters(spec, match):
     with pytest.raises(ValueError, match=match):

@@ -68,7 +68,7 @@ def test_determinism_and_independent_names():
     a = mc.sample(jax.random.key(7), spec, 50)
     b = mc.sample(7, spec, 50)                     # int seed == typed key
     c = mc.sample(jax.random.PRNGKey(7), spec, 50)  # legacy key == typed key
-    more = mc.sample(7, {"cs": mc.Uniform(900.0, 1100.0), **spec, "h": mc.Fixed(0.05)}, 50)
+    more = mc.sample(7, {"cs": mc.Uniform(900.0, 1100.0), **spec, "h": mc.Constant(0.05)}, 50)
     fewer = mc.sample(7, {"tau": spec["tau"]}, 50)
     for k in spec:
         np.testing.assert_array_equal(a[k], b[k])
@@ -78,7 +78,7 @@ def test_determinism_and_independent_names():
     other = mc.sample(8, spec, 50)
     assert not np.array_equal(a["ms"], other["ms"])
     np.testing.assert_array_equal(more["h"], np.full(50, 0.05))
-    # a number is shorthand for Fixed
+    # a number is shorthand for Constant
     np.testing.assert_array_equal(mc.sample(0, {"x": 2.5}, 3)["x"], [2.5, 2.5, 2.5])
 
 
@@ -109,7 +109,7 @@ def test_grid_product_blocks_and_random_draws_unchanged():
     ({"tau": mc.LatinHypercube(0.02, 0.0)}, "'tau'.*lo < hi"),
     ({"cls": mc.Grid([])}, "'cls'.*at least one"),
     ({"v": mc.Grid([1.0, float("nan")])}, "'v'.*finite"),
-    ({"h": mc.Fixed(float("nan"))}, "'h'.*NaN"),
+    ({"h": mc.Constant(float("nan"))}, "'h'.*NaN"),
 ])
 def test_invalid_distributions_name_the_parameter(spec, match):
     with pytest.raises(ValueError, match=match):

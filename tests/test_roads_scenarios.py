@@ -54,9 +54,12 @@ def test_scenario_mix_with_the_plants_wheelbase_lags_the_rear():
 
 
 def test_constant_is_the_old_fixed():
-    assert mc.Fixed is mc.Constant
-    a = mc.sample(3, {"h": mc.Constant(0.05), "u": mc.Uniform(0.0, 1.0)}, 5)
-    b = mc.sample(3, {"h": mc.Fixed(0.05), "u": mc.Uniform(0.0, 1.0)}, 5)
+    with pytest.warns(DeprecationWarning, match="Constant"):
+        assert mc.Fixed is mc.Constant
+    assert "Fixed" not in mc.__all__
+    # a number is shorthand for Constant: the same draws of every other parameter
+    a = mc.sample(3, {"h": 0.05, "u": mc.Uniform(0.0, 1.0)}, 5)
+    b = mc.sample(3, {"h": mc.Constant(0.05), "u": mc.Uniform(0.0, 1.0)}, 5)
     for k in a:
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
     np.testing.assert_array_equal(np.asarray(a["h"]), np.full(5, 0.05))
