@@ -1,6 +1,6 @@
 """Simulator benchmark: jaxsusp vs a NumPy loop vs per-sample scipy, side by side in one run.
 
-The workload (issue 3): the half car with per-sample matrices (sprung mass sampled in
+The workload: the half car with per-sample matrices (sprung mass sampled in
 ``[454.5, 555.5]`` kg), a 20 ms input delay, actuator saturation at 1500 N and a class-B ISO
 road at 12.5 m/s (rear wheel lagged by (a + b)/v), 10 s at 1 kHz, online metrics only.
 Every implementation runs the same sampled-data loop (exact ZOH per sample): jaxsusp's

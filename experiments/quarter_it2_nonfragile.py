@@ -471,7 +471,7 @@ def rig_study(cfg, key) -> tuple[list, dict, dict]:
 
 
 def _our_findings(res, ours, provenance, w, cfg) -> dict:
-    """Targets of issue 6 for our designs: bump reduction per case, constraint peaks over every
+    """Targets for our designs: bump reduction per case, constraint peaks over every
     sampled plant and delay draw, mean-square radii, certified gamma and road energy."""
     if not ours:
         return {"source": provenance["source"]}

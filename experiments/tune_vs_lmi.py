@@ -1,4 +1,4 @@
-"""Gradient refinement of the LMI designs (issue 9) and a held-out comparison.
+"""Gradient refinement of the LMI designs and a held-out comparison.
 
 For each seed with an LMI state-feedback design (``cfg["seeds"]``, experiment ids), read
 from the seed module's ``REFINEMENT_CASE`` (:mod:`jaxsusp.experiments.refinement_case`;
@@ -1048,7 +1048,7 @@ copied into a refined_certified design's block."""
 
 CERTIFIED_TARGETS = {"000": 0.08, "002": 0.08}
 """Seed id -> the held-out mean-RMS reduction [-] over the LMI design that its
-refined_certified design should reach (issue 19); other seeds report theirs."""
+refined_certified design should reach; other seeds report theirs."""
 
 
 def certified_block(lmi_certified: dict, cert, step) -> dict:

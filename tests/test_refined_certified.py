@@ -1,4 +1,4 @@
-"""refined_certified_<lmi> in tune_vs_lmi (issue 19): the refined gain pulled back along the
+"""refined_certified_<lmi> in tune_vs_lmi: the refined gain pulled back along the
 segment from the LMI gain until the fixed-gain certificate of the LMI's own theorem accepts
 it, at the LMI's own level and peak bounds (jaxsusp.synthesis.fixed_gain).
 
