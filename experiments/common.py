@@ -262,18 +262,30 @@ def _stage_args(stage: Stage, available: dict[str, Any]) -> dict[str, Any]:
     return {p: available[p] for p in params if p in available}
 
 
-def _checkpoint_key(cfg: dict, fn: Callable) -> str:
-    """A checkpoint is reused only for the same settings, package versions and the same
-    source file of the stage: any edit to the experiment invalidates it."""
+def _code_digest() -> bytes:
+    """SHA-256 of every source file of the installed ``jaxsusp`` (library, synthesis and
+    experiments): a checkpoint written by other code is never reused, also in an editable
+    install whose version number does not change when the code does."""
+    import hashlib
+    import importlib
+
+    h = hashlib.sha256()
+    for mod in ("jaxsusp", "jaxsusp.synthesis", "jaxsusp.experiments"):
+        for d in importlib.import_module(mod).__path__:
+            for f in sorted(Path(d).glob("*.py")) + sorted(Path(d).glob("_kernels/*.cc")):
+                h.update(f.name.encode())
+                h.update(f.read_bytes())
+    return h.digest()
+
+
+def _checkpoint_key(cfg: dict, code: bytes) -> str:
+    """A checkpoint is reused only for the same settings, package versions and source code
+    (``code``: :func:`_code_digest`)."""
     import hashlib
 
-    try:
-        src = Path(inspect.getsourcefile(fn)).read_bytes()
-    except (TypeError, OSError):
-        src = b""
     h = hashlib.sha256(json.dumps(to_jsonable(cfg), sort_keys=True, default=str).encode())
     h.update(json.dumps(versions(), sort_keys=True).encode())
-    h.update(src)
+    h.update(code)
     return h.hexdigest()
 
 
@@ -284,9 +296,10 @@ def run_stages(stages: list[Stage], cfg: dict, out_dir: str | Path | None, *,
 
     Each stage's output is pickled to ``out_dir/.stages/<name>.pkl`` (atomically) when it
     ends. With ``resume=True`` a stage whose checkpoint was written for the same settings,
-    versions and experiment source is loaded instead of run (its progress steps are still
-    reported), so an interrupted run restarts at the first unfinished stage. An output that
-    cannot be pickled (a closure) is simply not checkpointed: that stage runs again.
+    versions and package source (library, synthesis and experiments: any edit invalidates
+    every checkpoint) is loaded instead of run (its progress steps are still reported), so
+    an interrupted run restarts at the first unfinished stage. An output that cannot be
+    pickled (a closure) is simply not checkpointed: that stage runs again.
     ``timings_s`` holds every timed stage's wall time and ``"total"``.
     """
     import pickle
@@ -298,11 +311,12 @@ def run_stages(stages: list[Stage], cfg: dict, out_dir: str | Path | None, *,
     outputs: dict[str, Any] = {}
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
+    code = _code_digest() if ck_dir is not None else b""
     for stage in stages:
         if stage.name in available:
             raise ValueError(f"stage name {stage.name!r} is used twice or shadows "
                              f"{sorted(available)}")
-        key = _checkpoint_key(cfg, stage.fn) if ck_dir is not None else None
+        key = None if ck_dir is None else _checkpoint_key(cfg, code)
         path = None if ck_dir is None else ck_dir / f"{stage.name}.pkl"
         loaded = False
         if resume and path is not None and path.exists():

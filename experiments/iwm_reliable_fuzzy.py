@@ -1359,13 +1359,8 @@ def _refinement_certify(K, design):
     peak bounds [SI] on every peak output; ``K`` ``(1, 4)`` [SI]."""
     from jaxsusp import presets as _presets
     from jaxsusp.experiments import refinement_case as _rc
-    from jaxsusp.synthesis import fixed_gain as _fg
 
-    c = design.certified
-    return _fg.hinf_fixed_gain(_presets.build("iwm_shao2016"), K,
-                               gamma=_rc.certify_level(c["hinf_gamma"]), rho=c["rho"],
-                               peak_outputs=list(c["peak_bounds"]),
-                               peak_bounds=c["peak_bounds"])
+    return _rc.hinf_certificate(_presets.build("iwm_shao2016"), K, design.certified)
 
 
 def _refinement_case():

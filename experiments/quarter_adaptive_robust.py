@@ -1447,14 +1447,10 @@ def _refinement_certify(K, design):
     ``1 +`` :data:`~jaxsusp.experiments.refinement_case.CERTIFY_LEVEL_TOL`), its ``rho`` and
     peak bounds [SI] on ``defl``, ``tyre_load``, ``force``; ``K`` ``(1, 4)`` [SI]."""
     from jaxsusp.experiments import refinement_case as _rc
-    from jaxsusp.synthesis import fixed_gain as _fg
 
-    c = design.certified
     box = REFINEMENT_CASE.data["box"]
     corners = [_refinement_plant(*p) for p in _refinement_box_corners(box)]
-    return _fg.hinf_fixed_gain(corners, K, gamma=_rc.certify_level(c["hinf_gamma"]),
-                               rho=c["rho"], peak_outputs=list(c["peak_bounds"]),
-                               peak_bounds=c["peak_bounds"])
+    return _rc.hinf_certificate(corners, K, design.certified)
 
 
 def _refinement_case():

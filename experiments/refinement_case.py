@@ -321,6 +321,18 @@ def certify_level(level: float) -> float:
     return float(level) * (1.0 + CERTIFY_LEVEL_TOL)
 
 
+def hinf_certificate(plants, K, certified: dict):
+    """The fixed-gain H-inf certificate (:func:`jaxsusp.synthesis.fixed_gain.hinf_fixed_gain`)
+    of gain ``K`` ``(m, n)`` [SI] over ``plants`` (one plant or the vertex list) at an LMI
+    design's own guarantee: its ``certified`` block's ``hinf_gamma`` (times
+    :func:`certify_level`'s tolerance), ``rho`` and ``peak_bounds``."""
+    from jaxsusp.synthesis import fixed_gain
+
+    return fixed_gain.hinf_fixed_gain(
+        plants, K, gamma=certify_level(certified["hinf_gamma"]), rho=certified["rho"],
+        peak_outputs=list(certified["peak_bounds"]), peak_bounds=certified["peak_bounds"])
+
+
 def refuse(cert, reason: str):
     """``cert`` (a :class:`jaxsusp.synthesis.fixed_gain.FixedGainCertificate`) marked not
     certified with ``reason``: a bound beyond the LMI design's own (``gamma2``) fails the
