@@ -943,9 +943,15 @@ def _refinement_verify(cfg, K, design) -> dict:
     spectral radius at the fixed delays phi_l, phi_u, the mean-square radius under the
     Bernoulli process (exact second moment,
     :func:`jaxsusp.synthesis.nonfragile.ms_spectral_radius`), the continuous delay margin [s]
-    and the delay-free H-inf norm body_acc <- road velocity. The LMI certificate (Theorem 3
-    at the stored point) belongs to the LMI gain; a refined gain would need the same LMIs
-    re-solved with the gain fixed (~10 min): not re-checked."""
+    and the delay-free H-inf norm body_acc <- road velocity.
+
+    ``certified_gamma_holds``: ``True`` for the LMI gain (Theorem 3 re-verified at the stored
+    point); for another gain the cheap part of the fixed-gain certificate
+    (:func:`_refinement_certify` without a solve): ``True`` when the design's point verifies
+    Theorem 2's blocks with this gain fixed at the design's gamma, ``False`` when a necessary
+    condition fails (the loop at the constant delay phi_l unstable, or its H-inf norm above
+    that gamma, at a vertex or gain factor), else ``None`` (undecided without the ~10 min
+    solve, which is not run here)."""
     import math as _math
 
     import numpy as _np
@@ -967,12 +973,22 @@ def _refinement_verify(cfg, K, design) -> dict:
     out["hinf_norm"] = float(_an.hinf_norm(Acl, Bcl, Ccl, Dcl)) if stable else _math.inf
     is_lmi = _np.array_equal(_np.asarray(design.gain, float), K)
     out["certified_gamma"] = float(design.certified["hinf_gamma"])
-    out["certified_gamma_holds"] = True if is_lmi else None
+    if is_lmi:
+        holds, how = True, "every Theorem-3 LMI block re-verified at the stored point."
+    else:
+        c = _refinement_certify(K, design, solve=False)
+        holds = True if c.certified else (False if c.bounds.get("refused_by") == "screen"
+                                          else None)
+        how = {True: "Theorem 2's blocks with this gain fixed verified at the design's point "
+                     "(no solve).",
+               False: f"refused: {c.reason}.",
+               None: "not decided without a solve (the design's point does not verify for "
+                     "this gain; the fixed-gain solve is ~10 min and not run here); null, "
+                     "not false."}[holds]
+    out["certified_gamma_holds"] = holds
     out["note"] = ("nominal ms = 320 kg, mu = 40 kg; ms_radius_* under the Bernoulli delay "
-                   "(beta as named, phi_l = 35 ms, phi_u = 95 ms); hinf_norm delay-free. " +
-                   ("Certificate: every Theorem-3 LMI block re-verified at the stored point."
-                    if is_lmi else "Certificate not re-checked for this gain (the Theorem-3 "
-                    "LMIs with the gain fixed are a ~10 min solve); null, not false."))
+                   "(beta as named, phi_l = 35 ms, phi_u = 95 ms); hinf_norm delay-free. "
+                   "Certificate: " + how)
     return out
 
 
@@ -1049,6 +1065,39 @@ def _refinement_bump_under_delay(cfg, ctrls) -> list[dict]:
              "u_max": None, "actuator_effectiveness": 1.0, "metrics": mets}]
 
 
+REFINEMENT_CERTIFY_SOLVE = False
+"""Whether seed 001's ``certify`` hook solves Theorem 2 with the gain fixed when the LMI
+design's own point does not verify for the gain. One such solve of the full problem (4
+vertex plants x 1 common gain x 4 delay corners x 2 gain factors = 32 blocks of 47 x 47,
+plus 14 small ones; 387 variables) took 9-10 min of Clarabel on 2 shared cores (15-16 iterations of
+~35 s) and ended in a NumericalError, for the LMI's own gain at its own level (with ``g``
+free too) and for 1.3 times it, although the design's point is feasible (its largest block
+eigenvalue is -7.5e-6 against a strictness margin of 1e-6: a thin set). Off: a gain is
+certified when the design's point verifies for it (the blocks are affine in the gain there:
+a neighbourhood of the LMI gain, about 1 s per gain with the screen), refused otherwise."""
+
+
+def _refinement_certify(K, design, *, solve=None):
+    """Theorem 2 with the output-feedback gain ``K`` ``(1, 3)`` [SI: N/m, N s/m, N s/m on
+    y = [defl, body_vel, wheel_vel]] fixed
+    (:func:`jaxsusp.synthesis.fixed_gain.nonfragile_fixed_gain_for`) at the design's
+    ``hinf_gamma`` (times ``1 +``
+    :data:`~jaxsusp.experiments.refinement_case.CERTIFY_LEVEL_TOL`), with all its settings
+    (``rho``, ``HE`` = 0.4 gain-factor vertices, the Bernoulli delay beta = 0.8 on
+    35 / 95 ms, the force margin, ``eps``, scaling, ``tau``) over the four (ms, mu) vertices
+    of the case's sampling ranges [kg]. The design's verified point is tried first; a solve
+    follows when it fails only if `solve` (default :data:`REFINEMENT_CERTIFY_SOLVE`)."""
+    from jaxsusp.experiments import refinement_case as _rc
+    from jaxsusp.synthesis import fixed_gain as _fg
+    from jaxsusp.synthesis import nonfragile as _nf
+
+    smp = REFINEMENT_CASE.data["sampling"]
+    rules = _nf.vertex_plants(tuple(smp["ms"]), tuple(smp["mu"]))
+    return _fg.nonfragile_fixed_gain_for(
+        design, K, gamma=_rc.certify_level(design.certified["hinf_gamma"]), rules=rules,
+        solve_lmi=REFINEMENT_CERTIFY_SOLVE if solve is None else bool(solve))
+
+
 def _refinement_case():
     from jaxsusp.experiments.refinement_case import RefinementCase
 
@@ -1076,10 +1125,7 @@ def _refinement_case():
               "paper_bump": "quarter_it2_nonfragile"},
         lmi_design=_refinement_lmi_design, verify=_refinement_verify,
         make_batch=_refinement_batch, describe_batch=_refinement_describe_batch,
-        extra_scenarios=_refinement_bump_under_delay,
-        certify_missing="no fixed-gain certificate for this seed yet: Theorem 3 with the "
-                        "output-feedback gain fixed is not implemented "
-                        "(jaxsusp.synthesis.fixed_gain covers seeds 000, 002, 003, 004)")
+        extra_scenarios=_refinement_bump_under_delay, certify=_refinement_certify)
 
 
 REFINEMENT_CASE = _refinement_case()

@@ -333,6 +333,25 @@ def hinf_certificate(plants, K, certified: dict):
         peak_outputs=list(certified["peak_bounds"]), peak_bounds=certified["peak_bounds"])
 
 
+RELAXED_LEVELS = ("hinf_gamma", "gamma2", "guaranteed_cost")
+"""The certified-block keys that :func:`relaxed_design` raises: the levels a case's
+``certify`` hook reads (H-inf gamma, seed 000's peak level ``gamma2``, the guaranteed
+cost); every other key (``rho``, peak bounds, ranges) is a setting kept as it is."""
+
+
+def relaxed_design(design, relax: float):
+    """A copy of the LMI ``design`` whose certified levels (:data:`RELAXED_LEVELS`) are
+    ``(1 + relax)`` times its own, so that a case's ``certify(K, relaxed)`` poses the same
+    theorem at a stated, looser level (``relax`` in ``(0, 1]``, relative). With ``rho``
+    kept, an H-inf design's peak bounds then hold for the smaller disturbance energy
+    ``rho / gamma^2`` that the certificate reports."""
+    if isinstance(relax, bool) or not (isinstance(relax, (int, float)) and 0 < relax <= 1):
+        raise ValueError(f"relax (relative level increase) must be in (0, 1], got {relax!r}")
+    c = {k: (v * (1.0 + relax) if k in RELAXED_LEVELS and v is not None else v)
+         for k, v in design.certified.items()}
+    return dataclasses.replace(design, certified=c)
+
+
 def refuse(cert, reason: str):
     """``cert`` (a :class:`jaxsusp.synthesis.fixed_gain.FixedGainCertificate`) marked not
     certified with ``reason``: a bound beyond the LMI design's own (``gamma2``) fails the

@@ -30,8 +30,9 @@ the modules are :data:`CASE_MODULES`):
    the largest step ``s`` along ``K_lmi + s (K_refined - K_lmi)`` that the case's
    fixed-gain certificate (:mod:`jaxsusp.synthesis.fixed_gain`) accepts at the LMI's own
    level, peak bounds, uncertainty and delay range, found by bisection; evaluated like the
-   other designs and appended last to ``designs`` (seed 001 has no fixed-gain certificate:
-   ``comparison.refined_certified`` is null with the reason).
+   other designs and appended last to ``designs``; then the trade curve
+   (:func:`case_tradeoff`, ``comparison.certified_tradeoff``): the same bisection at stated
+   levels ``(1 + r)`` times the LMI's, ``r`` in ``certify.relax``.
 
 Each case declares its operating envelope (:func:`envelope`): the sampled ranges plus the
 paper's disturbance up to the envelope's largest height. Its worst cases join the training
@@ -139,7 +140,10 @@ def default_config(quick: bool) -> dict:
         # quick seeds; a seed without a fixed-gain certificate reports why), the bisection's
         # tolerance on the step s and its halvings
         "certify": {"seeds": list(QUICK_SEEDS) if quick else list(SEEDS), "tol": 1e-3,
-                    "max_iter": 20},
+                    "max_iter": 20,
+                    # the trade curve (case_tradeoff): the same bisection at stated levels
+                    # (1 + relax) times the LMI's
+                    "relax": [0.05, 0.1] if quick else [0.01, 0.02, 0.05, 0.1, 0.2]},
     }
 
 
@@ -155,12 +159,27 @@ def _certify_seeds(v):
     return [] if v in ([], "", None) else resolve_seeds(v)
 
 
+def _relax_levels(v):
+    """Relative level increases of the trade curve: a list of numbers in ``(0, 1]``,
+    increasing; empty for none."""
+    if v in ([], "", None):
+        return []
+    vals = list(v) if isinstance(v, (list, tuple)) else [v]
+    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x <= 1
+               for x in vals) or sorted(set(vals)) != vals:
+        raise ValueError(f"certify.relax must be increasing numbers in (0, 1] (relative "
+                         f"level increase), got {v!r}")
+    return [float(x) for x in vals]
+
+
 CONFIG_SPEC = {
     "seeds": config.S(what=f"seed experiment names or ids, from {sorted(SEEDS)}", check=_seeds),
     "certify.seeds": config.S(what="seeds whose refined gain is certified (names or ids; "
                                    "[] for none)", check=_certify_seeds),
     "certify.tol": config.S("(0, 1)", "", "bisection tolerance on the step s"),
     "certify.max_iter": config.S("[1, 60]", "", "bisection halvings"),
+    "certify.relax": config.S(what="relative level increases of the certified trade curve "
+                                   "(increasing, in (0, 1]; [] for none)", check=_relax_levels),
     "sensitivity.seed": config.S(what="seed experiment", choices=tuple(SEEDS)),
     "design.halfcar_gamma": config.S("(0, 1e6]", "", "H-infinity level"),
     "opt.lr": config.S("(0, 10]", "", "learning rate"),  # BY_NAME's lr is an axle distance
@@ -958,6 +977,71 @@ def case_certification(st: CaseSetup, rf: CaseRefinement) -> CaseCertification:
                              time.perf_counter() - t0)
 
 
+def case_tradeoff(st: CaseSetup, rf: CaseRefinement, tr: CaseTraining) -> list[dict]:
+    """What the certificate costs: :func:`certify_refined` at stated levels above the
+    LMI's, one point per ``certify.relax`` entry ``r``.
+
+    Each point poses the case's fixed-gain certificate on a copy of the LMI design whose
+    levels (:data:`jaxsusp.experiments.refinement_case.RELAXED_LEVELS`: ``hinf_gamma``,
+    seed 000's ``gamma2``, ``guaranteed_cost``) are ``(1 + r)`` times the LMI's, every other
+    setting (``rho``, peak bounds, uncertainty set, delay range) unchanged, bisects the same
+    segment ``K0 + s (K1 - K0)`` and evaluates the certified gain on the held-out batch.
+    Returns one dict per point: ``relax``, ``level_name``, ``certified_level`` (the
+    certificate's), ``stated_level``, ``step``, ``step_rejected``, ``gain`` ``(m, n_y)``
+    [SI], ``certified`` (the fixed-gain certificate's bounds, incl. the disturbance energy
+    its peak bounds cover), ``certificate_reverified``, the held-out statistics and the wall
+    time [s] (a point whose LMI gain is refused has ``step`` ``None`` and the ``reason``);
+    empty when the case has no certificate, is not certified in this run or
+    ``certify.relax`` is empty.
+    """
+    from jaxsusp.experiments import refinement_case as rcase
+    from jaxsusp.synthesis import fixed_gain as fg
+
+    cc = st.cfg.get("certify", {})
+    relax = _relax_levels(cc.get("relax", []))
+    if st.case.certify is None or st.seed not in _certify_seeds(cc.get("seeds", [])):
+        return []
+    o = _metric(st.sd)
+    out = []
+    for r in relax:
+        t0 = time.perf_counter()
+        design = rcase.relaxed_design(st.design, r)
+        try:
+            step = certify_refined(st.case.certify, design, st.K0, rf.K1,
+                                   tol=cc.get("tol", 1e-3), max_iter=cc.get("max_iter", 20))
+        except fg.BaselineNotCertifiedError as e:  # the LMI gain refused at a looser level
+            out.append({"relax": r, "step": None, "reason": str(e),
+                        "certification_seconds": time.perf_counter() - t0})
+            continue
+        secs = time.perf_counter() - t0
+        cert = step.result
+        held, _ = _test_metrics(st.case.controller(step.gain), tr.test, st.names,
+                                st.sd["constraints"], st.cfg, o)
+        out.append({"relax": r, "level_name": cert.level_name,
+                    "stated_level": design.certified[cert.level_name],
+                    "certified_level": float(cert.gamma), "step": float(step.s),
+                    "step_rejected": step.s_fail, "evaluations": int(step.evaluations),
+                    "gain": np.asarray(step.gain, float).tolist(),
+                    "certified": {k: v for k, v in cert.bounds.items() if v is not None},
+                    "certificate_reverified": float(cert.certificate.verify()) < 0.0,
+                    "heldout": held, "certification_seconds": secs})
+    return out
+
+
+def _tradeoff_rows(points: list[dict], held: dict, lmi_name: str, metric: str) -> list[dict]:
+    """``comparison.certified_tradeoff``: each point with its held-out mean-RMS reduction
+    and violations next to the LMI's."""
+    key = f"rms_{metric}_mean"
+    base = held[lmi_name]
+    return [p if "heldout" not in p else
+            {**{k: v for k, v in p.items() if k != "heldout"},
+             f"heldout_rms_{metric}_mean": p["heldout"][key],
+             f"heldout_rms_{metric}_reduction_vs_lmi": 1.0 - p["heldout"][key] / base[key],
+             "violations_heldout": p["heldout"]["fraction_violating_any"],
+             "lmi_violations_heldout": base["fraction_violating_any"],
+             "n_diverged": p["heldout"]["n_diverged"]} for p in points]
+
+
 def _violations(held, per_sample, constraints, lmi_name) -> None:
     """Add to each design's held-out statistics the violations the refinement introduced:
     the fraction of the samples on which the LMI gain meets every bound that this design
@@ -1279,6 +1363,8 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
     rf = case_refinement(st, tr, lap)
     cc = case_certification(st, rf)
     lap("certify")
+    trade = case_tradeoff(st, rf, tr)
+    lap("certify_tradeoff")
     progress(1)
     ev = case_evaluation(st, tr, rf, lap, cc)
     progress(1)
@@ -1291,6 +1377,9 @@ def run_case(seed: str, cfg: dict, out_dir, progress) -> dict:
     fam = by_family(seed, cfg, tr.test, ev.per_sample, ev.lmi_name, ev.ref_name)
     figs.append(_family_figure(sd, fam, out_dir))
     out = _case_results(st, tr, rf, ev, fam, cc)
+    if cc.K is not None:
+        out["comparison"]["certified_tradeoff"] = _tradeoff_rows(trade, ev.held, ev.lmi_name,
+                                                                 _metric(sd))
     if pareto:
         out["pareto"] = pareto
         figs.append(_pareto_figure(sd, pareto, ev.held, ev.lmi_name, out_dir))

@@ -92,7 +92,7 @@ def delayed_loop_matrix(Phi, Gamma_u, K, *, input_delay=0.0, effectiveness=None,
         ops["Gamma_d"] = np.broadcast_to(np.asarray(Gamma_d, float), (B, n, n))
         ops["d_st"] = _steps("state_delay", 0.0 if state_delay is None else state_delay, B)
         Ls = _reach(ops["d_st"])
-    return np.asarray(_loop_matrix(ops, n, m, L, Ls))
+    return _loop_matrix(ops, n, m, L, Ls, np)
 
 
 def _steps(name, delay, B) -> np.ndarray:
@@ -254,45 +254,47 @@ def gelfand_radius(F, squarings: int = SQUARINGS) -> jax.Array:
     return jnp.where(finite, rad, jnp.inf)
 
 
-def _one_hot_taps(d, L):
+def _one_hot_taps(d, L, xp=jnp):
     """Read weights ``(B, L + 1)`` of (fractional) offsets ``d`` ``(B,)`` in steps."""
-    d0 = jnp.floor(d + 1e-9)
-    f = jnp.clip(d - d0, 0.0, 1.0)
-    f = jnp.where(f < 1e-9, 0.0, f)
-    i = d0.astype(jnp.int32)
-    return (1.0 - f)[:, None] * jax.nn.one_hot(i, L + 1) + f[:, None] * jax.nn.one_hot(
-        i + 1, L + 1)
+    d0 = xp.floor(d + 1e-9)
+    f = xp.clip(d - d0, 0.0, 1.0)
+    f = xp.where(f < 1e-9, 0.0, f)
+    i = d0.astype(xp.int32)
+    eye = xp.eye(L + 2, dtype=f.dtype)[:, :L + 1]  # row L + 1 is zero: i + 1 past the end
+    return (1.0 - f)[:, None] * eye[i] + f[:, None] * eye[xp.minimum(i + 1, L + 1)]
 
 
-def _loop_matrix(ops, n, m, L, Ls):
-    """The matrix of :func:`delayed_loop_matrix` in ``jax.numpy`` (concrete or traced
-    operands) with static history lengths ``L`` (commands) and ``Ls`` (states)."""
+def _loop_matrix(ops, n, m, L, Ls, xp=jnp):
+    """The matrix of :func:`delayed_loop_matrix` with static history lengths ``L``
+    (commands) and ``Ls`` (states), in ``xp``: ``jax.numpy`` for traced operands, NumPy for
+    concrete ones (one builder; NumPy because ~100 eager JAX ops per matrix cost more than
+    the eigenvalues)."""
     Phi, K = ops["Phi"], ops["K"]
     B = Phi.shape[0]
     GE = ops["Gamma_u"] * ops["E"][:, None, :]
-    c = _one_hot_taps(ops["d_in"], L)
+    c = _one_hot_taps(ops["d_in"], L, xp)
     top = [Phi + c[:, 0, None, None] * (GE @ K)]
     top += [c[:, j, None, None] * GE for j in range(1, L + 1)]
     if Ls:
         Gd = ops["Gamma_d"]
-        sw = _one_hot_taps(ops["d_st"], Ls)
+        sw = _one_hot_taps(ops["d_st"], Ls, xp)
         top[0] = top[0] + sw[:, 0, None, None] * Gd
         top += [sw[:, j, None, None] * Gd for j in range(1, Ls + 1)]
     elif "Gamma_d" in ops:
         top[0] = top[0] + ops["Gamma_d"]
     N = n + m * L + n * Ls
-    rows = [jnp.concatenate(top, axis=-1)]
-    z = lambda r, c_: jnp.zeros((B, r, c_), Phi.dtype)  # noqa: E731
+    rows = [xp.concatenate(top, axis=-1)]
+    z = lambda r, c_: xp.zeros((B, r, c_), Phi.dtype)  # noqa: E731
     if L:
-        shift = jnp.broadcast_to(jnp.eye(m * (L - 1), m * L, dtype=Phi.dtype), (B, m * (L - 1),
-                                                                                m * L))
-        rows.append(jnp.concatenate([K, z(m, N - n)], axis=-1))
-        rows.append(jnp.concatenate([z(m * (L - 1), n), shift, z(m * (L - 1), n * Ls)],
-                                    axis=-1))
+        shift = xp.broadcast_to(xp.eye(m * (L - 1), m * L, dtype=Phi.dtype), (B, m * (L - 1),
+                                                                              m * L))
+        rows.append(xp.concatenate([K, z(m, N - n)], axis=-1))
+        rows.append(xp.concatenate([z(m * (L - 1), n), shift, z(m * (L - 1), n * Ls)],
+                                   axis=-1))
     if Ls:
-        eye = jnp.broadcast_to(jnp.eye(n, dtype=Phi.dtype), (B, n, n))
-        shift = jnp.broadcast_to(jnp.eye(n * (Ls - 1), n * Ls, dtype=Phi.dtype),
-                                 (B, n * (Ls - 1), n * Ls))
-        rows.append(jnp.concatenate([eye, z(n, m * L + n * Ls)], axis=-1))
-        rows.append(jnp.concatenate([z(n * (Ls - 1), n + m * L), shift], axis=-1))
-    return jnp.concatenate(rows, axis=-2)
+        eye = xp.broadcast_to(xp.eye(n, dtype=Phi.dtype), (B, n, n))
+        shift = xp.broadcast_to(xp.eye(n * (Ls - 1), n * Ls, dtype=Phi.dtype),
+                                (B, n * (Ls - 1), n * Ls))
+        rows.append(xp.concatenate([eye, z(n, m * L + n * Ls)], axis=-1))
+        rows.append(xp.concatenate([z(n * (Ls - 1), n + m * L), shift], axis=-1))
+    return xp.concatenate(rows, axis=-2)

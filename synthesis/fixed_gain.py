@@ -15,11 +15,11 @@ An unverified point is never returned as certified.
   ``W = K Z``, the cost blocks of Theorem 2.
 - :func:`delay_mixed_fixed_gain` -- seed 000: the analysis form of Theorem 1 that the CCL
   driver uses (:func:`jaxsusp.synthesis.delay_mixed.analyse`, reused, not rewritten).
+- :func:`nonfragile_fixed_gain` / :func:`nonfragile_fixed_gain_for` -- seed 001: Theorem 2's
+  blocks (:mod:`jaxsusp.synthesis.nonfragile`, the synthesis's own builder) with
+  ``V_j = K_j C P``, for a static output-feedback gain under the Bernoulli two-interval delay
+  (the P-form below; details in :func:`nonfragile_fixed_gain`).
 - :func:`largest_certified_step` -- bisection on ``s`` in ``[0, 1]`` for ``K0 + s (K1 - K0)``.
-
-Seed 001 (Theorem 3 with the output-feedback gain fixed) is not covered yet: its analysis
-form is Theorem 1 with the functional's matrices as variables
-(:func:`jaxsusp.synthesis.nonfragile.theorem1_matrix` evaluates it for given matrices).
 
 Why the ``Q``-form stays linear. The synthesis LMIs are written in ``Q = P^-1`` and
 ``Y = K Q``. With ``K`` fixed, ``Y = K Q`` is *linear* in ``Q``, so substituting it gives an
@@ -27,6 +27,19 @@ LMI in ``(Q, g)`` -- the congruence ``diag(P, I, I)`` of the analysis LMI in ``P
 ``A_cl = A + B K``, the same condition. Keeping the ``Q``-form means the synthesis point
 ``(Q, Y)`` of an LMI design is itself a feasible point of the fixed-gain problem at the
 design's gamma, so the design's own gain is accepted at its own level (to solver tolerance).
+
+**Seed 001: why the P-form stays linear.** Theorem 2/3's blocks are written in ``P``
+(``= Q^-1`` in the paper's notation, the solver's scaled units) and ``V_j = K_j P``. With the
+gain fixed, ``V_j = K_sf_j P`` with ``K_sf_j = K_sof_j C`` (``C`` the measurement matrix,
+the gain in the solver's units ``K_sof Ty / Tu``, ``Ty = Tx[rows]``) is *linear* in ``P``,
+so the same blocks are an LMI in ``(P, Pb1, Pb2, Zc1, Zc2, M1..M4, g)``. An output-feedback
+design's point is feasible for it: its ``P = S PN S^T + R PR R^T`` satisfies
+``K_sof C P = VR R^T`` (``C S = 0``, ``C R = I``), so the design's own gain is accepted at its
+own gamma, with the same ``rho``, delay interval, ``beta``, gain-factor vertices
+``f = 1 +- HE``, force bound ``u_max - du_max``, ``eps``, scaling and ``tau``. At that point
+the blocks are affine in ``K``: it certifies a convex neighbourhood of the design's gain
+without a solve. Here the level is certified by a feasibility solve at ``g <= gamma``, not by
+minimising ``g`` as for H-inf (minimising ends in a Clarabel NumericalError on these LMIs).
 
 **H-inf with peak constraints** (:func:`hinf_fixed_gain`; state scaling ``x = Tx x~`` as the
 synthesis, ``g = gamma``, ``Q = gamma Q_paper``), for every vertex plant ``i``, rule gain
@@ -57,6 +70,8 @@ from typing import Any
 import cvxpy as cp
 import numpy as np
 
+from jaxsusp._checks import check_int, check_range
+
 from . import analysis
 from . import hinf as _hinf_mod
 from .lmi import (PEAK_ACTIVE_TOL, Certificate, LMIProblem, Scaling, SynthesisError,
@@ -64,7 +79,8 @@ from .lmi import (PEAK_ACTIVE_TOL, Certificate, LMIProblem, Scaling, SynthesisEr
 
 __all__ = [
     "FixedGainCertificate", "hinf_fixed_gain", "guaranteed_cost_fixed_gain",
-    "delay_mixed_fixed_gain", "largest_certified_step", "StepResult",
+    "delay_mixed_fixed_gain", "nonfragile_fixed_gain", "nonfragile_fixed_gain_for",
+    "design_point", "largest_certified_step", "StepResult",
     "BaselineNotCertifiedError",
 ]
 
@@ -280,14 +296,15 @@ def _hinf_problem(cases, n, rho, rel_margin):
     return problem, make_build
 
 
-def _at_level(cert: Certificate, point: Mapping, build) -> Certificate:
+def _at_level(cert: Certificate, point: Mapping, build,
+              note: str = "point of the minimum-level solve") -> Certificate:
     """The certificate of ``point`` under ``build`` (a level fixed above the solver's),
     re-verified strictly: the LMIs are monotone in the level, so a point verified at the
     minimum also holds at any higher level, and :meth:`Certificate.verify` checks it."""
     out = Certificate(solver=cert.solver, status=cert.status, iterations=cert.iterations,
                       seconds=cert.seconds, blocks={}, bounds={}, point=dict(point),
                       build=build, notes=(cert.notes + "; " if cert.notes else "")
-                      + "point of the minimum-level solve, re-verified at the level asked")
+                      + note + ", re-verified at the level asked")
     out.verify(tol=0.0)
     return out
 
@@ -618,6 +635,388 @@ def delay_mixed_fixed_gain(K, *, gamma: float | None = None, minimize: bool = Fa
     return FixedGainCertificate(certified=True, gamma=float(level), level_name="hinf_gamma",
                                 peak_margins=dict(rep["peak_margin"]), bounds=out,
                                 certificate=cert)
+
+
+# --------------------------------------------------------------------------------------
+# seed 001: non-fragile IT-2 fuzzy output feedback under the Bernoulli two-interval delay
+
+
+def _nf_rules(rules) -> list[dict]:
+    """The rule plants of :func:`jaxsusp.synthesis.nonfragile.vertex_plants` as float64
+    arrays, shapes checked against the first."""
+    rules = list(rules) if rules is not None else []
+    if not rules:
+        raise ValueError("rules: need at least one vertex plant (nonfragile.vertex_plants)")
+    keys = ("A", "B", "Bw", "C1", "D1", "C2")
+    out = []
+    for i, r in enumerate(rules):
+        missing = [k for k in keys + ("u_max",) if k not in r]
+        if missing:
+            raise ValueError(f"rules[{i}] lacks {missing} (nonfragile.vertex_plants dicts)")
+        d = {k: np.asarray(r[k], float) for k in keys}
+        d["u_max"] = float(r["u_max"])
+        if i and any(d[k].shape != out[0][k].shape for k in keys):
+            raise ValueError(f"rules[{i}] has other shapes than rules[0]")
+        if not all(np.all(np.isfinite(d[k])) for k in keys):
+            raise ValueError(f"rules[{i}] has NaN or inf entries")
+        out.append(d)
+    return out
+
+
+def _nf_rows(rows, n: int) -> tuple[int, ...]:
+    try:
+        rows = tuple(int(k) for k in rows)
+    except (TypeError, ValueError):
+        raise ValueError(f"rows must be a sequence of state indices, got {rows!r}") from None
+    if not rows or len(set(rows)) != len(rows) or min(rows) < 0 or max(rows) >= n:
+        raise ValueError(f"rows must be distinct state indices in [0, {n}), got {list(rows)}")
+    return rows
+
+
+def _nf_scaling(scaling, n: int):
+    if scaling is None:
+        return None
+    try:
+        tx, tu = scaling
+        tx = np.asarray(tx, float).reshape(-1)
+        tu = float(tu)
+    except (TypeError, ValueError):
+        raise ValueError(f"scaling must be (Tx (n,), Tu) or None, got {scaling!r}") from None
+    if tx.shape != (n,) or not (np.all(np.isfinite(tx)) and np.all(tx > 0)) \
+            or not (math.isfinite(tu) and tu > 0):
+        raise ValueError(f"scaling must be (Tx ({n},) > 0, Tu > 0), got Tx {tx.tolist()}, "
+                         f"Tu {tu!r}")
+    return tx, tu
+
+
+def _nf_screen(rules, Ks, C, factors, delay, gamma) -> tuple[str, float]:
+    """Necessary conditions of the theorem, cheap: every loop ``x' = A_i x + f B_i K_j C
+    x(t - phi_l)`` (vertex ``i``, rule gain ``j``, gain factor ``f``) stable and its H-inf
+    norm ``w -> z1`` below ``gamma``.
+
+    Why they are necessary: with ``beta(t)`` replaced by its mean the terms in ``delta^2``
+    drop out of Theorem 1's bound (they are positive semidefinite), so the same functional
+    proves the deterministic loop ``u = f K (beta x(t - phi1) + (1 - beta) x(t - phi2))``
+    stable with an L2 gain below gamma; ``phi1 = phi2 = phi_l`` is admissible. Returns
+    ``(reason, norm)``: ``reason`` ``""`` when they hold, ``norm`` the largest of those H-inf
+    norms (a lower bound of every level the LMIs can certify; a frequency sweep, so itself
+    a lower bound of the exact norm)."""
+    phi = float(delay.phi_l)
+    worst = 0.0
+    for (i, r), (j, K), f in itertools.product(enumerate(rules), enumerate(Ks), factors):
+        Kf = f * K @ C
+        tag = f"vertex {i}" + (f", rule gain {j}" if len(Ks) > 1 else "") + f", f = {f:g}"
+        if not analysis.delay_stable(r["A"], r["B"] @ Kf, phi):
+            return (f"the loop at the constant delay phi_l = {phi:g} s is not stable ({tag}): "
+                    "no level is certifiable for this gain"), math.inf
+        nrm = float(analysis.delayed_hinf_norm(r["A"], r["B"], Kf, r["Bw"], r["C1"], r["D1"],
+                                               tau=phi))
+        worst = max(worst, nrm)
+        if gamma is not None and nrm >= gamma:
+            return (f"not certifiable at gamma = {gamma:.6g}: the H-inf norm of the loop at "
+                    f"the constant delay phi_l = {phi:g} s is {nrm:.6g} ({tag})"), worst
+    return "", worst
+
+
+def _nf_point(point, variables) -> dict:
+    """A candidate point: every variable but ``g`` as float64 of its shape."""
+    if not isinstance(point, Mapping):
+        raise ValueError(f"point must be a mapping name -> array, got {type(point).__name__}")
+    out = {}
+    for k, var in variables.items():
+        if k == "g":
+            continue
+        if k not in point:
+            raise ValueError(f"point lacks {k!r} (needs {sorted(set(variables) - {'g'})})")
+        try:
+            arr = np.asarray(point[k], dtype=np.float64).reshape(var.shape)
+        except (TypeError, ValueError):
+            raise ValueError(f"point[{k!r}] must be a numeric array of shape {var.shape}") \
+                from None
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"point[{k!r}] has NaN or inf entries")
+        out[k] = arr
+    return out
+
+
+def _nf_at_point(build, point, level) -> Certificate | None:
+    """The certificate of the candidate ``point`` at ``g = level``, verified strictly, or
+    ``None`` when a block fails there."""
+    cert = Certificate(solver="none", status="candidate point", iterations=0, seconds=0.0,
+                       blocks={}, bounds={}, point={**point, "g": np.asarray(level, float)},
+                       build=build, notes="given point (the design's), verified at the "
+                       "level asked; no solve")
+    try:
+        cert.verify(tol=0.0)
+    except SynthesisError:
+        return None
+    return cert
+
+
+def _nf_feasible(variables, build, level, rel_margin, opts):
+    """``(point, cert)`` of the feasibility problem at ``g <= level`` (``None``: ``g`` free)."""
+    problem = LMIProblem(variables=variables, build=build, objective=None,
+                         constraints=None if level is None else (lambda v: [v["g"] <= level]),
+                         rel_margin=rel_margin, bounds=lambda p: {"hinf_gamma": float(p["g"])})
+    return solve(problem, **opts)
+
+
+def _nf_refused(gamma, reason: str, by: str, screen_norm) -> FixedGainCertificate:
+    """Not certified, with ``bounds`` ``refused_by`` (``"screen"``: a necessary condition
+    fails, so no point exists at this level; ``"point"``: the candidate point fails and no solve
+    was asked; ``"solve"``: no verified point found) and ``screen_norm``."""
+    return FixedGainCertificate(certified=False, gamma=gamma, level_name="hinf_gamma",
+                                bounds={"refused_by": by, "screen_norm": screen_norm},
+                                reason=reason)
+
+
+def nonfragile_fixed_gain(rules, K, *, delay, gamma: float | None = None,
+                          minimize: bool = False, he: float = 0.0, rho: float = 1.0,
+                          du_max: float = 50.0, rows: Sequence[int] = (0, 1, 3),
+                          scaling=None, tau: float | None = None, eps: float = 1.0,
+                          point: Mapping | None = None, solve_lmi: bool = True,
+                          screen: bool = True, min_rtol: float = 1e-2, max_solves: int = 12,
+                          rel_margin: float = 1e-6,
+                          solver_options: Mapping | None = None) -> FixedGainCertificate:
+    r"""Seed 001 (Theorems 2 / 3 of :mod:`jaxsusp.synthesis.nonfragile`) certificate for a
+    *given* output-feedback gain ``u = f sum_j k_j K_j y(t - phi)``, ``y = x[rows]``.
+
+    Theorem 2's blocks with ``V_j := K_j C P`` (the gain in the solver's scaled units), an
+    LMI in ``(P, Pb1, Pb2, Zc1, Zc2, M1..M4, g)`` (module docstring, "Seed 001: why the P-form
+    stays linear"), imposed for every vertex plant ``i`` and rule gain ``j`` (``r x 1``
+    pairs for one common gain), the four delay corners and both gain factors ``f``.
+
+    What it proves, as the synthesis (module docstring of
+    :mod:`jaxsusp.synthesis.nonfragile`): for every plant in the vertices' convex hull, any
+    convex controller grades, every ``|F(t)| <= 1`` (``f in [1 - he, 1 + he]``) and delays
+    ``phi1(t) in [0, phi_l]``, ``phi2(t) in [phi_l, phi_u]`` taken with probability
+    ``beta`` / ``1 - beta``: mean-square stability, ``E ||z1||_2^2 < gamma^2 ||w||_2^2``
+    (body acceleration per road velocity) and, in expectation, ``|defl| / z_max``,
+    ``|tyre load| / static load < 1`` and ``|u| < u_max - du_max`` for road-velocity
+    energies ``||w||_2^2 < tau rho / gamma`` [m^2/s] (zero initial history).
+
+    **How.** (1) `screen`: cheap necessary conditions (with ``beta(t)`` replaced by its
+    mean the ``delta^2`` terms of Theorem 1's bound drop out, so the theorem also proves the
+    deterministic loop at the constant delays ``phi1 = phi2 = phi_l`` stable, with an H-inf
+    norm below gamma, for every vertex, rule gain and ``f``); a gain failing them is refused
+    without a solve. (2) `point`: a candidate
+    point (the design's), verified at ``g = gamma``; the blocks are affine in ``K`` there,
+    so it certifies every gain in a convex neighbourhood of the design's, at no solve.
+    (3) `solve_lmi`: the feasibility problem at ``g <= gamma``, its point re-verified at
+    ``g = gamma`` (every block is monotone in ``g``). Not a minimisation: as for the
+    synthesis (its ``gamma_bound``), minimising ``g`` ends in a Clarabel NumericalError (a
+    degenerate optimal face: on a two-state test problem ``Pb2 > 0`` was active there),
+    while the feasibility problem has an interior. `minimize` therefore bisects ``g``
+    geometrically over feasibility solves between the screen's H-inf norm and the first
+    feasible level, until the bracket is within `min_rtol` or `max_solves` solves were spent.
+
+    **Arguments:**
+
+    - `rules`: vertex plants, dicts of :func:`~jaxsusp.synthesis.nonfragile.vertex_plants`
+      (``A`` ``(n, n)``, ``B`` ``(n, m)`` [1/kg], ``Bw`` ``(n, q)``, ``C1`` ``(1, n)``,
+      ``D1`` ``(1, m)``, ``C2`` ``(k, n)``, ``u_max`` [N]; SI).
+    - `K`: ``(m, p)`` gain [SI: N per measured unit, N/m and N s/m for ``y = [x1, x2, x4]``],
+      one common gain, or rule gains (a sequence of ``(m, p)`` or an ``(r_c, m, p)`` array)
+      for the blend ``sum_j k_j K_j``; ``p = len(rows)``. ``rows = range(n)`` gives a
+      state-feedback gain ``(m, n)``.
+    - `delay`: the :class:`~jaxsusp.synthesis.nonfragile.DelaySpec` (``beta``, ``phi_l``,
+      ``phi_u`` [s]).
+    - `gamma`: the H-inf level to certify [(m/s^2) / (m/s)], ``> 0``; required unless
+      `minimize` (with `gamma` too: the bisection starts below it).
+    - `he`: gain-perturbation size ``|H E|`` in ``[0, 1)``; `rho` ``> 0``: the energy level
+      of (27)-(28); `du_max` [N] in ``[0, u_max)``: the force margin; `eps` ``> 0``: the
+      scalar of ``-P Z P <= eps^2 Z^-1 - 2 eps P``; `scaling`: ``(Tx (n,), Tu)`` (states
+      ``x = Tx x~``, force ``u = Tu u~`` [N]; default
+      :func:`~jaxsusp.synthesis.nonfragile.default_scaling`); `tau` [s]: the time scale of
+      the solve (``None``: 1 s).
+    - `point`: ``{P, Pb1, Pb2, Zc1, Zc2 (n, n), M1..M4 (5n + q, n)}`` in the solver's scaled
+      units (``g`` is set to the level), or ``None``.
+    - `solve_lmi`: ``False``: only the candidate `point` (no solve; refused when it fails).
+    - `min_rtol` ``> 0``, `max_solves` ``>= 1``: the bisection of `minimize`;
+      `rel_margin`, `solver_options`: as :func:`~jaxsusp.synthesis.lmi.solve` (defaults
+      :data:`~jaxsusp.synthesis.nonfragile.SOLVER_OPTIONS`: no chordal decomposition).
+
+    **Returns:** a :class:`FixedGainCertificate` (``level_name="hinf_gamma"``); when
+    certified, ``bounds`` holds ``hinf_gamma``, ``hinf_gamma_min`` (the smallest level a
+    verified point of this call reached, ``None`` for the candidate point),
+    ``hinf_gamma_lower`` (`minimize`: the bracket's lower end, the screen's norm or a level
+    with no point found; not certified), ``screen_norm``, ``rho``, ``disturbance_energy`` =
+    ``road_energy`` ``tau rho / gamma`` [m^2/s], ``beta``, ``phi_l``, ``phi_u``,
+    ``tau_bar``, ``gain_factor``, ``u_max``, ``du_max``, ``peak_active``, ``n_blocks``,
+    ``n_vertices``, ``n_rule_gains``, ``method`` (``"point"`` or ``"solve"``), ``solves``;
+    ``peak_margins`` ``{defl, tyre_load, force: r}``
+    (:func:`~jaxsusp.synthesis.lmi.level_ratio`). When not certified, ``reason`` says why
+    and ``bounds`` holds ``refused_by`` (``"screen"``: a necessary condition fails, so no
+    point exists at this level; ``"point"``: the candidate fails and `solve_lmi` is off;
+    ``"solve"``: the solver found no verified point) and ``screen_norm``.
+
+    **Raises:** ``ValueError`` naming the parameter, before any solve: `K` not finite or
+    not ``(m, p)``, `gamma`, `rho`, `eps`, `tau`, `min_rtol` not positive and finite,
+    `gamma` missing without `minimize`, `he` outside ``[0, 1)``, `du_max` outside
+    ``[0, u_max)``, bad `rows`, `delay`, `scaling`, `point` or `max_solves`.
+    """
+    from . import nonfragile as nf
+
+    gamma = _level("gamma", gamma, minimize, "the H-inf level to certify, (m/s^2)/(m/s)")
+    rules = _nf_rules(rules)
+    n, m = rules[0]["B"].shape
+    rows = _nf_rows(rows, n)
+    Ks = _rule_gains(K, m, len(rows))
+    if not isinstance(delay, nf.DelaySpec):
+        raise ValueError(f"delay must be a nonfragile.DelaySpec, got {type(delay).__name__}")
+    check_range("he", he, lo=0.0, hi=1.0, lo_open=False, hi_open=True, unit="-",
+                why="the gain-perturbation size |H E|")
+    rho = _positive("rho", rho, "the energy level of the peak constraints")
+    check_range("du_max", du_max, lo=0.0, hi=rules[0]["u_max"], lo_open=False, hi_open=True,
+                unit="N", why="the force margin, below u_max")
+    he, du_max = float(he), float(du_max)
+    eps = _positive("eps", eps, "the scalar of the Z-bound")
+    tau = None if tau is None else _positive("tau", tau, "the time scale of the solve [s]")
+    rel_margin = _positive("rel_margin", rel_margin, "the strictness margin of every block")
+    min_rtol = _positive("min_rtol", min_rtol, "the relative bracket of minimize")
+    max_solves = check_int("max_solves", max_solves, 1)
+    scaling = _nf_scaling(scaling, n)
+    C = nf.measurement_matrix(n, rows)
+    st = nf._setup(rules, delay=delay, he=he, rho=rho, du_max=du_max, structure="state",
+                   rows=rows, scaling=scaling, fuzzy=len(Ks) > 1, tau=tau, eps=eps)
+    ty = st["Tx"][list(rows)]
+    variables, build = nf._fixed_gain_form(st, [(Kj * ty / st["Tu"]) @ C for Kj in Ks])
+    point = None if point is None else _nf_point(point, variables)
+    factors = st["factors"]
+    why, screen_norm = _nf_screen(rules, Ks, C, factors, delay, gamma) if screen \
+        else ("", 0.0)
+    if why:
+        return _nf_refused(gamma, why, "screen", screen_norm)
+    opts = {**nf.SOLVER_OPTIONS, **dict(solver_options or {})}
+    cert, g_min, g_lower, solves, method = None, None, None, 0, "point"
+    if point is not None and gamma is not None:
+        cert = _nf_at_point(build, point, gamma)
+    if cert is not None and (not minimize or not solve_lmi):
+        level = gamma
+    elif not solve_lmi:
+        return _nf_refused(gamma, "not certified: the given point does not verify for this "
+                           "gain" + ("" if gamma is None else f" at gamma = {gamma:.6g}")
+                           + " and no solve was asked (solve_lmi=False)", "point",
+                           screen_norm)
+    else:
+        method = "solve"
+        try:
+            solves += 1
+            pt, cert_s = _nf_feasible(variables, build, gamma, rel_margin, opts)
+        except SynthesisError as e:
+            if cert is None:
+                lvl = "any level" if gamma is None else f"gamma = {gamma:.6g}"
+                return _nf_refused(gamma, f"not certifiable at {lvl} (Theorem 2 with the "
+                                   f"gain fixed, rho = {rho:g}, he = {he:g}): {e}", "solve",
+                                   screen_norm)
+            pt = None  # minimize from the candidate point's level
+        if pt is not None:
+            cert, g_min = cert_s, float(pt["g"])
+        else:
+            g_min, method = gamma, "point"
+        if minimize:
+            lo = screen_norm if screen_norm > 0 else 0.0
+            while solves < max_solves and g_min > lo * (1 + min_rtol):
+                mid = math.sqrt(lo * g_min) if lo > 0 else 0.5 * g_min
+                try:
+                    solves += 1
+                    pt, cert_s = _nf_feasible(variables, build, mid, rel_margin, opts)
+                except SynthesisError:
+                    lo = mid
+                    continue
+                cert, g_min, method = cert_s, float(pt["g"]), "solve"
+            g_lower = lo
+            level = g_min
+            if method == "solve":
+                cert.verify(tol=0.0)  # never hand back an unchecked point
+        else:
+            level = gamma
+            cert = _at_level(cert, {**cert.point, "g": np.asarray(gamma, float)}, build,
+                             note="point of the feasibility solve at g <= gamma")
+    margins = nf._peak_margins(cert.blocks)
+    tau_s = st["tau"]
+    out = {"hinf_gamma": level, "hinf_gamma_min": g_min, "hinf_gamma_lower": g_lower,
+           "screen_norm": screen_norm if screen else None, "rho": rho,
+           "road_energy": tau_s * rho / level, "disturbance_energy": tau_s * rho / level,
+           "disturbance_energy_unit": "m^2/s", "beta": float(delay.beta),
+           "phi_l": float(delay.phi_l), "phi_u": float(delay.phi_u),
+           "tau_bar": float(delay.phi_u), "gain_factor": [factors[0], factors[-1]],
+           "u_max": st["u_max"], "du_max": du_max,
+           "peak_active": {k: bool(r >= 1 - PEAK_ACTIVE_TOL) for k, r in margins.items()},
+           "n_blocks": len(cert.blocks), "n_vertices": len(rules), "n_rule_gains": len(Ks),
+           "method": method, "solves": solves}
+    cert.bounds = dict(out)
+    return FixedGainCertificate(certified=True, gamma=level, level_name="hinf_gamma",
+                                peak_margins=margins, bounds=out, certificate=cert)
+
+
+def design_point(design) -> dict:
+    """A seed-001 design's verified point in :func:`nonfragile_fixed_gain`'s variables
+    (the solver's scaled units): ``P`` ``(n, n)`` (``S PN S^T + R PR R^T`` for Theorem 3),
+    ``Pb1, Pb2, Zc1, Zc2`` ``(n, n)``, ``M1..M4`` ``(5n + q, n)``, ``g``. Raises
+    ``ValueError`` for a design without a Theorem 2 / 3 point."""
+    from . import nonfragile as nf
+
+    pt = getattr(getattr(design, "certificate", None), "point", None) or {}
+    if "P" in pt:
+        P = np.asarray(pt["P"], float)
+    elif "PN" in pt and "PR" in pt:
+        s = design.info["settings"]
+        n = pt["PN"].shape[0] + pt["PR"].shape[0]
+        C = nf.measurement_matrix(n, s["rows"])
+        Sn, R = nf._null_and_R(C, np.asarray(s["L"], float))
+        P = Sn @ pt["PN"] @ Sn.T + R @ pt["PR"] @ R.T
+    else:
+        raise ValueError("design has no Theorem 2 / 3 point (P, or PN and PR)")
+    out = {k: np.asarray(pt[k], float) for k in ("g", "Pb1", "Pb2", "Zc1", "Zc2",
+                                                 "M1", "M2", "M3", "M4")}
+    out["P"] = 0.5 * (P + P.T)
+    return out
+
+
+def nonfragile_fixed_gain_for(design, K, *, gamma: float | None = None,
+                              minimize: bool = False, rules=None, use_point: bool = True,
+                              solve_lmi: bool = True, screen: bool = True,
+                              min_rtol: float = 1e-2, max_solves: int = 12,
+                              rel_margin: float = 1e-6,
+                              solver_options: Mapping | None = None) -> FixedGainCertificate:
+    """:func:`nonfragile_fixed_gain` posed at a seed-001 design's own guarantee: every LMI
+    setting (``eps``, ``beta``, ``phi_l``, ``phi_u``, ``he``, ``rho``, ``du_max``, ``rows``,
+    ``scaling_x``, ``scaling_u``, ``tau``) from ``design.info["settings"]``; the level
+    `gamma` default the design's ``certified["hinf_gamma"]`` (pass
+    ``refinement_case.certify_level(...)`` for the solver tolerance); `rules` default
+    :func:`~jaxsusp.synthesis.nonfragile.vertex_plants` over the settings' ``ms_range`` /
+    ``mu_range`` [kg] when stored, else the default ranges; `use_point`: the design's
+    verified point (:func:`design_point`) as the candidate, tried before any solve (the
+    design's own gain is accepted there at its own level).
+
+    `K`: ``(m, p)`` [SI] for an output-feedback design (``p = len(rows)``), ``(m, n)`` for a
+    state-feedback one, or rule gains. Raises ``ValueError`` when `design` carries no
+    :mod:`jaxsusp.synthesis.nonfragile` settings.
+    """
+    from . import nonfragile as nf
+
+    s = (getattr(design, "info", None) or {}).get("settings")
+    if not s or "structure" not in s or "phi_l" not in s:
+        raise ValueError("design must be a jaxsusp.synthesis.nonfragile design (its "
+                         "info['settings'] holds the LMI settings)")
+    if s.get("nonfragile", "vertex") != "vertex":
+        raise ValueError(f"design: nonfragile={s['nonfragile']!r} is not supported (only "
+                         "'vertex')")
+    if rules is None:
+        rules = nf.vertex_plants(**{k: tuple(s[k]) for k in ("ms_range", "mu_range")
+                                    if k in s})
+    n = np.asarray(rules[0]["A"]).shape[0]
+    rows = tuple(s["rows"]) if s["structure"] == "output" else tuple(range(n))
+    if gamma is None and not minimize:
+        gamma = float(design.certified["hinf_gamma"])
+    return nonfragile_fixed_gain(
+        rules, K, delay=nf.DelaySpec(s["beta"], s["phi_l"], s["phi_u"]), gamma=gamma,
+        minimize=minimize, he=s["he"], rho=s["rho"], du_max=s["du_max"], rows=rows,
+        scaling=(s["scaling_x"], s["scaling_u"]), tau=s["tau"], eps=s.get("eps", 1.0),
+        point=design_point(design) if use_point else None, solve_lmi=solve_lmi,
+        screen=screen, min_rtol=min_rtol, max_solves=max_solves, rel_margin=rel_margin,
+        solver_options=solver_options)
 
 
 # --------------------------------------------------------------------------------------

@@ -470,6 +470,25 @@ def _setup(rules, *, delay, he, rho, du_max, structure, L=None, rows=Y_ROWS, sca
             "delay": delay, "rho": float(rho), "du_max": float(du_max)}
 
 
+def _fixed_gain_form(st, gains):
+    """Theorem 2's LMIs with the gain fixed: ``(variables, build)`` for a state-feedback
+    :func:`_setup` ``st`` and scaled state gains ``gains`` (a list of ``(m, n)``, one per
+    controller rule), with ``V_j := K_j P`` -- linear in ``P``, so the blocks stay an LMI in
+    ``(P, Pb1, Pb2, Zc1, Zc2, M1..M4, g)``. The same :func:`_build_blocks` as the synthesis."""
+    if st["structure"] != "state":
+        raise ValueError("the fixed-gain form is posed on Theorem 2 (structure='state')")
+    gains = [np.asarray(Kj, float) for Kj in gains]
+    v = {k: x for k, x in st["v"].items() if not (k.startswith("V") and k[1:].isdigit())}
+
+    def build(vv):
+        vv = dict(vv)
+        for j, Kj in enumerate(gains):
+            vv[f"V{j}"] = Kj @ vv["P"]
+        return st["build"](vv)
+
+    return v, build
+
+
 def _finish(st, point, cert, name) -> "_Solved":
     """Gains (SI) and the :class:`Design` from a verified point of :func:`_setup`'s LMIs."""
     Tx, Tu, rows, structure, fuzzy = st["Tx"], st["Tu"], st["rows"], st["structure"], st["fuzzy"]
