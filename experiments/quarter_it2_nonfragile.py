@@ -188,8 +188,11 @@ def synthesize_designs(cfg) -> dict:
     kw = dict(delay=delay, he=s["he"], rho=s["rho"], du_max=s["du_max"], fuzzy=False,
               tau=s["tau"], eps=s["eps"], gamma_bound=s["gamma_bound"],
               rel_margin=s["rel_margin"],
-              solver_options={k: s["solver_tol"] for k in ("tol_feas", "tol_gap_abs",
-                                                           "tol_gap_rel")})
+              # CVXOPT (nonfragile.SOLVER_OPTIONS): solver_tol is its relative gap, the
+              # absolute gap and feasibility 1e-3 of it (the stored cache was solved by
+              # Clarabel with tol_feas = tol_gap_abs = tol_gap_rel = solver_tol)
+              solver_options={"reltol": s["solver_tol"], "abstol": 1e-3 * s["solver_tol"],
+                              "feastol": 1e-3 * s["solver_tol"]})
     sf = nf.synthesize(rules, structure="state", name="ours_sf", **kw)
     out = {"ours_sf": sf.design}
     if s["output_feedback"]:

@@ -755,10 +755,12 @@ def _nf_at_point(build, point, level) -> Certificate | None:
 
 def _nf_feasible(variables, build, level, rel_margin, opts):
     """``(point, cert)`` of the feasibility problem at ``g <= level`` (``None``: ``g`` free)."""
+    from . import nonfragile as nf
+
     problem = LMIProblem(variables=variables, build=build, objective=None,
                          constraints=None if level is None else (lambda v: [v["g"] <= level]),
                          rel_margin=rel_margin, bounds=lambda p: {"hinf_gamma": float(p["g"])})
-    return solve(problem, **opts)
+    return nf.solve_lmi(problem, opts)
 
 
 def _nf_refused(gamma, reason: str, by: str, screen_norm) -> FixedGainCertificate:
@@ -833,8 +835,8 @@ def nonfragile_fixed_gain(rules, K, *, delay, gamma: float | None = None,
       units (``g`` is set to the level), or ``None``.
     - `solve_lmi`: ``False``: only the candidate `point` (no solve; refused when it fails).
     - `min_rtol` ``> 0``, `max_solves` ``>= 1``: the bisection of `minimize`;
-      `rel_margin`, `solver_options`: as :func:`~jaxsusp.synthesis.lmi.solve` (defaults
-      :data:`~jaxsusp.synthesis.nonfragile.SOLVER_OPTIONS`: no chordal decomposition).
+      `rel_margin`, `solver_options`: as :func:`~jaxsusp.synthesis.lmi.solve`, through
+      :func:`~jaxsusp.synthesis.nonfragile.solve_lmi` (CVXOPT, Clarabel as the fallback).
 
     **Returns:** a :class:`FixedGainCertificate` (``level_name="hinf_gamma"``); when
     certified, ``bounds`` holds ``hinf_gamma``, ``hinf_gamma_min`` (the smallest level a
@@ -887,7 +889,7 @@ def nonfragile_fixed_gain(rules, K, *, delay, gamma: float | None = None,
         else ("", 0.0)
     if why:
         return _nf_refused(gamma, why, "screen", screen_norm)
-    opts = {**nf.SOLVER_OPTIONS, **dict(solver_options or {})}
+    opts = dict(solver_options or {})
     cert, g_min, g_lower, solves, method = None, None, None, 0, "point"
     if point is not None and gamma is not None:
         cert = _nf_at_point(build, point, gamma)

@@ -127,14 +127,41 @@ __all__ = [
 
 Y_ROWS = (0, 1, 3)  # y = [x1, x2, x4] = [zs - zu, zs', zu'] (seed 001 eq. 29)
 
-# Clarabel's chordal decomposition split the 64-128 dense 47x47 blocks into ~500 cliques with
-# ~17 000 extra variables and no iteration finished in 90 s; without it a solve is seconds.
-# The optimum of gamma sits on a face where Clarabel stops at AlmostSolved
-# (optimal_inaccurate); the backed-off re-solve (objective <= 1.01 optimum) has an interior.
+# CVXOPT, not Clarabel, for these problems: a few hundred variables in dozens of dense 47 x 47
+# blocks. Clarabel factors the full KKT system, whose Hessian part holds one dense 1128 x 1128
+# block per LMI (~35 s per iteration here): the common-gain Theorem 2 took 582 s, its fixed-gain
+# form 500-630 s ending in a NumericalError. CVXOPT reduces to the normal equations (387 x 387):
+# 23 s for the same Theorem 2, 98 s for the rule-dependent one (145 blocks), 25-30 s for the
+# fixed-gain form, all "optimal" and re-verified (2-core AMD EPYC; docs/performance.md).
+# Clarabel's chordal decomposition was worse still (~500 cliques, no iteration in 90 s).
 # Accepting "optimal_inaccurate" is safe because solve() re-verifies every block strictly in
 # float64 at the returned point: an inaccurate point that is not certified still raises.
-SOLVER_OPTIONS = {"chordal_decomposition_enable": False,
+SOLVER_OPTIONS = {"solver": "CVXOPT", "kktsolver": "chol", "abstol": 1e-9, "reltol": 1e-8,
+                  "feastol": 1e-9, "max_iters": 100,
                   "accept": ("optimal", "optimal_inaccurate"), "backoff": 1e-2}
+CLARABEL_OPTIONS = {"solver": "CLARABEL", "chordal_decomposition_enable": False,
+                    "accept": ("optimal", "optimal_inaccurate"), "backoff": 1e-2}
+"""The Clarabel settings these problems were solved with before (the stored design cache),
+and the fallback of :func:`solve_lmi`."""
+
+
+def solve_lmi(problem: LMIProblem, solver_options=None):
+    """:func:`jaxsusp.synthesis.lmi.solve` with :data:`SOLVER_OPTIONS` (CVXOPT, normal
+    equations) updated by ``solver_options``; when CVXOPT fails (its Cholesky-based KKT solver
+    needs a nonsingular reduced system: small problems whose free-weighting variables do not
+    all enter a strict block can make it singular), the same problem once more with
+    :data:`CLARABEL_OPTIONS`. ``solver_options`` naming ``"solver": "CLARABEL"`` starts from
+    :data:`CLARABEL_OPTIONS` instead (no fallback). Returns ``(point, certificate)``
+    (verified); raises :class:`SynthesisError` when the last solver fails."""
+    user = dict(solver_options or {})
+    if str(user.get("solver", "CVXOPT")).upper() == "CLARABEL":
+        return solve(problem, **{**CLARABEL_OPTIONS, **user})
+    try:
+        return solve(problem, **{**SOLVER_OPTIONS, **user})
+    except SynthesisError as e:
+        if "CVXOPT failed" not in str(e):  # infeasible or unverified: not a solver breakdown
+            raise
+        return solve(problem, **CLARABEL_OPTIONS)
 
 
 # --------------------------------------------------------------------------------------
@@ -561,7 +588,8 @@ def synthesize(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y
     with every option exposed.
 
     Beyond those two functions' arguments: ``rel_margin`` the strictness margin of every
-    block relative to its scale; ``solver_options`` Clarabel settings; ``tau`` [s] the
+    block relative to its scale; ``solver_options`` solver settings over
+    :data:`SOLVER_OPTIONS` (CVXOPT; ``CLARABEL_OPTIONS`` for Clarabel); ``tau`` [s] the
     sampling interval of the delay bound (``None``: the continuous-time form); ``eps`` the
     scalar of the Z-bound; ``gamma_bound`` solves the feasibility problem at
     ``gamma <= gamma_bound`` instead of minimising gamma (see the comment below).
@@ -585,7 +613,7 @@ def synthesize(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y
     prob = LMIProblem(variables=st["v"], build=st["build"], objective=objective,
                       constraints=extra, bounds=lambda pt: {"hinf_gamma": float(pt["g"])},
                       rel_margin=rel_margin)
-    point, cert = solve(prob, **{**SOLVER_OPTIONS, **(solver_options or {})})
+    point, cert = solve_lmi(prob, solver_options)
     return _finish(st, point, cert, name)
 
 

@@ -166,3 +166,19 @@ def test_bad_inputs_raise_before_any_solve(design, monkeypatch):
             fg.nonfragile_fixed_gain(RULES, args.pop("K", K), **args)
     with pytest.raises(ValueError, match="design"):
         fg.nonfragile_fixed_gain_for(object(), K)
+
+
+def test_a_cvxopt_design_is_certified_by_clarabel_with_the_gain_fixed():
+    """Two independent interior-point solvers: the default path (CVXOPT's normal equations,
+    :data:`nonfragile.SOLVER_OPTIONS`) designs a gain; Clarabel, solving the fixed-gain
+    form from scratch (no candidate point), certifies that gain at the design's gamma."""
+    d = nf.synthesize(RULES, structure="state", name="sf", fuzzy=False, gamma_bound=50.0,
+                      **SETTINGS).design
+    assert d.certificate.solver.upper() == "CVXOPT" and d.certificate.verify() < 0
+    g = d.certified["hinf_gamma"]
+    assert g <= 50.0
+    c = fg.nonfragile_fixed_gain(RULES, d.gain, rows=range(2), gamma=g * (1 + TOL),
+                                 screen=False,
+                                 solver_options=nf.CLARABEL_OPTIONS, **SETTINGS)
+    assert c.certified and c.certificate.solver.upper() == "CLARABEL"
+    assert c.certificate.verify() < 0
