@@ -1070,14 +1070,18 @@ def _refinement_bump_under_delay(cfg, ctrls) -> list[dict]:
 
 REFINEMENT_CERTIFY_SOLVE = False
 """Whether seed 001's ``certify`` hook solves Theorem 2 with the gain fixed when the LMI
-design's own point does not verify for the gain. One such solve of the full problem (4
-vertex plants x 1 common gain x 4 delay corners x 2 gain factors = 32 blocks of 47 x 47,
-plus 14 small ones; 387 variables) took 9-10 min of Clarabel on 2 shared cores (15-16 iterations of
-~35 s) and ended in a NumericalError, for the LMI's own gain at its own level (with ``g``
-free too) and for 1.3 times it, although the design's point is feasible (its largest block
-eigenvalue is -7.5e-6 against a strictness margin of 1e-6: a thin set). Off: a gain is
-certified when the design's point verifies for it (the blocks are affine in the gain there:
-a neighbourhood of the LMI gain, about 1 s per gain with the screen), refused otherwise."""
+design's own point does not verify for the gain. The full problem has 32 blocks of 47 x 47
+(4 vertex plants x 1 common gain x 4 delay corners x 2 gain factors) plus 14 small ones,
+and 387 variables. Clarabel took 9-10 min per solve on 2 shared cores and ended in a
+NumericalError every time. CVXOPT (:data:`jaxsusp.synthesis.nonfragile.SOLVER_OPTIONS`)
+solves it in 25-30 s.
+
+Measured with the solve on (quick-size refinement, CVXOPT, 2 cores under load): the
+bisection at the LMI's own gamma certified a step of s = 0.281 towards the refined gain,
+using 9 certificates in 667 s. Without the solve it certifies s = 0.011 in about 3 s. The
+solve stays off by default: the trade curve would pay it five more times in a full run
+(about 30 min). Off, a gain is certified when the design's own point verifies it (the
+blocks are affine in the gain there), and refused otherwise."""
 
 
 def _refinement_certify(K, design, *, solve=None):

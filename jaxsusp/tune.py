@@ -530,7 +530,11 @@ def evaluate(controller, batch: Batch, objective: Objective, output_names: Seque
     res = simulate_batch(controller, batch, remat=remat, block_size=block_size,
                          stability_test="trajectory")
     names = list(output_names)
-    rms = jnp.sqrt(res.sum_sq / res.n_steps)  # (N, p)
+    ms = res.sum_sq / res.n_steps  # (N, p)
+    # sqrt's derivative is infinite at 0: an output at rest (RMS 0) would give NaN gradients
+    # through the chain rule; there its subgradient 0 is used
+    pos = ms > 0
+    rms = jnp.where(pos, jnp.sqrt(jnp.where(pos, ms, 1.0)), 0.0)
     div = res.diverged
     J = 0.0
     for o, wt in objective.weights.items():

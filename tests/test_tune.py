@@ -4,6 +4,7 @@ Oracles: a toy problem with a closed-form constrained optimum; jaxsusp.synthesis
 (scipy expm, numpy eig) for the sampled delayed loop's spectral radius; central finite
 differences for every gradient; the closed-form bump for the scenario generator.
 """
+import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -141,6 +142,23 @@ def test_objective_gradient_matches_central_differences(batch):
     gr = np.asarray(jax.grad(lambda K: tune.evaluate(ctl.StateFeedback(K), batch, obj, NAMES,
                                                      remat=True).objective)(K0))
     np.testing.assert_allclose(gr, g, rtol=1e-9)
+
+
+def test_objective_gradient_is_finite_where_an_output_is_at_rest(batch):
+    """With no road the loop stays at rest: every RMS is 0, where sqrt has no derivative.
+    The objective's gradient must be the subgradient 0, not NaN; with the road back it is
+    nonzero and finite."""
+    obj = tune.Objective({"body_acc": 1.0}, HARD)
+    still = dataclasses.replace(batch, w=jnp.zeros_like(batch.w))
+
+    def J(K, b):
+        return tune.evaluate(ctl.StateFeedback(K), b, obj, NAMES).objective
+
+    K0 = jnp.asarray(K_PAPER)
+    g0 = np.asarray(jax.grad(J)(K0, still))
+    assert float(J(K0, still)) == 0.0 and np.all(g0 == 0.0)
+    g = np.asarray(jax.grad(J)(K0, batch))
+    assert np.all(np.isfinite(g)) and np.any(g != 0.0)
 
 
 def test_delay_and_mass_sensitivities_match_finite_differences():
