@@ -102,6 +102,11 @@ Theorem 3.
 nominal passive plant, control in kN (``u_scale = 1000``); ``w`` and ``z1`` unscaled so that
 ``gamma`` is physical ((m/s^2)/(m/s) = 1/s). Gains are returned in SI units.
 
+**Smallest certified gamma.** Minimising gamma directly fails numerically on the quarter car
+(see :func:`synthesize`), so :func:`smallest_certified_gamma` bisects ``gamma_bound``
+geometrically over feasibility solves between a refused ``lo`` and a certified ``hi``; every
+certified point is re-verified as any :func:`synthesize` result is.
+
 Validation: ``phi_l > phi_u``, ``phi_l <= 0``, ``beta`` outside ``[0, 1]``, negative ``HE``,
 ``rho <= 0``, ``u_max <= Delta u_max`` raise ``ValueError`` naming the parameter.
 """
@@ -113,7 +118,7 @@ import itertools
 import cvxpy as cp
 import numpy as np
 
-from jaxsusp._checks import check_range
+from jaxsusp._checks import check_int, check_range
 
 from . import analysis
 from .lmi import (PEAK_ACTIVE_TOL, Certificate, Design, LMIProblem, SynthesisError,
@@ -122,7 +127,7 @@ from .lmi import (PEAK_ACTIVE_TOL, Certificate, Design, LMIProblem, SynthesisErr
 __all__ = [
     "DelaySpec", "vertex_plants", "state_feedback", "output_feedback", "algorithm1",
     "theorem1_matrix", "lkf_matrices", "lkf_along", "delay_pmf", "ms_spectral_radius",
-    "Y_ROWS", "measurement_matrix", "design_record", "load_design",
+    "Y_ROWS", "measurement_matrix", "design_record", "load_design", "smallest_certified_gamma",
 ]
 
 Y_ROWS = (0, 1, 3)  # y = [x1, x2, x4] = [zs - zu, zs', zu'] (seed 001 eq. 29)
@@ -145,14 +150,23 @@ CLARABEL_OPTIONS = {"solver": "CLARABEL", "chordal_decomposition_enable": False,
 and the fallback of :func:`solve_lmi`."""
 
 
+FALLBACK_MAX_ENTRIES = 20_000
+"""Clarabel is tried after a CVXOPT breakdown only for problems whose blocks hold at most
+this many entries (sum of squared block sizes): the tests' 2-state problems (~10 000) are
+cheap there, while on the quarter car's 46 blocks (~72 000) Clarabel took 380-660 s per
+point near the feasibility boundary and failed as well."""
+
+
 def solve_lmi(problem: LMIProblem, solver_options=None):
     """:func:`jaxsusp.synthesis.lmi.solve` with :data:`SOLVER_OPTIONS` (CVXOPT, normal
     equations) updated by ``solver_options``; when CVXOPT fails (its Cholesky-based KKT solver
     needs a nonsingular reduced system: small problems whose free-weighting variables do not
-    all enter a strict block can make it singular), the same problem once more with
-    :data:`CLARABEL_OPTIONS`. ``solver_options`` naming ``"solver": "CLARABEL"`` starts from
-    :data:`CLARABEL_OPTIONS` instead (no fallback). Returns ``(point, certificate)``
-    (verified); raises :class:`SynthesisError` when the last solver fails."""
+    all enter a strict block can make it singular, and large ones break down near the
+    feasibility boundary), a problem of at most :data:`FALLBACK_MAX_ENTRIES` block entries is
+    solved once more with :data:`CLARABEL_OPTIONS`; a larger one raises. ``solver_options``
+    naming ``"solver": "CLARABEL"`` starts from :data:`CLARABEL_OPTIONS` instead (no
+    fallback). Returns ``(point, certificate)`` (verified); raises :class:`SynthesisError`
+    when the last solver fails."""
     user = dict(solver_options or {})
     if str(user.get("solver", "CVXOPT")).upper() == "CLARABEL":
         return solve(problem, **{**CLARABEL_OPTIONS, **user})
@@ -161,6 +175,11 @@ def solve_lmi(problem: LMIProblem, solver_options=None):
     except SynthesisError as e:
         if "CVXOPT failed" not in str(e):  # infeasible or unverified: not a solver breakdown
             raise
+        zero = {k: np.zeros(v.shape) for k, v in problem.variables.items()}
+        entries = sum(np.shape(B)[0] ** 2 for B in problem.build(zero).values())
+        if entries > FALLBACK_MAX_ENTRIES:
+            raise SynthesisError(f"{e} (no Clarabel fallback: {entries} block entries > "
+                                 f"FALLBACK_MAX_ENTRIES = {FALLBACK_MAX_ENTRIES})") from e
         return solve(problem, **CLARABEL_OPTIONS)
 
 
@@ -615,6 +634,85 @@ def synthesize(rules, *, delay, he, rho, du_max, structure, name, L=None, rows=Y
                       rel_margin=rel_margin)
     point, cert = solve_lmi(prob, solver_options)
     return _finish(st, point, cert, name)
+
+
+def smallest_certified_gamma(rules, *, lo, hi, rtol=1e-2, max_solves=10, **synthesize_kwargs):
+    """Smallest ``gamma`` [1/s] (H-inf level, (m/s^2)/(m/s)) that :func:`synthesize` certifies,
+    by geometric bisection of ``gamma_bound`` over feasibility solves.
+
+    Args: ``rules`` as :func:`synthesize`; ``lo`` the bound taken as refused and ``hi`` the
+    bound expected to be certified, ``0 < lo < hi < inf`` [1/s]; ``rtol`` in ``(0, 1)``: stop
+    once ``certified / refused - 1 <= rtol``; ``max_solves`` (int ``>= 1``) the most solves in
+    all, the first one at ``hi``. ``synthesize_kwargs`` go to :func:`synthesize` unchanged
+    (``gamma_bound`` is set here and may not be given).
+
+    The upper end of the bracket is the certified point's own ``gamma`` (a feasibility solve
+    usually stops below its bound), the lower end the largest bound whose solve raised
+    :class:`SynthesisError`, infeasible or unverified alike: "refused" means "not certified by
+    this solver", not proven infeasible. ``lo`` itself is never solved; when no solve is
+    refused the record's ``refused_bound`` is ``None`` (``lo`` was only assumed).
+
+    Returns ``(solved, record)``: ``solved`` the :func:`synthesize` result at the smallest
+    certified gamma (verified certificate), ``record`` a dict with ``certified_gamma``,
+    ``certified_bound`` (the ``gamma_bound`` of that solve), ``refused_bound``, ``converged``
+    (``rtol`` reached), ``n_solves``, ``seconds`` (wall time of all solves) and ``solves``
+    (per solve: ``gamma_bound``, ``certified``, ``gamma`` or ``None``, ``seconds``,
+    ``error``). Raises :class:`SynthesisError` when the solve at ``hi`` is refused.
+    """
+    import time
+
+    check_range("lo", lo, lo=0.0, unit="1/s")
+    check_range("hi", hi, lo=0.0, unit="1/s")
+    lo, hi = float(lo), float(hi)
+    if not lo < hi:
+        raise ValueError(f"lo must be < hi (a refused and a certified gamma_bound), got "
+                         f"lo = {lo!r}, hi = {hi!r}")
+    check_range("rtol", rtol, lo=0.0, hi=1.0, hi_open=True)
+    max_solves = check_int("max_solves", max_solves, 1)
+    if "gamma_bound" in synthesize_kwargs:
+        raise ValueError("gamma_bound is set by the bisection; give lo and hi instead")
+
+    solves = []
+    t_all = time.perf_counter()
+
+    def attempt(bound):
+        t0 = time.perf_counter()
+        try:
+            s = synthesize(rules, gamma_bound=bound, **synthesize_kwargs)
+        except SynthesisError as e:
+            solves.append({"gamma_bound": bound, "certified": False, "gamma": None,
+                           "seconds": time.perf_counter() - t0, "error": str(e)[:200]})
+            return None
+        solves.append({"gamma_bound": bound, "certified": True,
+                       "gamma": float(s.design.certified["hinf_gamma"]),
+                       "seconds": time.perf_counter() - t0, "error": None})
+        return s
+
+    best = attempt(hi)
+    if best is None:
+        raise SynthesisError(f"gamma_bound = hi = {hi} is not certified: {solves[-1]['error']}")
+    best_bound, refused = hi, None
+    # the certified point's own gamma can sit well below its bound: bisect from there
+    upper = min(hi, float(best.design.certified["hinf_gamma"]))
+    lower = lo
+
+    def converged():
+        return upper / (refused if refused is not None else lower) - 1.0 <= rtol
+
+    while len(solves) < max_solves and not (refused is not None and converged()) \
+            and upper > lower * (1.0 + rtol):
+        mid = float(np.sqrt(lower * upper))
+        s = attempt(mid)
+        if s is None:
+            refused = lower = mid
+        else:
+            best, best_bound = s, mid
+            upper = min(mid, float(s.design.certified["hinf_gamma"]))
+    record = {"certified_gamma": float(best.design.certified["hinf_gamma"]),
+              "certified_bound": best_bound, "refused_bound": refused,
+              "converged": refused is not None and converged(), "n_solves": len(solves),
+              "seconds": time.perf_counter() - t_all, "solves": solves}
+    return best, record
 
 
 def design_record(design: Design, rules=None) -> dict:

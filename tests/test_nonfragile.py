@@ -264,3 +264,39 @@ def test_feasibility_at_gamma_bound_is_certified():
     assert d.certified["hinf_gamma"] <= 50.0 * (1 + 1e-7)
     assert d.certificate.verify() < 0
     assert d.info["settings"]["eps"] == 0.5 and d.info["settings"]["gamma_bound"] == 50.0
+
+
+def test_smallest_certified_gamma_brackets_a_real_boundary():
+    """The bisection's certified end is a re-verified certificate at gamma <= its bound, the
+    refused end really is refused by a fresh solve, and the record agrees with its solves."""
+    from jaxsusp.synthesis.lmi import SynthesisError
+
+    rules = [toy(1.0)]
+    kw = dict(delay=DELAY, he=0.0, rho=1.0, du_max=1.0, structure="state", name="bis")
+    best, rec = nf.smallest_certified_gamma(rules, lo=0.5, hi=5.0, rtol=0.1, max_solves=5,
+                                            **kw)
+    d = best.design
+    assert d.certificate.verify() < 0
+    g = d.certified["hinf_gamma"]
+    assert g == rec["certified_gamma"] and g <= rec["certified_bound"] * (1 + 1e-7)
+    assert d.info["settings"]["gamma_bound"] == rec["certified_bound"]
+    assert rec["refused_bound"] is not None and 0.5 < rec["refused_bound"] < g
+    with pytest.raises(SynthesisError):
+        nf.synthesize(rules, gamma_bound=rec["refused_bound"], **kw)
+    solves = rec["solves"]
+    assert rec["n_solves"] == len(solves) <= 5 and solves[0]["gamma_bound"] == 5.0
+    assert g == min(s["gamma"] for s in solves if s["certified"])
+    assert rec["refused_bound"] == max(s["gamma_bound"] for s in solves if not s["certified"])
+    if rec["converged"]:
+        assert g / rec["refused_bound"] - 1 <= 0.1
+
+
+@pytest.mark.parametrize("bad, name", [
+    (dict(lo=0.0), "lo"), (dict(lo=-1.0), "lo"), (dict(hi=np.inf), "hi"),
+    (dict(lo=60.0), "lo"), (dict(rtol=0.0), "rtol"), (dict(rtol=1.0), "rtol"),
+    (dict(max_solves=0), "max_solves"), (dict(gamma_bound=5.0), "gamma_bound")])
+def test_smallest_certified_gamma_bad_args(bad, name):
+    args = {**dict(lo=0.05, hi=50.0, delay=DELAY, he=0.0, rho=1.0, du_max=1.0,
+                   structure="state", name="bis"), **bad}
+    with pytest.raises(ValueError, match=name):
+        nf.smallest_certified_gamma([toy(1.0)], **args)
