@@ -179,6 +179,14 @@ def write_json_atomic(path: str | Path, obj) -> Path:
     return write_atomic(path, lambda f: f.write(data))
 
 
+@dataclasses.dataclass(frozen=True)
+class Figures:
+    """A figure stage's output: ``names``, the file names of the figures it wrote into the
+    output folder, in the order results.json lists them."""
+
+    names: tuple
+
+
 def save_figure(fig, path: str | Path) -> str:
     """Save atomically (temp + rename) and close; returns the file name."""
     import matplotlib.pyplot as plt

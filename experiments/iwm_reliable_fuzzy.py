@@ -1081,13 +1081,6 @@ class CertificateScope:
     record: dict
 
 
-@dataclasses.dataclass(frozen=True)
-class Figures:
-    """``names``: file names of the figures written to ``out_dir``, in results order."""
-
-    names: tuple
-
-
 def _synthesis_stage(cfg) -> Synthesis:
     """The paper's designs by LMI and its printed gains (:func:`_designs`)."""
     ctrls, seconds = _designs(cfg)
@@ -1137,7 +1130,7 @@ def _bump_scope_stage(cfg, synthesis: Synthesis, bump: Runs) -> CertificateScope
 
 
 def _figures_stage(cfg, out_dir, bump: Runs, random_road: Runs, frequency: Frequency,
-                   monte_carlo: MonteCarlo) -> Figures:
+                   monte_carlo: MonteCarlo) -> common.Figures:
     """The paper's Figs. 5-9, 11-14 and the Monte-Carlo scatter, written to ``out_dir``."""
     out_dir = Path(out_dir)
     tr, ts = bump.traces, bump.t
@@ -1173,7 +1166,7 @@ def _figures_stage(cfg, out_dir, bump: Runs, random_road: Runs, frequency: Frequ
     figs.append(_fig_freq(cfg, frequency.response, out_dir / "freq_response.png"))
     figs.append(_fig_mc(cfg, monte_carlo.ms, monte_carlo.effectiveness, monte_carlo.ratios,
                         out_dir / "monte_carlo_worst_ratio.png"))
-    return Figures(tuple(figs))
+    return common.Figures(tuple(figs))
 
 
 def _plant_record(cfg) -> dict:
@@ -1220,7 +1213,7 @@ def _targets(res: dict) -> dict:
 
 def _results(cfg, synthesis: Synthesis, verify: Verification, bump: Runs, random_road: Runs,
              frequency: Frequency, monte_carlo: MonteCarlo, bump_scope: CertificateScope,
-             figures: Figures) -> dict:
+             figures: common.Figures) -> dict:
     """results.json, keys in their published order; ``timings`` and ``run_seconds`` are
     filled in by :func:`run` from the stage runner's clock."""
     ctrls = synthesis.controllers

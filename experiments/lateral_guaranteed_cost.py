@@ -504,13 +504,6 @@ class Tier2:
 
 
 @dataclasses.dataclass(frozen=True)
-class Figures:
-    """File names (inside ``out_dir``) of the figures one stage saved, in order."""
-
-    files: tuple
-
-
-@dataclasses.dataclass(frozen=True)
 class MonteCarlo:
     """Lane change at ``manoeuvre.slc_speed_kmh`` over ``N = mc.n_samples`` sampled plants.
 
@@ -730,14 +723,14 @@ def _tier2_run(cfg, tier2, ty, j):
 # ---- figures 2-5
 
 
-def plot_tracking(cfg, out_dir, manoeuvres, tier1, tier2) -> Figures:
+def plot_tracking(cfg, out_dir, manoeuvres, tier1, tier2) -> common.Figures:
     """Stage ``tracking_figures`` (Figs. 2-5): each manoeuvre and ``R``, tier 1 beside tier 2."""
     files = []
     for mk, (_, _, vx, _) in manoeuvres.by_kind.items():
         for R in cfg["design"]["R_values"]:
             fig = _tracking_figure(cfg, manoeuvres, mk, R, tier1, tier2)
             files.append(common.save_figure(fig, f"{out_dir}/{mk}_{vx * KMH:.0f}kmh_R{R:g}.png"))
-    return Figures(files=tuple(files))
+    return common.Figures(names=tuple(files))
 
 
 def _tracking_figure(cfg, manoeuvres, mk, R, tier1, tier2):
@@ -869,7 +862,7 @@ def summarise_monte_carlo(monte_carlo) -> MonteCarloSummary:
     return MonteCarloSummary(by_design=out)
 
 
-def plot_stability_map(cfg, out_dir, monte_carlo, mc_summary) -> Figures:
+def plot_stability_map(cfg, out_dir, monte_carlo, mc_summary) -> common.Figures:
     """Stage ``stability_map``: friction [-] x transport delay [ms] per design, stable samples
     coloured by RMS yaw-rate error [deg/s], unstable ones crossed."""
     plt = _pyplot()
@@ -895,7 +888,7 @@ def plot_stability_map(cfg, out_dir, monte_carlo, mc_summary) -> Figures:
     fig.suptitle(f"Monte Carlo, lane change 100 km/h, {len(tau_s)} samples per design "
                  f"(Cf, Cr +-{mcfg['stiffness_spread'] * 100:.0f} %, {mcfg['tyre']} tyres)",
                  y=1.08)
-    return Figures(files=(common.save_figure(fig, f"{out_dir}/stability_map.png"),))
+    return common.Figures(names=(common.save_figure(fig, f"{out_dir}/stability_map.png"),))
 
 
 # ---- 5. weight sweep: transport-delay margin vs (Q, R)
@@ -978,9 +971,9 @@ def _open_loop_structure(cfg):
     return out
 
 
-def plot_margins_and_costs(cfg, out_dir, designs, weight_sweep) -> Figures:
+def plot_margins_and_costs(cfg, out_dir, designs, weight_sweep) -> common.Figures:
     """Stage ``margin_figures``: delay margin against ``R`` and cost bound against ``J``."""
-    return Figures(files=(
+    return common.Figures(names=(
         common.save_figure(_margin_figure(cfg, weight_sweep), f"{out_dir}/delay_margin_vs_R.png"),
         common.save_figure(_cost_figure(cfg, designs), f"{out_dir}/cost_bound.png")))
 
@@ -1101,7 +1094,7 @@ def assemble_results(cfg, designs, manoeuvres, tier1, tier2, tracking_figures, m
                 "delay independent)"}
     res["findings"] = dataclasses.asdict(findings)
     res["reported"] = copy.deepcopy(REPORTED)
-    res["figures"] = [*tracking_figures.files, *stability_map.files, *margin_figures.files]
+    res["figures"] = [*tracking_figures.names, *stability_map.names, *margin_figures.names]
     return res
 
 

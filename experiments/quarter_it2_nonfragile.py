@@ -615,13 +615,6 @@ class SampledPlants:
     scenarios: tuple
 
 
-@dataclasses.dataclass(frozen=True)
-class Figures:
-    """``names``: file names of the figures written to ``out_dir``, in results order."""
-
-    names: tuple
-
-
 def _bernoulli_delay_desc(cfg) -> dict:
     """results.json ``delay`` of the Bernoulli two-interval network delay at ``delay.beta``."""
     d = cfg["delay"]
@@ -812,7 +805,7 @@ def _rig_figure(w, cfg, proc, out_dir) -> str:
 
 
 def _figures_stage(cfg, out_dir, road: BumpRoad, designs: Designs,
-                   frequency: FrequencyResponse, rig: Rig) -> Figures:
+                   frequency: FrequencyResponse, rig: Rig) -> common.Figures:
     """Bump response, Figs. 4-6 (frequency), Figs. 7-9 (bump per case), the rig's sine road."""
     import matplotlib
     matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
@@ -824,7 +817,7 @@ def _figures_stage(cfg, out_dir, road: BumpRoad, designs: Designs,
     figs += _frequency_figures(frequency.record, out_dir)
     figs += _bump_case_figures(plant0, designs.gains, road.w, cfg, proc, out_dir)
     figs.append(_rig_figure(rig.w, cfg, proc, out_dir))
-    return Figures(tuple(figs))
+    return common.Figures(tuple(figs))
 
 
 def _printed_vs_delay(table: dict) -> dict:
@@ -857,7 +850,7 @@ def _rig_findings(cfg, rig: Rig) -> dict:
 
 def _results(cfg, road: BumpRoad, designs: Designs, stability: DesignTable,
              bump_cases: BumpCases, delay_sweep: DelaySweep, frequency: FrequencyResponse,
-             rig: Rig, sampled_plants: SampledPlants, figures: Figures) -> dict:
+             rig: Rig, sampled_plants: SampledPlants, figures: common.Figures) -> dict:
     """results.json, keys in their published order."""
     p0 = dict(presets.PRESETS[PRESET].params)
     res = common.results_skeleton(NAME, PAPER, quick=cfg["quick"], seed=cfg.get("seed", 0))

@@ -339,23 +339,29 @@ def _ordered(fields: dict[str, Any], extra: Mapping[str, Any],
 class _Record:
     """Shared JSON plumbing of the records: named fields, ``extra`` keys, ``key_order``."""
 
-    _NAMED: tuple[str, ...] = ()
+    @classmethod
+    def _named(cls) -> tuple[str, ...]:
+        """The record's documented keys: its dataclass fields but ``extra`` and
+        ``key_order``."""
+        return tuple(f.name for f in dataclasses.fields(cls)
+                     if f.name not in ("extra", "key_order"))
 
     def to_json(self) -> dict[str, Any]:
         """The entry as written to ``results.json`` (same keys, same order)."""
-        fields = {k: getattr(self, k) for k in self._NAMED}
+        fields = {k: getattr(self, k) for k in self._named()}
         return _ordered(fields, self.extra, self.key_order)
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]):
         """The record of a ``results.json`` entry; absent keys become :data:`MISSING`."""
-        named = {k: d.get(k, MISSING) for k in cls._NAMED}
-        extra = {k: v for k, v in d.items() if k not in cls._NAMED}
+        keys = cls._named()
+        named = {k: d.get(k, MISSING) for k in keys}
+        extra = {k: v for k, v in d.items() if k not in keys}
         return cls(**named, extra=extra, key_order=tuple(d))
 
     def get(self, key: str, default: Any = None) -> Any:
         """The value of ``key`` (a named field or an ``extra`` key), ``default`` if absent."""
-        v = getattr(self, key) if key in self._NAMED else self.extra.get(key, MISSING)
+        v = getattr(self, key) if key in self._named() else self.extra.get(key, MISSING)
         return default if v is MISSING else v
 
     def has(self, key: str) -> bool:
@@ -397,8 +403,6 @@ class DesignRecord(_Record):
     extra: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     key_order: tuple[str, ...] = ()
 
-    _NAMED = ("name", "structure", "gain", "rule_gains", "certified", "verified", "measured",
-              "solver", "gain_schedule", "plant", "controller")
 
     @classmethod
     def of(cls, entry: Mapping[str, Any]) -> DesignRecord:
@@ -487,8 +491,6 @@ class ScenarioRecord(_Record):
     extra: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     key_order: tuple[str, ...] = ()
 
-    _NAMED = ("name", "disturbance", "dt", "horizon", "plant_params", "delay", "metrics",
-              "u_max", "actuator_effectiveness")
 
     @property
     def is_delayed(self) -> bool:

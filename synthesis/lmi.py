@@ -44,9 +44,9 @@ import cvxpy as cp
 import numpy as np
 
 __all__ = [
-    "SynthesisError", "sym", "eye", "zeros", "sym_bmat", "robust_block", "Scaling",
-    "auto_state_scaling", "LMIProblem", "SolveInfo", "Certificate", "Design", "solve",
-    "feasp", "FeaspResult", "level_ratio", "PEAK_ACTIVE_TOL",
+    "SynthesisError", "SolverBreakdown", "sym", "eye", "zeros", "sym_bmat", "robust_block",
+    "Scaling", "auto_state_scaling", "LMIProblem", "SolveInfo", "Certificate", "Design",
+    "solve", "feasp", "FeaspResult", "level_ratio", "PEAK_ACTIVE_TOL",
 ]
 
 PEAK_ACTIVE_TOL = 1e-3
@@ -61,6 +61,12 @@ Builder = Callable[[Mapping[str, Any]], Mapping[str, Any]]
 class SynthesisError(RuntimeError):
     """A synthesis problem has no certified solution (infeasible, unbounded, inaccurate,
     solver failure, or a returned point that fails re-verification)."""
+
+
+class SolverBreakdown(SynthesisError):
+    """The solver itself failed (an exception inside it, e.g. a singular factorisation), as
+    opposed to a status it returned: the problem may still be feasible, and another solver
+    may solve it."""
 
 
 # --------------------------------------------------------------------------------------
@@ -536,7 +542,7 @@ def solve(problem: LMIProblem, *, solver: str = "CLARABEL", verify_tol: float = 
         try:
             prob.solve(solver=solver, verbose=verbose, **solver_options)
         except cp.SolverError as e:
-            raise SynthesisError(
+            raise SolverBreakdown(
                 f"{solver} failed on the {label} ({e}); the LMIs may be infeasible or badly "
                 "scaled: run "
                 "jaxsusp.synthesis.lmi.feasp(problem) to see by how much") from e

@@ -121,8 +121,9 @@ import numpy as np
 from jaxsusp._checks import check_int, check_range
 
 from . import analysis
-from .lmi import (PEAK_ACTIVE_TOL, Certificate, Design, LMIProblem, SynthesisError,
-                  auto_state_scaling, level_ratio, robust_block, solve, sym, sym_bmat)
+from .lmi import (PEAK_ACTIVE_TOL, Certificate, Design, LMIProblem, SolverBreakdown,
+                  SynthesisError, auto_state_scaling, level_ratio, robust_block, solve, sym,
+                  sym_bmat)
 
 __all__ = [
     "DelaySpec", "vertex_plants", "state_feedback", "output_feedback", "algorithm1",
@@ -172,9 +173,7 @@ def solve_lmi(problem: LMIProblem, solver_options=None):
         return solve(problem, **{**CLARABEL_OPTIONS, **user})
     try:
         return solve(problem, **{**SOLVER_OPTIONS, **user})
-    except SynthesisError as e:
-        if "CVXOPT failed" not in str(e):  # infeasible or unverified: not a solver breakdown
-            raise
+    except SolverBreakdown as e:  # not an infeasible status or an unverified point
         zero = {k: np.zeros(v.shape) for k, v in problem.variables.items()}
         entries = sum(np.shape(B)[0] ** 2 for B in problem.build(zero).values())
         if entries > FALLBACK_MAX_ENTRIES:
