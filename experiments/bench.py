@@ -22,8 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsusp import controllers, fastsim, metrics, presets, roads
+from jaxsusp import controllers, delays, fastsim, metrics, presets, roads
 from jaxsusp.discretize import discretize
+from jaxsusp.options import Execution
 from jaxsusp.simulate import simulate
 
 DT = 1e-3
@@ -51,7 +52,7 @@ def _kernel_fn(dtype, n_threads=None):
     discretised (:func:`_kernel_plant`)."""
     def f(K, plant, w):
         res = fastsim.simulate_lti(plant, K, w, input_delay=DELAY, u_max=U_MAX, dtype=dtype,
-                                   n_threads=n_threads)
+                                   n_threads=n_threads, stability_test="trajectory")
         return metrics.summary(res)["rms_body_acc"]
 
     return f
@@ -81,11 +82,14 @@ def bench_kernel_grad(batch, steps, dtype):
 
 
 def _jax_fn(dtype, remat=False, block_size=BLOCK):
+    """The ``lax.scan`` path (``engine="scan"``: ``simulate`` would pick the kernel)."""
     def loss(K, ms, w):
         plant = presets.build("halfcar_liu2020", ms=ms)
         res = simulate(plant, controllers.StateFeedback(K), w, dt=DT, input_delay=DELAY,
-                       actuator=controllers.actuator(U_MAX), dtype=dtype, remat=remat,
-                       block_size=block_size)
+                       actuator=controllers.actuator(U_MAX),
+                       stability_test="trajectory",
+                       execution=Execution(dtype=dtype, remat=remat, block_size=block_size,
+                                           engine="scan"))
         return metrics.summary(res)["rms_body_acc"]
 
     return loss
@@ -198,6 +202,189 @@ def bench_scipy(batch, steps):
     return batch * steps / t, np.array(out)
 
 
+# --------------------------------------------------------------------------------------
+# the user's workload: what a sweep through the public API runs, against a plain C loop
+
+USER_DELAY = delays.BernoulliTwoInterval(0.5, 0.01, 0.04)  # seconds, drawn per step
+"""The user workload's network delay: per step and per sample (own key), 10-40 ms."""
+
+
+def _user_inputs(batch: int, steps: int, seed: int = 0):
+    """Sprung masses ``(B,)`` [kg], one class-C ISO road per sample ``(B, T, 2)`` [m/s]
+    (float32) and per-sample delay keys ``(B,)``."""
+    k_ms, k_road, k_delay = jax.random.split(jax.random.key(seed), 3)
+    ms = jax.random.uniform(k_ms, (batch,), minval=454.5, maxval=555.5)
+    prm = presets.PRESETS["halfcar_liu2020"].params
+    w = roads.half_car_iso_road(jax.random.split(k_road, batch), DT, steps, 12.5, "C",
+                                prm["a"], prm["b"]).w
+    return ms, jnp.asarray(w, jnp.float32), jax.random.split(k_delay, batch)
+
+
+def _user_simulate(K, ms, w, keys, engine="auto", stability_test="auto"):
+    """The documented call: per-sample half cars, the per-sample Bernoulli delay, per-sample
+    roads, 1500 N saturation, float32."""
+    plant = presets.build("halfcar_liu2020", ms=ms)
+    return simulate(plant, controllers.StateFeedback(K), w, dt=DT, input_delay=USER_DELAY,
+                    key=keys, delay_rounding="nearest", actuator=controllers.actuator(U_MAX),
+                    stability_test=stability_test,
+                    execution=Execution(dtype=jnp.float32, engine=engine))
+
+
+def bench_user(batch, steps, engine, stability_test="auto"):
+    """``simulate`` on the user workload: the first call's time (everything a new
+    configuration costs: discretisation, delay draws, compilation) and the throughput of the
+    best of two further calls."""
+    ms, w, keys = _user_inputs(batch, steps)
+    K = jnp.asarray(K_BENCH, jnp.float32)
+    run = lambda: jax.block_until_ready(  # noqa: E731
+        _user_simulate(K, ms, w, keys, engine, stability_test).sum_sq)
+    t0 = time.perf_counter()
+    ss = run()
+    first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(2):
+        t0 = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - t0)
+    return dict(first_call_s=first, rate=batch * steps / best, sum_sq=np.asarray(ss))
+
+
+def _c_reference():
+    """The C loop of ``jaxsusp/_kernels/bench_ref.c``, built here with the system C compiler
+    (``-O3 -march=native -fopenmp``; without OpenMP if that fails); ``None`` without one."""
+    import ctypes
+    import hashlib
+    import shutil
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    src = Path(fastsim.__file__).resolve().parent / "_kernels" / "bench_ref.c"
+    cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        return None
+    cache = Path(tempfile.gettempdir()) / f"jaxsusp-bench-{os.getuid()}"
+    cache.mkdir(parents=True, exist_ok=True)
+    for flags in (["-fopenmp"], []):
+        args = ["-O3", "-march=native", "-shared", "-fPIC", *flags]
+        tag = hashlib.sha256(src.read_bytes() + " ".join([cc, *args]).encode()).hexdigest()[:16]
+        lib = cache / f"bench_ref_{tag}.so"
+        if not lib.is_file():
+            tmp = lib.with_suffix(".tmp.so")
+            if subprocess.run([cc, *args, str(src), "-o", str(tmp), "-lm"],
+                              capture_output=True).returncode != 0:
+                continue
+            os.replace(tmp, lib)
+        f = ctypes.CDLL(str(lib)).jaxsusp_bench_ref_f32
+        f.restype = ctypes.c_int
+        return f
+    return None
+
+
+def bench_c_user(fn, batch, steps):
+    """The C reference on exactly the user workload's arrays (the same sampled plants, roads
+    and delay draws as ``simulate``): ``(sample-steps/s, sum_sq (B, p))``."""
+    import ctypes
+
+    from jaxsusp import simulate as sim
+
+    ms, w, keys = _user_inputs(batch, steps)
+    plant = discretize(presets.build("halfcar_liu2020", ms=ms), DT)
+    off, _, cap = sim._delay_setup(USER_DELAY, DT, steps, (batch,), sim._delay_keys(keys)[0],
+                                   False, "nearest", None, "input_delay")
+    Bp = -(-batch // 16) * 16
+    pad = lambda a: np.concatenate([a, np.repeat(a[..., -1:], Bp - batch, -1)], -1)  # noqa: E731
+    last = lambda a: np.ascontiguousarray(pad(np.moveaxis(np.asarray(a, np.float32), 0, -1)))  # noqa: E731
+    mats = [last(getattr(plant, f)) for f in ("Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu",
+                                              "D_zw")]
+    Kb = np.ascontiguousarray(np.broadcast_to(K_BENCH.astype(np.float32)[..., None],
+                                              (2, 8, Bp)))
+    wb = last(w)                                   # (T, q, Bp) from (B, T, q)
+    wb = np.ascontiguousarray(np.moveaxis(pad(np.moveaxis(np.asarray(w, np.float32), 0, -1)),
+                                          0, 0))
+    ob = np.ascontiguousarray(pad(np.asarray(off, np.int32)))
+    bounds = last(plant.bounds)
+    p = bounds.shape[0]
+    out = [np.zeros((p, Bp), np.float32), np.zeros((p, Bp), np.float32),
+           np.zeros((p, Bp), np.int32), np.zeros((Bp,), np.int32)]
+    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
+    I = ctypes.c_int64  # noqa: E741
+
+    def call():
+        r = fn(I(8), I(2), I(2), I(p), I(Bp), I(steps), I(cap), *map(ptr, mats), ptr(Kb),
+               ptr(wb), ptr(ob), ctypes.c_float(U_MAX), ctypes.c_float(1e3), ptr(bounds),
+               *map(ptr, out))
+        if r != 0:
+            raise RuntimeError("bench_ref refused the sizes")
+
+    call()
+    best = np.inf
+    for _ in range(2):
+        t0 = time.perf_counter()
+        call()
+        best = min(best, time.perf_counter() - t0)
+    return batch * steps / best, out[0][:, :batch].T
+
+
+def bench_user_grad(batch, steps):
+    """``value_and_grad`` in K of tune's objective (:func:`jaxsusp.tune.evaluate`: weighted
+    RMS plus a penalty on the peak-ratio constraints) on the user workload, against the same
+    objective's forward pass; both through ``simulate``'s automatic engine."""
+    from jaxsusp import tune
+    from jaxsusp import simulate as sim
+
+    ms, w, keys = _user_inputs(batch, steps)
+    plant = discretize(presets.build("halfcar_liu2020", ms=ms), DT)
+    off, _, _ = sim._delay_setup(USER_DELAY, DT, steps, (batch,), sim._delay_keys(keys)[0],
+                                 False, "nearest", None, "input_delay")
+    tb = tune.Batch(plant=plant, w=w, delay=jnp.asarray(off).T * DT, effectiveness=None,
+                    params={}, max_delay=USER_DELAY.max_delay(), dt=DT, u_max=U_MAX)
+    obj = tune.Objective(weights={"body_acc": 1.0, "pitch_acc": 0.5},
+                         constraints=("defl_front", "defl_rear"))
+    names = presets.build("halfcar_liu2020").output_names
+
+    def loss(K):
+        ev = tune.evaluate(controllers.StateFeedback(K), tb, obj, names)
+        return ev.objective + 10.0 * jnp.mean(jnp.maximum(ev.g, 0.0) ** 2)
+
+    K = jnp.asarray(K_BENCH, jnp.float32)
+    tb = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32) if hasattr(a, "dtype") and
+                                jnp.issubdtype(a.dtype, jnp.floating) else a, tb)
+    t_f = _time(jax.jit(loss), K, repeat=2)
+    t_g = _time(jax.jit(jax.value_and_grad(loss)), K, repeat=2)
+    return dict(t_forward=t_f, t_grad=t_g, grad_over_forward=t_g / t_f)
+
+
+def _user_workload(records: list, quick: bool) -> None:
+    """The user workload's rows, each beside the C reference of the same arrays."""
+    steps = 2000 if quick else 5000
+    batches = [256, 1024] if quick else [256, 4096, 16384]
+    cref = _c_reference()
+    print(f"\nuser workload: half car, per-sample masses, per-sample Bernoulli delay 10-40 ms, "
+          f"per-sample class-C roads, 1500 N saturation, float32, {steps} steps, through "
+          "simulate (engine auto = the kernel; scan forced), against a plain C loop of the same "
+          "arrays (" + ("built here with -O3 -march=native" if cref else "no C compiler: "
+                        "no reference") + ")")
+    for b in batches:
+        c_rate, c_ss = bench_c_user(cref, b, steps) if cref else (None, None)
+        if c_rate:
+            _record(records, "c_ref", "float32", b, steps, c_rate)
+        for engine, st in (("auto", "auto"), ("auto", "trajectory"), ("scan", "auto")):
+            if engine == "scan" and b > 4096:
+                continue  # minutes per call: the ratio is plain at 4096
+            u = bench_user(b, steps, engine, st)
+            extra = dict(engine=engine, stability_test=st,
+                         first_call_s=round(u["first_call_s"], 3))
+            if c_rate:
+                extra["ratio_to_c"] = round(u["rate"] / c_rate, 3)
+                extra["max_rel_diff_to_c"] = float(f"{np.max(np.abs(u['sum_sq'] / c_ss - 1)):.1e}")
+            _record(records, "user", "float32", b, steps, u["rate"], **extra)
+    gb = 256 if quick else 1024
+    g = bench_user_grad(gb, steps)
+    _record(records, "user_grad", "float32", gb, steps, gb * steps / g["t_grad"],
+            **{k: round(v, 3) for k, v in g.items()})
+
+
 def _slope(x, y):
     return float(np.polyfit(np.log(x), np.log(y), 1)[0])
 
@@ -307,6 +494,26 @@ def _gradients(records: list, steps: int, quick: bool, kernel: bool) -> None:
                   f"{g_times[horizons.index(st)] / g['t_grad']:.1f}x faster")
 
 
+def _cpu() -> str:
+    """The CPU model and its vector extensions (a speed figure names the machine)."""
+    model, flags = "unknown CPU", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name") and model == "unknown CPU":
+                    model = line.split(":", 1)[1].strip()
+                elif line.startswith(("flags", "Features")) and not flags:
+                    flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        import platform
+
+        model = platform.processor() or platform.machine()
+    ext = [e for e in ("avx512f", "avx2", "fma", "asimd", "sve") if e in flags]
+    vb = fastsim.vector_bytes() if fastsim.available() else None
+    return f"{model} [{', '.join(ext) or 'no AVX/NEON flags read'}]" + (
+        f", kernel lanes {vb} bytes" if vb else "")
+
+
 def main(*, quick: bool = False, json_path: str | None = None) -> int:
     """Run the benchmark, print its table and ratios; write the records to ``json_path``."""
     devices = jax.device_count()
@@ -317,12 +524,15 @@ def main(*, quick: bool = False, json_path: str | None = None) -> int:
     kernel = fastsim.available()
     print(f"jaxsusp bench: half car, per-sample matrices, 20 ms input delay, saturation, "
           f"class-B road; {steps} steps of 1 ms; {devices} JAX device(s) "
-          f"({jax.devices()[0].platform}); {os.cpu_count()} CPU cores")
+          f"({jax.devices()[0].platform}); {os.cpu_count()} CPU cores; {_cpu()}")
+    print("(these rows time the loop alone: stability_test='trajectory'; the eigenvalue "
+          "verdict of the default 'auto' is timed in the user-workload rows below)")
     print(f"{'impl':8s} {'dtype':8s} {'batch':>6s} {'steps':>6s} {'sample-steps/s':>15s}")
     _throughput(records, batches, steps, base_steps, quick, kernel)
     agree = _agreement(kernel)
     _print_ratios(records, batches)
     _gradients(records, steps, quick, kernel)
+    _user_workload(records, quick)
     f32 = [(r["batch"], r["batch"] * r["steps"] / r["sample_steps_per_s"]) for r in records
            if r["impl"] == "jaxsusp" and r["dtype"] == "float32" and r["devices"] == 1
            and r.get("block_size") == BLOCK]

@@ -279,12 +279,12 @@ class TimeVarying:
         return xp.broadcast_to(v / dt, (n_steps,) + tuple(batch_shape)), True
 
 
-def _stochastic_offsets(proc, n_updates: int, batch_shape, key, finish):
+def _stochastic_offsets(proc, n_updates: int, batch_shape, key, dt, n_steps):
     """``(n_steps,) + batch_shape`` delays [steps] of a stochastic process.
 
     ``proc._draws(key, n_updates, shape)`` gives the process's random draws (a tuple of
-    ``(n_updates,) + shape`` arrays) from one typed key, ``finish(draws)`` turns them into
-    delays. One key (shape ``()``) draws the whole batch at once (the numbers depend on
+    ``(n_updates,) + shape`` arrays) from one typed key, ``proc._finish(draws, dt,
+    n_steps)`` turns them into delays (one compiled program: :func:`_finish`). One key (shape ``()``) draws the whole batch at once (the numbers depend on
     ``batch_shape``); a key array of shape ``K`` broadcasting to ``batch_shape`` draws each
     distinct key's path with a batch shape of ``()``, so a sample's path depends on its key
     only, and samples that share a key (a broadcast axis) share the path.
@@ -295,7 +295,7 @@ def _stochastic_offsets(proc, n_updates: int, batch_shape, key, finish):
     keys = as_key(key, name="key", batch=True)
     S = tuple(batch_shape)
     if keys.shape == ():
-        return finish(proc._draws(keys, n_updates, S))
+        return _finish(proc, dt, n_steps, proc._draws(keys, n_updates, S))
     check_key_shape("key", keys.shape, S)
     n, K = math.prod(keys.shape), keys.shape
     if n == 0 or not _hashable(proc):  # a process holding arrays cannot be static: op by op
@@ -305,10 +305,26 @@ def _stochastic_offsets(proc, n_updates: int, batch_shape, key, finish):
         # of nearby sizes share one compilation; each key's draw is independent of the rest
         size = max(_MIN_KEYS, 1 << (n - 1).bit_length())
         draws = _draws_per_key(proc, n_updates, _pad_keys(keys, size))
-    # (prod K, n_updates) -> (n_updates,) + K: the float arithmetic of finish() then runs
-    # op by op as for one key, so a sample's delays equal its lone draw to the last bit
-    out = finish(_per_key_layout(draws, n, (n_updates,) + (1,) * (len(S) - len(K)) + K))
+    # (prod K, n_updates) -> (n_updates,) + K: the float arithmetic of _finish then runs
+    # elementwise as for one key, so a sample's delays equal its lone draw to the last bit
+    out = _finish(proc, dt, n_steps,
+                  _per_key_layout(draws, n, (n_updates,) + (1,) * (len(S) - len(K)) + K))
     return jnp.broadcast_to(out, out.shape[:1] + S)
+
+
+def _finish(proc, dt, n_steps, draws):
+    """``proc._finish(draws, dt, n_steps)`` compiled once per process, step and horizon (op
+    by op, a pass over ``n_steps x B`` values per operation, it took longer than the draws).
+    The same compiled elementwise program serves one key and per-sample keys, so a sample's
+    delays do not depend on the batch it is drawn in (tests/test_keys.py)."""
+    if not _hashable(proc):
+        return proc._finish(draws, dt, n_steps)
+    return _finish_compiled(proc, float(dt), int(n_steps), draws)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _finish_compiled(proc, dt, n_steps, draws):
+    return proc._finish(draws, dt, n_steps)
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
@@ -399,11 +415,11 @@ class BernoulliTwoInterval:
         depends on its own key only). ``ValueError`` without a key, or for a key array of
         another shape.
         """
-        def finish(draws):
-            return jnp.repeat(self._seconds(*draws), self.update_every, axis=0)[:n_steps] / dt
-
         n_upd = -(-n_steps // self.update_every)
-        return _stochastic_offsets(self, n_upd, batch_shape, key, finish), True
+        return _stochastic_offsets(self, n_upd, batch_shape, key, dt, n_steps), True
+
+    def _finish(self, draws, dt, n_steps):
+        return jnp.repeat(self._seconds(*draws), self.update_every, axis=0)[:n_steps] / dt
 
 
 @dataclasses.dataclass(frozen=True)
@@ -462,12 +478,12 @@ class MarkovChain:
     def offsets(self, dt, n_steps, batch_shape, key=None):
         """``((n_steps,) + batch_shape delays [steps], True)``; ``key`` as in
         :meth:`BernoulliTwoInterval.offsets` (one key, or per-sample keys)."""
-        def finish(draws):
-            sec = jnp.asarray(self.values)[draws[0]]
-            return jnp.repeat(sec, self.update_every, axis=0)[:n_steps] / dt
-
         n_upd = -(-n_steps // self.update_every)
-        return _stochastic_offsets(self, n_upd, batch_shape, key, finish), True
+        return _stochastic_offsets(self, n_upd, batch_shape, key, dt, n_steps), True
+
+    def _finish(self, draws, dt, n_steps):
+        sec = jnp.asarray(self.values)[draws[0]]
+        return jnp.repeat(sec, self.update_every, axis=0)[:n_steps] / dt
 
 
 BUILT_IN = (Fixed, PerSample, TimeVarying, BernoulliTwoInterval, MarkovChain)

@@ -21,6 +21,9 @@ _TAYLOR_DEGREE = 16
 _MAX_SQUARINGS = 24  # scaled norm <= 0.5 for ||M||_1 up to 4e6
 
 
+# compiled once per shape: called eagerly, the two loops below were traced and compiled
+# anew at every call (a fresh body closure each time), 0.1 s per discretisation
+@jax.jit
 def _batched_expm(M):
     """``expm`` of ``S + (N, N)`` matrices by scaling and squaring of a Taylor polynomial.
 

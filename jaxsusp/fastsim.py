@@ -1,26 +1,37 @@
-"""Compiled CPU kernel for the batched Monte-Carlo loop ``u = K x`` with a fixed input delay.
+"""Compiled CPU kernel for every linear sampled-data loop :func:`jaxsusp.simulate.simulate` runs.
 
-:func:`simulate_lti` runs exactly the loop of :func:`jaxsusp.simulate.simulate` for one
-structure -- per-sample sampled plant, state feedback ``u = K x``, a whole-step input delay
-(ring buffer of commands), symmetric saturation, online metrics only -- in C++
-(``jaxsusp/_kernels/lti_sim.cc``) called through the XLA FFI (``jax.ffi.ffi_call``), so it
-composes with ``jax.jit`` and returns the same :class:`~jaxsusp.simulate.SimResult` that
-:func:`jaxsusp.metrics.summary` reads. Blocks of 16 samples run the whole horizon with their
-matrices in L1 and their states in vector registers (GCC vector types, 64-byte lanes), split
-over CPU threads; XLA's per-step
-dispatch, which bounds the ``lax.scan`` version (docs/performance.md), is gone: 1.9e8
-sample-steps/s per core for the half car in float32, 9e7 in float64 (``jaxsusp bench``).
+A linear plant (a :class:`~jaxsusp.plants.LinearPlant`, discretised, or a
+:class:`~jaxsusp.discretize.DiscretePlant`; zero-order hold of ``w``, no state delay) closed
+by a static linear law (any :class:`~jaxsusp.protocols.LinearController`: state feedback,
+output feedback on measured rows, per-sample gains, fuzzy gains scheduled by a plant
+parameter) with any input delay (none, fixed, per-sample, time-varying, Bernoulli, Markov;
+whole steps), saturation and actuator effectiveness (shared or per sample), shared or
+per-sample disturbances and online metrics only is run by ``simulate`` in C++
+(``jaxsusp/_kernels/lti_sim.cc``) through the XLA FFI when the kernel is available
+(:func:`available`), and by ``lax.scan`` otherwise: the same loop, the same step order, the
+same :class:`~jaxsusp.simulate.SimResult`, agreeing to rounding (tested to 1e-10 in float64).
+``simulate(..., engine="scan")`` or ``engine="kernel"`` forces a path
+(:class:`~jaxsusp.options.Execution`). Delays drawn at random are drawn by ``jax.random`` in
+Python exactly as for the scan and streamed to the kernel as offsets (``(n_steps, B)`` int32).
+
+Blocks of samples run the whole horizon with their matrices in L1 and their states in vector
+registers; the lane width follows the machine the kernel is built on (64-byte vectors with
+AVX-512, 32 with AVX/AVX2, 16 on SSE2 and ARM NEON: :func:`vector_bytes`), and the blocks are
+split over CPU threads.
 
 The kernel is built on first use with the system C++ compiler (``$CXX`` or ``g++``, flags
 ``-O3 -march=native``) into ``$JAXSUSP_CACHE`` (default ``~/.cache/jaxsusp``), keyed by the
-source, the compiler and the jaxlib version. :func:`available` says whether that worked;
-without a compiler the rest of jaxsusp is unaffected.
+source, the compiler and the jaxlib version. Without a compiler ``simulate`` says so once on
+stderr and uses ``lax.scan``.
 
-Reverse mode with respect to the gain ``K`` (``jax.grad`` of anything computed from
-``sum_sq``, e.g. RMS values) runs a second kernel: the forward pass storing the states, then
-the adjoint recursion backwards in time; a diverged sample's gradient is NaN. Gradients in the
-plant, the road or through peaks raise ``NotImplementedError`` (use
-:func:`jaxsusp.simulate.simulate` for those).
+Reverse mode: gradients of ``sum_sq`` (RMS values) and ``peak`` with respect to the gain
+(and so to anything the gain is computed from: rule gains, measured-row gains) run the
+adjoint kernel (the forward pass storing states and delayed commands, then the adjoint
+recursion backwards in time; a peak's gradient flows to the step where it was first reached;
+a diverged sample's gradient is NaN). Any other gradient (plant parameters, the road, the
+actuator, ``x0``) is computed by reverse mode through the ``lax.scan`` loop on the same
+operands, so every gradient ``simulate`` offered before is still there. Forward mode
+(``jax.jvp``, ``jax.jacfwd``) and ``jax.vmap`` over ``simulate`` take the ``lax.scan`` path.
 """
 from __future__ import annotations
 
@@ -39,16 +50,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsusp.discretize import DiscretePlant, discretize
+from jaxsusp.discretize import DiscretePlant
 from jaxsusp.plants import LinearPlant
 from jaxsusp import stability
 from jaxsusp._checks import check_range, check_signal
-from jaxsusp.simulate import SimResult, bounded_outputs
 
-__all__ = ["available", "simulate_lti", "KernelUnavailable"]
+__all__ = ["available", "simulate_lti", "KernelUnavailable", "vector_bytes", "kernel_misfit"]
 
 _SRC = Path(__file__).resolve().parent / "_kernels" / "lti_sim.cc"
-_LANES = 16  # the batch is padded to a multiple of this (the kernel's kBatchMultiple)
+_PAD = 16  # the batch is padded to a multiple of this (the kernel's kBatchMultiple)
 _TARGETS = {jnp.dtype(jnp.float32): "jaxsusp_lti_sim_f32",
             jnp.dtype(jnp.float64): "jaxsusp_lti_sim_f64"}
 _LOCK = threading.Lock()
@@ -101,6 +111,7 @@ def _load() -> None:
             return
         try:
             lib = ctypes.cdll.LoadLibrary(str(_build()))
+            lib.jaxsusp_vector_bytes.restype = ctypes.c_int
             for sym, dt in (("LtiSimF32", jnp.float32), ("LtiSimF64", jnp.float64)):
                 jax.ffi.register_ffi_target(_TARGETS[jnp.dtype(dt)],
                                             jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
@@ -119,76 +130,269 @@ def available() -> bool:
     return True
 
 
-_PLANT_ARGS = ("Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw", "w", "bounds")
+def vector_bytes() -> int:
+    """Bytes per lane vector the kernel was built with (64: AVX-512, 32: AVX/AVX2, 16: SSE2
+    or NEON); builds it on first use. Raises :class:`KernelUnavailable` without a kernel."""
+    _load()
+    return int(_STATE["lib"].jaxsusp_vector_bytes())
 
 
-def _call(statics, K, Phi, Gu, Gw, C, Du, Dw, w, bounds, g_ss, adjoint):
+# sizes the kernel takes (its NMAX, MMAX, QMAX, PMAX)
+_LIMITS = {"n": 16, "m": 4, "q": 4, "p": 16}
+_OPERANDS = ("K", "Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw", "w", "bounds", "u_max",
+             "effectiveness", "x0")
+_announced: list = []
+
+
+def _transformed(leaf) -> bool:
+    """Whether ``leaf`` is traced by forward-mode autodiff or ``vmap`` (at any depth)."""
+    t = leaf
+    while isinstance(t, jax.core.Tracer):
+        if type(t).__name__ in ("JVPTracer", "BatchTracer"):
+            return True
+        t = getattr(t, "primal", getattr(t, "val", None))
+    return False
+
+
+def kernel_misfit(plant, controller, *, sizes: dict, dtype, fractional: bool, save_every: int,
+                  state_delay: bool, operands=()) -> str | None:
+    """Why the loop cannot run through the kernel (a sentence), or ``None`` when it can.
+
+    Args:
+        plant: the sampled plant ``simulate`` runs (after discretisation).
+        controller: the controller.
+        sizes: ``{"n": .., "m": .., "q": .., "p": ..}`` of the loop.
+        dtype: computation dtype.
+        fractional: interpolated delay reads.
+        save_every: ``> 0`` when trajectories are saved.
+        state_delay: the loop has a state delay.
+        operands: pytrees whose leaves may be traced (forward mode and ``vmap`` take the
+            ``lax.scan`` path).
+    """
+    from jaxsusp.protocols import LinearController
+
+    if not isinstance(plant, DiscretePlant):
+        return f"the plant ({type(plant).__name__}) is not a linear sampled plant"
+    if plant.Gamma_w1 is not None:
+        return "the disturbance is held first-order (disturbance_hold='foh')"
+    if state_delay or plant.Gamma_d is not None:
+        return "the loop has a state delay"
+    if not isinstance(controller, LinearController) or controller.state_gain(sizes["n"]) is None:
+        return (f"the controller ({type(controller).__name__}) is not a static linear law "
+                "(a LinearController whose state_gain is not None)")
+    if fractional:
+        return "fractional (interpolated) delay reads"
+    if save_every:
+        return "trajectories are saved (save_every > 0)"
+    big = [f"{k} = {sizes[k]} > {lim}" for k, lim in _LIMITS.items() if sizes[k] > lim]
+    if big:
+        return "the loop is larger than the kernel takes (" + ", ".join(big) + ")"
+    if jnp.dtype(dtype) not in _TARGETS:
+        return f"dtype {jnp.dtype(dtype)} (float32 or float64 only)"
+    if jax.default_backend() != "cpu":
+        return f"the default backend is {jax.default_backend()}, the kernel runs on the CPU"
+    if any(_transformed(a) for a in jax.tree_util.tree_leaves(operands)):
+        return "forward-mode autodiff (jvp, jacfwd) or vmap over simulate"
+    if not available():
+        if not _announced:  # one line per process, then the scan path silently
+            _announced.append(True)
+            import sys
+            print(f"jaxsusp: compiled kernel unavailable ({_STATE['error'].splitlines()[0]}); "
+                  "simulate uses lax.scan", file=sys.stderr)
+        return f"the kernel is unavailable: {_STATE['error'].splitlines()[0]}"
+    return None
+
+
+def _call(statics, ops, g_ss, g_pk, adjoint):
     """The FFI call on batch-last, padded operands: ``(sum_sq, peak, n_viol, diverged,
-    diverged_at, dK)``; ``dK`` only with ``adjoint`` (reverse mode for cotangent ``g_ss``)."""
-    dtype, delay_steps, u_max, div_bound, n_threads = statics
-    p, Bp = C.shape[0], C.shape[2]
-    m, n = K.shape[0], K.shape[1]
+    diverged_at, win, dK)``; ``dK`` only with ``adjoint`` (reverse mode for the cotangents
+    ``g_ss`` of ``sum_sq`` and ``g_pk`` of ``peak``)."""
+    dtype, d, cap, div_bound, n_threads, growth, g_start, g_len, eps, n_win, _dt = statics
+    K, Phi, Gu, Gw, C, Du, Dw, w, bounds, umax, eff, x0, off = ops
+    (p, _, Bp), (m, n, _) = C.shape, K.shape
     dt = jnp.dtype(dtype)
     out_types = (jax.ShapeDtypeStruct((p, Bp), dt), jax.ShapeDtypeStruct((p, Bp), dt),
                  jax.ShapeDtypeStruct((p, Bp), jnp.int32), jax.ShapeDtypeStruct((Bp,), jnp.int32),
-                 jax.ShapeDtypeStruct((Bp,), jnp.int32), jax.ShapeDtypeStruct((m, n, Bp), dt))
-    return jax.ffi.ffi_call(_TARGETS[dt], out_types)(
-        Phi, Gu, Gw, C, Du, Dw, K, w, bounds, g_ss, delay_steps=np.int64(delay_steps),
-        u_max=np.float64(u_max), div_bound=np.float64(div_bound),
-        n_threads=np.int64(n_threads), adjoint=np.int64(adjoint))
+                 jax.ShapeDtypeStruct((Bp,), jnp.int32), jax.ShapeDtypeStruct((n_win, Bp), dt),
+                 jax.ShapeDtypeStruct((m, n, Bp), dt))
+    return jax.ffi.ffi_call(_TARGETS[dt], out_types, vmap_method="sequential")(
+        Phi, Gu, Gw, C, Du, Dw, K, w, bounds, umax, eff, x0, off, g_ss, g_pk,
+        delay_steps=np.int64(d), capacity=np.int64(cap), div_bound=np.float64(div_bound),
+        n_threads=np.int64(n_threads), adjoint=np.int64(adjoint), growth=np.int64(growth),
+        g_start=np.int64(g_start), g_len=np.int64(g_len), probe_eps=np.float64(eps))
+
+
+def _reference(statics, *ops):
+    """``(sum_sq, peak)`` of the same loop through :func:`jaxsusp.simulate.simulate`'s
+    ``lax.scan`` on the kernel's operands: the reverse mode of every gradient the adjoint
+    kernel does not cover."""
+    from jaxsusp import simulate as sim
+    from jaxsusp.controllers import Actuator, StateFeedback
+
+    dtype, d, cap, div_bound, _, _, _, _, _, _, dt = statics
+    K, Phi, Gu, Gw, C, Du, Dw, w, bounds, umax, eff, x0, off = ops
+    plant_b = DiscretePlant(Phi, Gu, Gw, C, Du, Dw, bounds, dt=dt)
+    in_off = None if (d == 0 and cap == 1) else (jnp.int32(d) if d >= 0 else off)
+    cfg = sim._ScanConfig(
+        dt=dt, n_steps=int(w.shape[0]), in_var=d < 0 and off.ndim == 2, st_var=False,
+        in_cap=cap if in_off is not None else 0, st_cap=0, fractional=False, foh=False,
+        save_every=0, remat=True, unroll=1, bound=div_bound, dtype=jnp.dtype(dtype),
+        growth=False)
+    acc, *_ = sim._run((plant_b, StateFeedback(K), Actuator(umax, eff), x0,
+                        w if w.ndim == 3 else w[..., None], in_off, None, bounds), cfg)
+    return acc["sum_sq"], acc["peak"]
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _core(statics, K, *plant):
-    g0 = jnp.zeros(plant[-1].shape, plant[-1].dtype)
-    return _call(statics, K, *plant, g0, 0)[:5]
+def _core(statics, *ops):
+    g0 = jnp.zeros(ops[8].shape, ops[8].dtype)
+    return _call(statics, ops, g0, g0, 0)[:6]
 
 
-def _core_fwd(statics, K, *plant):
-    # symbolic_zeros: each argument says whether it is being differentiated
-    for name, a in zip(_PLANT_ARGS, plant):
-        if a.perturbed:
-            raise NotImplementedError(
-                f"simulate_lti differentiates with respect to K only, not {name}: use "
-                "jaxsusp.simulate.simulate for gradients in plant parameters or roads")
-    vals = tuple(a.value for a in plant)
-    g0 = jnp.zeros(vals[-1].shape, vals[-1].dtype)
-    return _call(statics, K.value, *vals, g0, 0)[:5], (K.value, vals)
+def _core_fwd(statics, *ops):
+    # symbolic_zeros: each operand says whether it is being differentiated
+    vals = tuple(a.value for a in ops)
+    others = tuple(a.perturbed for a in ops[1:])
+    g0 = jnp.zeros(vals[8].shape, vals[8].dtype)
+    # None marks an operand that is not differentiated (a static pytree structure)
+    marks = tuple(jnp.zeros(()) if o else None for o in others)
+    return _call(statics, vals, g0, g0, 0)[:6], (vals, marks)
 
 
 def _core_bwd(statics, res, ct):
     from jax.custom_derivatives import SymbolicZero
 
-    K, plant = res
+    vals, marks = res
     ct_ss, ct_peak = ct[0], ct[1]
-    if not isinstance(ct_peak, SymbolicZero):
-        raise NotImplementedError("simulate_lti: peaks are not differentiable here; "
-                                  "differentiate sum_sq (RMS) only")
-    if isinstance(ct_ss, SymbolicZero):
-        return (jnp.zeros_like(K),) + (None,) * len(plant)
-    out = _call(statics, K, *plant, ct_ss, 1)
-    # a diverged sample has no meaningful gradient: say so rather than return a number
-    dK = jnp.where(out[3].astype(bool)[None, None, :], jnp.nan, out[5])
-    return (dK,) + (None,) * len(plant)
+    zero_ss, zero_peak = isinstance(ct_ss, SymbolicZero), isinstance(ct_peak, SymbolicZero)
+    if zero_ss and zero_peak:
+        return (None,) * len(vals)
+    if all(mk is None for mk in marks):
+        zero = jnp.zeros_like(vals[8])
+        out = _call(statics, vals, zero if zero_ss else ct_ss, zero if zero_peak else ct_peak,
+                    1)   # the adjoint kernel: gradient in K only
+        # a diverged sample has no meaningful gradient: say so rather than return a number
+        dK = jnp.where(out[3].astype(bool)[None, None, :], jnp.nan, out[6])
+        return (dK,) + (None,) * (len(vals) - 1)
+    # anything else (plant, road, actuator, x0): reverse mode through lax.scan
+    diff = [0] + [i + 1 for i, mk in enumerate(marks) if mk is not None and i + 1 != 12]
+    ss_pk = lambda *d: _reference(statics, *[d[diff.index(i)] if i in diff else v  # noqa: E731
+                                            for i, v in enumerate(vals)])
+    _, vjp = jax.vjp(ss_pk, *[vals[i] for i in diff])
+    cts = vjp((jnp.zeros_like(vals[8]) if zero_ss else ct_ss,
+               jnp.zeros_like(vals[8]) if zero_peak else ct_peak))
+    return tuple(cts[diff.index(i)] if i in diff else None for i in range(len(vals)))
 
 
 _core.defvjp(_core_fwd, _core_bwd, symbolic_zeros=True)
 
 
-def _batch_last(a, n_event):
-    """``(B,) + event`` -> ``event + (B,)``."""
-    return jnp.moveaxis(a, 0, -1) if n_event else a
+def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, dt: float,
+               bound: float, dtype, growth: bool, n_threads: int | None = None) -> dict:
+    """The loop of :func:`jaxsusp.simulate.simulate` through the kernel, on its batch-last
+    operands (batch ``B = x_init.shape[-1]``).
+
+    Args:
+        plant_b: batch-last :class:`~jaxsusp.discretize.DiscretePlant` (``(n, n, B)`` or
+            shared ``(n, n)`` matrices).
+        gain: ``(m, n)`` shared or ``(m, n, B)`` per-sample gain on the full state.
+        act_b: batch-last :class:`~jaxsusp.controllers.Actuator` or ``None``.
+        x_init: ``(n, B)`` initial states.
+        w_b: ``(T, q, 1)`` shared or ``(T, q, B)`` per-sample disturbance.
+        in_off: ``None``, a scalar, ``(B,)`` or ``(T, B)`` int32 delay offsets [steps].
+        in_cap: ring-buffer slots (0 without a delay).
+        bounds_b: ``(p, B)`` output bounds.
+        dt: step [s]; bound: divergence bound; dtype: float32 / float64; growth: run the
+            growth probe; n_threads: CPU threads (default: the CPUs the process may use).
+
+    Returns:
+        The scan's accumulators: ``sum_sq``, ``peak``, ``n_viol`` ``(p, B)``, ``diverged``,
+        ``diverged_at`` ``(B,)``, and ``win_d`` ``(W, B)`` with ``growth``.
+    """
+    T, B = w_b.shape[0], x_init.shape[-1]
+    if in_off is None:
+        d, cap, off = 0, 1, None
+    elif jnp.ndim(in_off) == 0 and not isinstance(in_off, jax.core.Tracer):
+        d, cap, off = int(in_off), int(in_cap), None
+    else:
+        d, cap, off = -1, int(in_cap), jnp.asarray(in_off, jnp.int32)
+    if growth:
+        n_win = stability.GROWTH_WINDOWS
+        g_start = T - (T // 2 // n_win) * n_win
+        g_len = max(1, (T - g_start) // n_win)
+    else:
+        n_win, g_start, g_len = 1, 0, 1
+    dt_ = jnp.dtype(dtype)
+    # 0: the kernel uses the CPUs it may run on (decided at run time, not compiled in)
+    statics = (dt_.name, d, cap, float(bound), int(n_threads or 0), int(growth), g_start,
+               g_len, stability.probe_eps(dt_), n_win, float(dt))
+    # the custom-VJP call stays outside the compiled layout programs: inside a jit that is
+    # differentiated, its forward would be traced twice with different residual structures
+    out = _core(statics, *_kernel_operands(statics, plant_b, gain, act_b, x_init, w_b, off,
+                                           bounds_b, B))
+    return _kernel_results(out, B, bool(growth))
 
 
-def simulate_lti(plant, K, w, *, dt: float | None = None, input_delay: float = 0.0,
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _kernel_results(out, B, growth):
+    ss, pk, nv, dv, da, win = out
+    acc = dict(sum_sq=ss[:, :B], peak=pk[:, :B], n_viol=nv[:, :B],
+               diverged=dv[:B].astype(bool), diverged_at=da[:B])
+    if growth:
+        acc["win_d"] = win[:, :B]
+    return acc
+
+
+@functools.partial(jax.jit, static_argnums=(0, 8))
+def _kernel_operands(statics, plant_b, gain, act_b, x_init, w_b, off, bounds_b, B):
+    """:func:`run_kernel`'s layout work (padding to whole blocks, batch-last broadcasting) as
+    one compiled program per configuration and shapes; op by op, a new batch size compiled
+    dozens of small programs. Returns ``_core``'s operands."""
+    n, m = x_init.shape[0], plant_b.Gamma_u.shape[1]
+    Bp = -(-B // _PAD) * _PAD
+    dt_ = jnp.dtype(statics[0])
+
+    def lanes(a, event):
+        """``event`` or ``event + (B,)`` -> ``event + (Bp,)``, the padding repeating the last
+        sample (sliced off afterwards)."""
+        a = jnp.asarray(a, dt_)
+        a = jnp.broadcast_to(a if a.ndim > len(event) else a[..., None], tuple(event) + (B,))
+        return a if Bp == B else jnp.concatenate(
+            [a, jnp.broadcast_to(a[..., -1:], tuple(event) + (Bp - B,))], -1)
+
+    mats = [lanes(getattr(plant_b, f), getattr(plant_b, f).shape[:2])
+            for f in ("Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw")]
+    K = lanes(gain, gain.shape[:2])
+    if act_b is None:
+        umax, eff = jnp.full((m, Bp), jnp.inf, dt_), jnp.ones((m, Bp), dt_)
+    else:
+        from jaxsusp.pytree import batched_field
+
+        umax, eff = (lanes(jnp.broadcast_to(batched_field(act_b, f), (m, B)), (m,))
+                     for f in ("u_max", "effectiveness"))
+    # a shared road stays (T, q): the kernel broadcasts it, no (T, q, B) copy
+    w = w_b[:, :, 0].astype(dt_) if w_b.shape[-1] == 1 else lanes(w_b, w_b.shape[:2])
+    if off is None:
+        off = jnp.zeros((1,), jnp.int32)
+    else:
+        off = jnp.broadcast_to(off, (B,)) if off.ndim == 0 else off
+        if Bp != B:
+            off = jnp.concatenate([off, jnp.broadcast_to(off[..., -1:], off.shape[:-1] + (
+                Bp - B,))], -1)
+    return (K, *mats, w, lanes(bounds_b, bounds_b.shape[:1]), umax, eff, lanes(x_init, (n,)),
+            off)
+
+
+def simulate_lti(plant, K, w, *, dt: float | None = None, input_delay=0.0,
                  u_max: float = math.inf, divergence_bound: float = 1e3, dtype=jnp.float32,
                  n_threads: int | None = None, stability_test: str = "auto",
-                 delay_rounding: str = "exact") -> SimResult:
+                 delay_rounding: str = "exact", key=None):
     """Batched closed loop ``u = K x`` through the compiled kernel (CPU).
 
-    Same loop, order and metrics as :func:`jaxsusp.simulate.simulate` with
-    ``controllers.StateFeedback(K)``, ``input_delay=`` (whole steps),
-    ``actuator=controllers.actuator(u_max)`` and ``save_every=0`` (tested to agree).
+    :func:`jaxsusp.simulate.simulate` with ``controllers.StateFeedback(K)``,
+    ``actuator=controllers.actuator(u_max)`` and ``engine="kernel"`` (so an error, not the
+    scan, when the loop does not fit); ``simulate`` itself picks the kernel for every loop
+    that fits, so this function is a shortcut, not a different loop.
 
     Args:
         plant: :class:`~jaxsusp.plants.LinearPlant` (then give ``dt``) or
@@ -197,110 +401,48 @@ def simulate_lti(plant, K, w, *, dt: float | None = None, input_delay: float = 0
         K: ``(m, n)`` shared or ``(B, m, n)`` per-sample gain [SI].
         w: ``(T, q)`` disturbance shared by all samples or ``(B, T, q)`` per sample [SI].
         dt: sampling period [s] (required with a continuous plant).
-        input_delay: fixed delay of the command [s], ``>= 0`` and below the horizon, a
-            whole number of steps unless ``delay_rounding="nearest"``.
+        input_delay: delay of the command: seconds (a float or ``(B,)`` per sample) or a
+            process of :mod:`jaxsusp.delays` (then give ``key`` if it is random); below the
+            horizon, whole steps unless ``delay_rounding="nearest"``.
         u_max: symmetric saturation of every input [N or rad], ``> 0`` (``inf``: none).
         divergence_bound: ``|x_i|`` above it marks the sample diverged (state units).
         dtype: ``float32`` or ``float64``.
-        n_threads: CPU threads (default: ``os.cpu_count()``).
-        stability_test: ``"auto"``: ``unstable`` from the spectral radius of each sample's
-            sampled loop with its delay (:mod:`jaxsusp.stability`, where the eigenvalue work
-            fits a few seconds); ``"trajectory"``: divergence only.
+        n_threads: CPU threads (default: the CPUs the process may use).
+        stability_test: as in ``simulate`` (``"auto"``, ``"growth"``, ``"trajectory"``).
         delay_rounding: ``"exact"`` (default) or ``"nearest"``, as in ``simulate``.
+        key: randomness of a stochastic delay process, as in ``simulate``.
 
     Returns:
         :class:`~jaxsusp.simulate.SimResult` with ``sum_sq``, ``peak``, ``n_violations``,
-        ``bounds`` ``(B, p)``, ``diverged``, ``diverged_at`` ``(B,)``; no trajectories.
+        ``bounds`` ``S + (p,)``, ``diverged``, ``diverged_at`` ``S`` (``S = (B,)``, or
+        ``()`` for an unbatched plant, gain and road); no trajectories.
 
     Raises:
         KernelUnavailable: the kernel could not be built (no compiler).
-        ValueError: bad shapes or ranges (named).
+        ValueError: bad shapes or ranges (named), or a loop the kernel does not take.
     """
+    from jaxsusp import controllers
+    from jaxsusp.options import Execution
+    from jaxsusp.simulate import simulate
+
     _load()
     dtype = jnp.dtype(dtype)
     if dtype not in _TARGETS:
         raise ValueError(f"dtype must be float32 or float64, got {dtype}")
-    if isinstance(plant, LinearPlant):
-        if dt is None:
-            raise ValueError("dt [s] is required with a continuous LinearPlant")
-        if plant.A_d is not None:
-            raise ValueError("simulate_lti has no state delay: plant.A_d must be None")
-        plant = discretize(plant, float(dt))
-    if not isinstance(plant, DiscretePlant):
-        raise TypeError(f"plant must be a LinearPlant or DiscretePlant, got {type(plant)}")
-    if plant.Gamma_w1 is not None or plant.Gamma_d is not None:
+    if isinstance(plant, LinearPlant) and plant.A_d is not None:
+        raise ValueError("simulate_lti has no state delay: plant.A_d must be None")
+    if isinstance(plant, DiscretePlant) and (plant.Gamma_w1 is not None
+                                             or plant.Gamma_d is not None):
         raise ValueError("simulate_lti supports zero-order hold of w and no state delay")
-    dt = float(plant.dt)
-    if np.ndim(input_delay) != 0 or isinstance(input_delay, jax.core.Tracer):
-        raise ValueError("input_delay must be one concrete delay [s] shared by the batch; "
-                         f"got {type(input_delay).__name__} of shape {np.shape(input_delay)} "
-                         "(per-sample or traced delays: use jaxsusp.simulate.simulate)")
-    check_range("input_delay", input_delay, lo=0.0, lo_open=False, unit="s")
-    input_delay = float(input_delay)
-    if delay_rounding not in ("exact", "nearest"):
-        raise ValueError(f"delay_rounding must be 'exact' or 'nearest', got {delay_rounding!r}")
-    if stability_test not in ("auto", "trajectory"):
-        raise ValueError(f"stability_test must be 'auto' or 'trajectory', got "
-                         f"{stability_test!r}")
-    steps = input_delay / dt
-    if delay_rounding == "exact" and abs(steps - round(steps)) > 1e-6:
-        raise ValueError(f"input_delay = {input_delay:g} s is {steps:.6g} steps of dt = {dt:g} s, "
-                         "not a whole number: pass delay_rounding='nearest' to round it")
-    if not (u_max > 0) or math.isnan(u_max):
-        raise ValueError(f"u_max must be > 0 (inf allowed), got {u_max!r}")
-    if not (divergence_bound > 0):
-        raise ValueError(f"divergence_bound must be > 0, got {divergence_bound!r}")
-    fields = ("Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw")
-    mats = {f: jnp.asarray(getattr(plant, f), dtype) for f in fields}
-    bounds = jnp.asarray(plant.bounds, dtype)
-    if mats["Phi"].ndim == 2:
-        mats = {f: a[None] for f, a in mats.items()}
-        bounds = bounds[None]
-    if mats["Phi"].ndim != 3:
-        raise ValueError(f"plant batch must be (B,) or none, got Phi {mats['Phi'].shape}")
-    B, n = mats["Phi"].shape[0], mats["Phi"].shape[1]
-    m, q, p = mats["Gamma_u"].shape[2], mats["Gamma_w"].shape[2], mats["C_z"].shape[1]
-    K = jnp.asarray(K, dtype)
-    if K.shape == (m, n):
-        K = jnp.broadcast_to(K, (B, m, n))
-    if K.shape != (B, m, n):
-        raise ValueError(f"K must be ({m}, {n}) or ({B}, {m}, {n}), got {K.shape}")
+    if not isinstance(plant, (LinearPlant, DiscretePlant)):
+        raise TypeError(f"plant must be a LinearPlant or DiscretePlant, got {type(plant)}")
+    check_range("u_max", u_max, lo=0.0, allow_inf=True, unit="N or rad", why="inf: none")
+    if isinstance(input_delay, (int, float, np.floating, np.integer)):
+        check_range("input_delay", input_delay, lo=0.0, lo_open=False, unit="s")
+        input_delay = None if float(input_delay) == 0.0 else float(input_delay)
     check_signal("w", w)
-    w = jnp.asarray(w, dtype)
-    if w.ndim == 2 and w.shape[1] == q:
-        w_k = w
-    elif w.ndim == 3 and w.shape[0] == B and w.shape[2] == q:
-        w_k = jnp.moveaxis(w, 0, -1)  # (T, q, B)
-    else:
-        raise ValueError(f"w must be (T, {q}) or ({B}, T, {q}), got {w.shape}")
-    T = w_k.shape[0]
-    if T < 1 or round(steps) >= T:
-        raise ValueError(f"input_delay = {input_delay:g} s must be below the horizon of "
-                         f"{T * dt:g} s ({T} steps of w)")
-    # pad the batch to whole kernel blocks with copies of the last sample (sliced off below)
-    Bp = -(-B // _LANES) * _LANES
-    pad = lambda a: a if Bp == B else jnp.concatenate(  # noqa: E731
-        [a, jnp.broadcast_to(a[-1:], (Bp - B,) + a.shape[1:])])
-    args = [_batch_last(pad(mats[f]), 2) for f in fields] + [_batch_last(pad(K), 2)]
-    if w_k.ndim == 3:
-        w_k = jnp.concatenate([w_k, jnp.broadcast_to(w_k[..., -1:], (T, q, Bp - B))], -1) \
-            if Bp != B else w_k
-    bl = _batch_last(pad(bounds), 1)
-    statics = (dtype.name, int(round(input_delay / dt)), float(u_max), float(divergence_bound),
-               int(n_threads or os.cpu_count() or 1))
-    ss, pk, nv, dv, da = _core(statics, args[6], *args[:6], w_k, bl)
-    back = lambda a: jnp.moveaxis(a[..., :B], -1, 0)  # noqa: E731
-    diverged = dv[:B].astype(bool)
-    d = statics[1]
-    radius = None if stability_test != "auto" else stability.loop_radius(
-        plant, K, None, d if d else None, None, (B,), max_steps_in=d)
-    if radius is not None:
-        test = "spectral"
-        unstable = diverged | (radius > 1.0 + stability.RADIUS_TOL)
-    else:
-        radius, test, unstable = jnp.full((B,), jnp.nan), "trajectory", diverged
-    return SimResult(sum_sq=back(ss), peak=back(pk), n_violations=back(nv),
-                     bounds=bounds, diverged=diverged, diverged_at=da[:B], unstable=unstable,
-                     spectral_radius=radius, n_steps=int(T), dt=dt,
-                     output_names=tuple(plant.output_names), bounded=bounded_outputs(plant),
-                     stability_test=test)
+    return simulate(plant, controllers.StateFeedback(jnp.asarray(K)), w, dt=dt,
+                    input_delay=input_delay, actuator=controllers.actuator(u_max),
+                    delay_rounding=delay_rounding, divergence_bound=divergence_bound,
+                    stability_test=stability_test, key=key,
+                    execution=Execution(dtype=dtype, engine="kernel", threads=n_threads))

@@ -24,6 +24,7 @@ import numpy as np
 __all__ = ["Save", "Execution", "Delays", "from_flags"]
 
 _ROUNDINGS = ("exact", "nearest")
+_ENGINES = ("auto", "kernel", "scan")
 
 
 def _int(label: str, v, *, lo: int) -> int:
@@ -64,14 +65,21 @@ class Execution:
     chunks (of ``Save.every`` steps, or about ``sqrt(n_steps)``) so reverse-mode gradients
     need memory ``O(sqrt(n_steps) B)`` (bool). ``block_size``: run the batch in blocks of
     this many samples one after the other (int >= 1, or ``None``: one block); the blocks
-    split exactly the declared per-sample operands (:mod:`jaxsusp.protocols`). Flags:
-    ``dtype``, ``unroll``, ``remat``, ``block_size``.
+    split exactly the declared per-sample operands (:mod:`jaxsusp.protocols`). ``unroll``,
+    ``remat`` and ``block_size`` tune the ``lax.scan`` path only. ``engine``: ``"auto"``
+    (default: the compiled kernel of :mod:`jaxsusp.fastsim` where the loop fits it, else
+    ``lax.scan``), ``"kernel"`` (the kernel, or ``ValueError`` saying why the loop does not
+    fit) or ``"scan"`` (always ``lax.scan``). ``threads``: CPU threads of the kernel (int >=
+    1; ``None``: all). Flags: ``dtype``, ``unroll``, ``remat``, ``block_size``; ``engine``
+    and ``threads`` are set here only.
     """
 
     dtype: Any = None
     unroll: int = 1
     remat: bool = False
     block_size: int | None = None
+    engine: str = "auto"
+    threads: int | None = None
 
     def __post_init__(self):
         if self.dtype is not None:
@@ -84,6 +92,10 @@ class Execution:
         if self.block_size is not None:
             object.__setattr__(self, "block_size", _int("Execution.block_size (block_size=)",
                                                         self.block_size, lo=1))
+        if self.engine not in _ENGINES:
+            raise ValueError(f"Execution.engine must be one of {_ENGINES}, got {self.engine!r}")
+        if self.threads is not None:
+            object.__setattr__(self, "threads", _int("Execution.threads", self.threads, lo=1))
 
     def resolved_dtype(self):
         """The computation dtype: ``dtype``, or JAX's default float (float64 under x64)."""

@@ -142,13 +142,42 @@ def _delay_setup(delay, dt, n_steps, batch_shape, key, fractional, rounding, cap
         _check_whole_steps(off, dt, name)
     off = jnp.asarray(off)
     if not fractional:
-        off = jnp.round(off).astype(jnp.int32)
+        off = _whole_steps(off)
     B = math.prod(batch_shape)
     if varying:
         off = jnp.broadcast_to(off, (n_steps,) + tuple(batch_shape)).reshape(n_steps, B)
     elif off.ndim > 0:
         off = jnp.broadcast_to(off, tuple(batch_shape)).reshape(B)
     return off, varying, cap
+
+
+@functools.partial(jax.jit, static_argnums=(5, 6, 7))
+def _layout(plant, controller, actuator, x0, w, S, dtype, n):
+    """The operands in the loop's batch-last layout, floats cast to ``dtype``: ``plant_b``,
+    ``ctrl_b``, ``act_b`` (their per-sample fields ``event + (B,)``), ``x_init`` ``(n, B)``,
+    ``w_b`` ``(n_steps, q, B or 1)``, ``bounds_b`` ``(p, B)``. One compiled program per
+    configuration and shapes: op by op, a new batch size compiled some fifty small programs
+    (seconds of a first call)."""
+    B = math.prod(S)
+    cast = lambda tree: jax.tree_util.tree_map(  # noqa: E731
+        lambda a: a.astype(dtype) if hasattr(a, "dtype") and jnp.issubdtype(a.dtype, jnp.floating)
+        else a, tree)
+    plant_b = cast(batch_last(plant, S))
+    ctrl_b = cast(batch_last(controller, S))
+    act_b = cast(batch_last(actuator, S)) if actuator is not None else None
+    x_init = jnp.zeros((n, B), dtype) if x0 is None else jnp.broadcast_to(
+        _to_batch_last(jnp.asarray(x0, dtype), S, 1), (n, B))
+    w_b = _to_batch_last(w, S, 2).astype(dtype) if w.ndim > 2 else w.astype(dtype)[..., None]
+    bounds = jnp.asarray(plant_b.bounds)
+    bounds_b = jnp.broadcast_to(bounds if bounds.ndim > 1 else bounds[:, None],
+                                (bounds.shape[0], B)).astype(dtype)
+    return plant_b, ctrl_b, act_b, x_init, w_b, bounds_b
+
+
+@jax.jit
+def _whole_steps(off):
+    # one compiled pass: op by op, a sweep's (n_steps, B) offsets took two passes of memory
+    return jnp.round(off).astype(jnp.int32)
 
 
 def _delay_keys(key):
@@ -405,6 +434,25 @@ def _run_blocked(ops, cfg: _ScanConfig, B, bs):
 _STABILITY_TESTS = ("auto", "growth", "trajectory")
 
 
+def _use_kernel(engine, plant, controller, actuator, w, x0, n, m, p, dtype, fractional,
+                save_every, state_delay) -> bool:
+    """Whether the loop runs through :mod:`jaxsusp.fastsim`'s kernel (``engine="auto"``: where
+    it fits; ``"kernel"``: always, else ``ValueError`` with the reason; ``"scan"``: never)."""
+    if engine == "scan":
+        return False
+    from jaxsusp import fastsim
+
+    why = fastsim.kernel_misfit(
+        plant, controller, sizes=dict(n=n, m=m, q=plant.Gamma_w.shape[-1] if isinstance(
+            plant, DiscretePlant) else 0, p=p), dtype=dtype, fractional=fractional,
+        save_every=save_every, state_delay=state_delay,
+        operands=(plant, controller, actuator, w, x0))
+    if why is not None and engine == "kernel":
+        raise ValueError(f"engine='kernel' cannot run this loop: {why}; use engine='auto' "
+                         "(the kernel where it fits, else lax.scan) or engine='scan'")
+    return why is None
+
+
 def simulate(
     plant: LinearPlant | DiscretePlant | Any,
     controller,
@@ -508,7 +556,12 @@ def simulate(
         save: :class:`~jaxsusp.options.Save` (``every``, ``states``), instead of
             ``save_every``, ``save_states``.
         execution: :class:`~jaxsusp.options.Execution` (``dtype``, ``unroll``, ``remat``,
-            ``block_size``), instead of the flags of those names.
+            ``block_size``, instead of the flags of those names; and ``engine``, ``threads``).
+            A linear loop (sampled plant without state delay or first-order hold, a
+            :class:`~jaxsusp.protocols.LinearController`, whole-step delays, no saved
+            trajectories) runs through the compiled kernel of :mod:`jaxsusp.fastsim` when it
+            is available, every other loop through ``lax.scan``; same results to rounding.
+            ``Execution(engine="scan")`` or ``"kernel"`` forces one.
     """
     dl = from_flags(delays, Delays, {
         "input_delay": ("input", input_delay), "state_delay": ("state", state_delay),
@@ -590,17 +643,8 @@ def simulate(
         raise ValueError(f"w has shape {w.shape}: {math.prod(w.shape[:-2])} samples of one step "
                          "each. Is it time-first? w is laid out batch-first, S + (n_steps, q)")
 
-    cast = lambda tree: jax.tree_util.tree_map(  # noqa: E731
-        lambda a: a.astype(dtype) if hasattr(a, "dtype") and jnp.issubdtype(a.dtype, jnp.floating)
-        else a, tree)
-
-    plant_b = cast(batch_last(plant, S))
-    ctrl_b = cast(batch_last(controller, S))
-    act_b = cast(batch_last(actuator, S)) if actuator is not None else None
-    x_init = jnp.zeros((n, B), dtype) if x0 is None else jnp.broadcast_to(
-        _to_batch_last(jnp.asarray(x0, dtype), S, 1), (n, B))
-    w_b = _to_batch_last(w, S, 2).astype(dtype) if w.ndim > 2 else w.astype(dtype)[..., None]
-    # w_b: (n_steps, q, B or 1)
+    plant_b, ctrl_b, act_b, x_init, w_b, bounds_b = _layout(plant, controller, actuator, x0, w,
+                                                            S, dtype, n)
     keys = _delay_keys(key)
     in_off, in_var, in_cap = _delay_setup(input_delay, dt, n_steps, S, keys[0], fractional_delay,
                                           delay_rounding, delay_capacity, "input_delay")
@@ -622,9 +666,6 @@ def simulate(
             st_off, S, max_steps_in=max(in_cap - 1, 0), max_steps_st=max(st_cap - 1, 0))
     growth = stability_test != "trajectory" and radius is None
 
-    bounds_b = jnp.broadcast_to(
-        plant_b.bounds if plant_b.bounds.ndim > 1 else plant_b.bounds[:, None],
-        (plant_b.bounds.shape[0], B)).astype(dtype)
     ops = (plant_b, ctrl_b, act_b, x_init, w_b, in_off, st_off, bounds_b)
     block = int(block_size) if block_size and B > block_size else 0
     cfg = _ScanConfig(
@@ -634,9 +675,19 @@ def simulate(
         block=block,
         per_sample=_per_sample_operands(plant_b, ctrl_b, act_b, w.ndim > 2, in_off, st_off)
         if block else ())
-    # one compiled loop per configuration and operand shapes: an eager call would trace and
-    # compile the scan body afresh every time (a new closure each call)
-    acc, zs, us, xs_saved = _run_compiled(ops, cfg)
+    if _use_kernel(ex.engine, plant, controller, actuator, w, x0, n, m, bounds_b.shape[0],
+                   dtype, fractional_delay, save_every, st_off is not None):
+        from jaxsusp import fastsim
+
+        gain_b = _to_batch_last(jnp.asarray(controller.state_gain(n)), S, 2).astype(dtype)
+        acc = fastsim.run_kernel(plant_b, gain_b, act_b, x_init, w_b, in_off, in_cap, bounds_b,
+                                 dt=dt, bound=divergence_bound, dtype=dtype, growth=growth,
+                                 n_threads=ex.threads)
+        zs = us = xs_saved = None
+    else:
+        # one compiled loop per configuration and operand shapes: an eager call would trace
+        # and compile the scan body afresh every time (a new closure each call)
+        acc, zs, us, xs_saved = _run_compiled(ops, cfg)
 
     back = lambda a: _from_batch_last(a, S)  # noqa: E731
     diverged = back(acc["diverged"])

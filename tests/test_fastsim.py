@@ -1,7 +1,9 @@
-"""jaxsusp.fastsim (compiled C++ loop through the XLA FFI) against jaxsusp.simulate, the
-independent lax.scan implementation of the same loop (itself checked against NumPy/scipy in
-test_simulate), on the project's plant sizes (unrolled kernels) and an odd size (generic
-kernel), with saturation binding, delays, per-sample gains and roads, and divergence."""
+"""jaxsusp.fastsim (compiled C++ loop through the XLA FFI) against jaxsusp.simulate's
+lax.scan path (``engine="scan"``), the independent implementation of the same loop (itself
+checked against NumPy/scipy in test_simulate), on the project's plant sizes (unrolled
+kernels) and an odd size (generic kernel), with saturation binding, delays, per-sample gains
+and roads, and divergence. test_engine_dispatch covers the delay processes, controllers,
+actuators and gradients across the dispatch boundary."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,6 +11,7 @@ import pytest
 
 from jaxsusp import controllers, fastsim, presets, roads
 from jaxsusp.discretize import discretize
+from jaxsusp.options import Execution
 from jaxsusp.plants import LinearPlant
 from jaxsusp.simulate import simulate
 
@@ -23,7 +26,8 @@ FIELDS = ("sum_sq", "peak", "n_violations", "bounds", "diverged", "diverged_at")
 def _reference(plant, K, w, delay, u_max, dtype):
     ctrl = controllers.StateFeedback(jnp.asarray(K))
     return simulate(plant, ctrl, jnp.asarray(w), dt=DT, input_delay=delay or None,
-                    actuator=controllers.actuator(u_max), dtype=dtype)
+                    actuator=controllers.actuator(u_max),
+                    execution=Execution(dtype=dtype, engine="scan"))
 
 
 def _assert_same(a, b, rtol):
@@ -71,7 +75,8 @@ def test_quarter_car_per_sample_gain_and_road_and_jit():
     got = jax.jit(lambda p, k, w: fastsim.simulate_lti(p, k, w, input_delay=0.035,
                                                        dtype=jnp.float64))(dp, K, w)
     ctrl = controllers.StateFeedback(jnp.asarray(K))
-    ref = simulate(plant, ctrl, jnp.asarray(w), dt=DT, input_delay=0.035, dtype=jnp.float64)
+    ref = simulate(plant, ctrl, jnp.asarray(w), dt=DT, input_delay=0.035,
+                   execution=Execution(dtype=jnp.float64, engine="scan"))
     _assert_same(ref, got, 1e-11)
 
 
@@ -102,7 +107,7 @@ def test_generic_size_and_divergence_flags_match():
 def test_bad_input_is_named():
     plant = presets.build("quarter_it2_nonfragile")
     w = np.zeros((10, 1))
-    with pytest.raises(ValueError, match="K must be"):
+    with pytest.raises(ValueError, match="controller gain K"):
         fastsim.simulate_lti(plant, np.zeros((1, 3)), w, dt=DT)
     with pytest.raises(ValueError, match="input_delay"):
         fastsim.simulate_lti(plant, np.zeros((1, 4)), w, dt=DT, input_delay=-0.01)
@@ -110,8 +115,10 @@ def test_bad_input_is_named():
         fastsim.simulate_lti(plant, np.zeros((1, 4)), w, dt=DT, u_max=0.0)
     with pytest.raises(ValueError, match="dt"):
         fastsim.simulate_lti(plant, np.zeros((1, 4)), w)
-    with pytest.raises(ValueError, match="w must be"):
+    with pytest.raises(ValueError, match="w has shape"):
         fastsim.simulate_lti(plant, np.zeros((1, 4)), np.zeros((10, 2)), dt=DT)
+    with pytest.raises(ValueError, match="state delay"):
+        fastsim.simulate_lti(_state_delay_plant(), np.zeros((1, 4)), w, dt=DT)
 
 
 def test_without_a_compiler_the_kernel_reports_unavailable(monkeypatch, tmp_path):
@@ -165,20 +172,34 @@ def test_gradient_in_the_gain_matches_jax_grad_through_simulate():
 
 
 @needs_kernel
-def test_gradient_limits_are_explicit():
-    """Plant gradients raise (not a silent zero); a diverged sample's gradient is NaN."""
+def test_gradients_beyond_the_gain_come_from_the_scan_and_diverged_ones_are_nan():
+    """A plant-parameter gradient (not covered by the adjoint kernel) is reverse mode
+    through the lax.scan loop on the same operands: equal to jax.grad of the scan path; a
+    diverged sample's gain gradient is NaN, not a number."""
     plant = presets.build("quarter_it2_nonfragile")
     w = np.random.default_rng(2).normal(0, 0.1, (400, 1))
+    K = jnp.asarray([[800.0, -1500.0, 0.0, 0.0]])
 
-    def f(ms, K):
+    def f(ms, K, engine):
         p = presets.build("quarter_it2_nonfragile", ms=ms)
-        return jnp.sum(fastsim.simulate_lti(p, K, w, dt=DT, dtype=jnp.float64).sum_sq)
+        return jnp.sum(simulate(p, controllers.StateFeedback(K), w, dt=DT,
+                                execution=Execution(dtype=jnp.float64, engine=engine)).sum_sq)
 
-    with pytest.raises(NotImplementedError, match="K only"):
-        jax.grad(f)(320.0, jnp.zeros((1, 4)))
+    got = jax.grad(f, argnums=(0, 1))(320.0, K, "kernel")
+    ref = jax.grad(f, argnums=(0, 1))(320.0, K, "scan")
+    np.testing.assert_allclose(float(got[0]), float(ref[0]), rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(got[1]), np.asarray(ref[1]), rtol=1e-9)
+    assert float(ref[0]) != 0.0
     K_bad = jnp.asarray([[0.0, 2e5, 0.0, 0.0]])  # positive body-velocity feedback: diverges
     res = fastsim.simulate_lti(plant, K_bad, w, dt=DT, dtype=jnp.float64)
-    assert bool(res.diverged[0])
+    assert res.diverged.shape == () and bool(res.diverged)  # an unbatched plant: S = ()
     g = jax.grad(lambda K: jnp.sum(fastsim.simulate_lti(plant, K, w, dt=DT,
                                                         dtype=jnp.float64).sum_sq))(K_bad)
     assert np.all(np.isnan(np.asarray(g)))
+
+
+def _state_delay_plant():
+    A = -np.eye(4)
+    return LinearPlant(jnp.asarray(A), jnp.ones((4, 1)), jnp.ones((4, 1)), jnp.eye(4),
+                       jnp.zeros((4, 1)), jnp.zeros((4, 1)), jnp.full((4,), np.inf),
+                       A_d=jnp.asarray(0.1 * np.eye(4)), output_names=("a", "b", "c", "d"))
