@@ -236,17 +236,22 @@ def bench_user(batch, steps, engine, stability_test="auto"):
     best of two further calls."""
     ms, w, keys = _user_inputs(batch, steps)
     K = jnp.asarray(K_BENCH, jnp.float32)
-    run = lambda: jax.block_until_ready(  # noqa: E731
-        _user_simulate(K, ms, w, keys, engine, stability_test).sum_sq)
+    first, best, ss = _first_and_best(lambda: jax.block_until_ready(
+        _user_simulate(K, ms, w, keys, engine, stability_test).sum_sq))
+    return dict(first_call_s=first, rate=batch * steps / best, sum_sq=np.asarray(ss))
+
+
+def _first_and_best(run, repeat: int = 2):
+    """``(first call [s], best of repeat further calls [s], the first call's result)``."""
     t0 = time.perf_counter()
-    ss = run()
+    out = run()
     first = time.perf_counter() - t0
     best = np.inf
-    for _ in range(2):
+    for _ in range(repeat):
         t0 = time.perf_counter()
         run()
         best = min(best, time.perf_counter() - t0)
-    return dict(first_call_s=first, rate=batch * steps / best, sum_sq=np.asarray(ss))
+    return first, best, out
 
 
 def _c_reference():
@@ -281,49 +286,56 @@ def _c_reference():
     return None
 
 
+def bench_c(fn, dp, K, w, off, cap, u_max, eff=None):
+    """The C reference on given arrays: ``dp`` a :class:`~jaxsusp.discretize.DiscretePlant`
+    with batch ``(B,)``, ``K`` ``(B, m, n)``, ``w`` ``(B, T, q)`` or ``(T, q)``, ``off``
+    ``(T, B)`` or ``(B,)`` int delay offsets [steps] below ``cap``, ``u_max`` [N] scalar,
+    ``eff`` ``(B, m)`` or ``None``. Returns ``(sample-steps/s, sum_sq (B, p))``."""
+    import ctypes
+
+    B, m, n = np.shape(K)
+    T = np.shape(w)[-2]
+    Bp = -(-B // 16) * 16
+    pad = lambda a: np.concatenate([a, np.repeat(a[..., -1:], Bp - B, -1)], -1)  # noqa: E731
+    last = lambda a: np.ascontiguousarray(  # noqa: E731
+        pad(np.moveaxis(np.asarray(a, np.float32), 0, -1)))
+    mats = [last(getattr(dp, f)) for f in ("Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw")]
+    q = mats[2].shape[1]
+    w = np.asarray(w, np.float32)
+    wb = last(w) if w.ndim == 3 else np.ascontiguousarray(
+        np.broadcast_to(w[..., None], w.shape + (Bp,)))            # (T, q, Bp)
+    off = np.asarray(off, np.int32)
+    ob = np.ascontiguousarray(pad(np.broadcast_to(off, (T, B))))
+    eb = last(np.ones((B, m)) if eff is None else np.broadcast_to(eff, (B, m)))
+    bounds = last(np.broadcast_to(np.asarray(dp.bounds), (B, mats[3].shape[0])))
+    p = bounds.shape[0]
+    out = [np.zeros((p, Bp), np.float32), np.zeros((p, Bp), np.float32),
+           np.zeros((p, Bp), np.int32), np.zeros((Bp,), np.int32)]
+    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
+    I = ctypes.c_int64  # noqa: E741
+    Kb = last(K)
+
+    def call():
+        r = fn(I(n), I(m), I(q), I(p), I(Bp), I(T), I(cap), *map(ptr, mats), ptr(Kb), ptr(wb),
+               ptr(ob), ptr(eb), ctypes.c_float(u_max), ctypes.c_float(1e3), ptr(bounds),
+               *map(ptr, out))
+        if r != 0:
+            raise RuntimeError("bench_ref refused the sizes")
+
+    _, best, _ = _first_and_best(call)
+    return B * T / best, out[0][:, :B].T
+
+
 def bench_c_user(fn, batch, steps):
     """The C reference on exactly the user workload's arrays (the same sampled plants, roads
     and delay draws as ``simulate``): ``(sample-steps/s, sum_sq (B, p))``."""
-    import ctypes
-
     from jaxsusp import simulate as sim
 
     ms, w, keys = _user_inputs(batch, steps)
     plant = discretize(presets.build("halfcar_liu2020", ms=ms), DT)
     off, _, cap = sim._delay_setup(USER_DELAY, DT, steps, (batch,), sim._delay_keys(keys)[0],
                                    False, "nearest", None, "input_delay")
-    Bp = -(-batch // 16) * 16
-    pad = lambda a: np.concatenate([a, np.repeat(a[..., -1:], Bp - batch, -1)], -1)  # noqa: E731
-    last = lambda a: np.ascontiguousarray(pad(np.moveaxis(np.asarray(a, np.float32), 0, -1)))  # noqa: E731
-    mats = [last(getattr(plant, f)) for f in ("Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu",
-                                              "D_zw")]
-    Kb = np.ascontiguousarray(np.broadcast_to(K_BENCH.astype(np.float32)[..., None],
-                                              (2, 8, Bp)))
-    wb = last(w)                                   # (T, q, Bp) from (B, T, q)
-    wb = np.ascontiguousarray(np.moveaxis(pad(np.moveaxis(np.asarray(w, np.float32), 0, -1)),
-                                          0, 0))
-    ob = np.ascontiguousarray(pad(np.asarray(off, np.int32)))
-    bounds = last(plant.bounds)
-    p = bounds.shape[0]
-    out = [np.zeros((p, Bp), np.float32), np.zeros((p, Bp), np.float32),
-           np.zeros((p, Bp), np.int32), np.zeros((Bp,), np.int32)]
-    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
-    I = ctypes.c_int64  # noqa: E741
-
-    def call():
-        r = fn(I(8), I(2), I(2), I(p), I(Bp), I(steps), I(cap), *map(ptr, mats), ptr(Kb),
-               ptr(wb), ptr(ob), ctypes.c_float(U_MAX), ctypes.c_float(1e3), ptr(bounds),
-               *map(ptr, out))
-        if r != 0:
-            raise RuntimeError("bench_ref refused the sizes")
-
-    call()
-    best = np.inf
-    for _ in range(2):
-        t0 = time.perf_counter()
-        call()
-        best = min(best, time.perf_counter() - t0)
-    return batch * steps / best, out[0][:, :batch].T
+    return bench_c(fn, plant, np.broadcast_to(K_BENCH, (batch, 2, 8)), w, off, cap, U_MAX)
 
 
 def bench_user_grad(batch, steps):
@@ -355,6 +367,83 @@ def bench_user_grad(batch, steps):
     return dict(t_forward=t_f, t_grad=t_g, grad_over_forward=t_g / t_f)
 
 
+def _seed_configurations(batch: int, steps: int):
+    """The linear loops the seeds' experiments run, as a user would write them (made-up gains
+    of the seeds' structure, per-sample plants): ``name -> (simulate kwargs, C inputs)``."""
+    from jaxsusp import simulate as sim
+
+    key = jax.random.key(7)
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    out = {}
+    # seed 000: half car, a fixed delay per sample (0-30 ms), a shared class-B road
+    ms, w_iso = _workload(batch, steps)
+    car = presets.build("halfcar_liu2020", ms=jnp.asarray(ms))
+    d = np.round(np.asarray(jax.random.uniform(k1, (batch,), maxval=0.03)), 3)
+    out["seed000 fixed delay per sample"] = (
+        dict(plant=car, controller=controllers.StateFeedback(jnp.asarray(K_BENCH)),
+             w=jnp.asarray(w_iso, jnp.float32), input_delay=d,
+             actuator=controllers.actuator(U_MAX)),
+        dict(K=np.broadcast_to(K_BENCH, (batch, 2, 8)), off=np.round(d / DT).astype(np.int32),
+             cap=31, u_max=U_MAX))
+    # seed 001: quarter car, output feedback on (defl, body velocity), Bernoulli 35/95 ms
+    ms1 = jax.random.uniform(k2, (batch,), minval=256.0, maxval=384.0)
+    qc = presets.build("quarter_it2_nonfragile", ms=ms1)
+    road = roads.iso_road(jax.random.split(k3, batch), DT, steps, 20.0, "C").w
+    of = controllers.OutputFeedback(jnp.asarray([[2000.0, -1500.0]]), rows=(0, 1))
+    proc = delays.BernoulliTwoInterval(0.8, 0.035, 0.095)
+    dkeys = jax.random.split(k4, batch)
+    off, _, cap = sim._delay_setup(proc, DT, steps, (batch,), sim._delay_keys(dkeys)[0], False,
+                                   "nearest", None, "input_delay")
+    out["seed001 output feedback, Bernoulli delay"] = (
+        dict(plant=qc, controller=of, w=jnp.asarray(road, jnp.float32), input_delay=proc,
+             key=dkeys, delay_rounding="nearest", actuator=controllers.actuator(1500.0)),
+        dict(K=np.broadcast_to(np.asarray(of.state_gain(4)), (batch, 1, 4)), off=np.asarray(off),
+             cap=cap, u_max=1500.0))
+    # seed 002: in-wheel-motor quarter car, a PDC gain scheduled by 1/ms, actuator faults
+    ms2 = jax.random.uniform(k1, (batch,), minval=238.0, maxval=442.0)
+    iwm = presets.build("iwm_shao2016", ms=ms2)
+    rules = jnp.asarray([[[800.0, -1800.0, 0.0, -100.0, 0.0, 200.0]],
+                         [[500.0, -1200.0, 0.0, -80.0, 0.0, 150.0]]])
+    pdc = controllers.FuzzyStateFeedback(rules, premise=1.0 / ms2,
+                                         grades=controllers.linear_grades(1 / 442.0, 1 / 238.0))
+    eff = jax.random.uniform(k2, (batch, 1), minval=0.1, maxval=1.0)
+    out["seed002 fuzzy PDC gain, actuator faults"] = (
+        dict(plant=iwm, controller=pdc, w=jnp.asarray(road, jnp.float32),
+             actuator=controllers.actuator(3000.0, eff)),
+        dict(K=np.asarray(pdc.state_gain(6)), off=np.zeros((batch,), np.int32), cap=1,
+             u_max=3000.0, eff=np.asarray(eff)))
+    return out
+
+
+def _seed_rows(records: list, quick: bool, cref) -> None:
+    """Every other linear configuration of the seeds through ``simulate`` (defaults), beside
+    the C reference of the same arrays."""
+    steps = 2000 if quick else 5000
+    batch = 1024 if quick else 4096
+    print(f"\nthe seeds' linear loops, float32, {batch} samples x {steps} steps, through "
+          "simulate with its defaults (stability_test 'auto'; 'trajectory' beside it):")
+    for name, (kw, c) in _seed_configurations(batch, steps).items():
+        plant = kw.pop("plant")
+        dp = discretize(plant, DT)
+        c_rate, c_ss = bench_c(cref, dp, c["K"], kw["w"], c["off"], c["cap"], c["u_max"],
+                               c.get("eff")) if cref else (None, None)
+        for st in ("auto", "trajectory"):
+            first, best, ss = _first_and_best(lambda: jax.block_until_ready(simulate(
+                dp, kw["controller"], kw["w"], stability_test=st,
+                execution=Execution(dtype=jnp.float32),
+                **{k: v for k, v in kw.items() if k not in ("controller", "w")}).sum_sq))
+            extra = dict(config=name, stability_test=st, first_call_s=round(first, 3))
+            if c_rate:
+                extra["ratio_to_c"] = round(batch * steps / best / c_rate, 3)
+                extra["max_rel_diff_to_c"] = float(
+                    f"{np.max(np.abs(np.asarray(ss) / c_ss - 1)):.1e}")
+            _record(records, "seed", "float32", batch, steps, batch * steps / best, **extra)
+        if c_rate:
+            _record(records, "c_ref", "float32", batch, steps, c_rate, config=name)
+    print("(seed 004's linear loop has a state delay: the kernel does not take it, it runs "
+          "through lax.scan)")
+
+
 def _user_workload(records: list, quick: bool) -> None:
     """The user workload's rows, each beside the C reference of the same arrays."""
     steps = 2000 if quick else 5000
@@ -383,6 +472,7 @@ def _user_workload(records: list, quick: bool) -> None:
     g = bench_user_grad(gb, steps)
     _record(records, "user_grad", "float32", gb, steps, gb * steps / g["t_grad"],
             **{k: round(v, 3) for k, v in g.items()})
+    _seed_rows(records, quick, cref)
 
 
 def _slope(x, y):

@@ -127,19 +127,23 @@ def spectral_radius(F, *, threads: int | None = None) -> np.ndarray:
     flat = F.reshape(B, -1)
     uniq, inv = np.unique(flat, axis=0, return_inverse=True)
     U = uniq.reshape((-1,) + F.shape[1:])
-    # a non-finite gain (an optimiser's bad step) has no spectrum: it is unstable
-    finite = np.all(np.isfinite(U), axis=(1, 2))
-    out = np.full(len(U), np.inf)
-    V = U[finite]
-    nt = max(1, min(threads or os.cpu_count() or 1, len(V) // 64 or 1))
-    radius = lambda P: np.max(np.abs(np.linalg.eigvals(P)), axis=-1) if len(P) else np.zeros(0)  # noqa: E731
+    nt = max(1, min(threads or os.cpu_count() or 1, len(U) // 64 or 1))
     if nt == 1:
-        rad = [radius(V)]
+        out = _radius(U)
     else:
         with concurrent.futures.ThreadPoolExecutor(nt) as ex:
-            rad = list(ex.map(radius, np.array_split(V, nt)))
-    out[finite] = np.concatenate(rad)
+            out = np.concatenate(list(ex.map(_radius, np.array_split(U, nt))))
     return out[inv.reshape(-1)]
+
+
+def _radius(F) -> np.ndarray:
+    """``max |eig|`` of each of ``F`` ``(B, N, N)``, ``inf`` for a non-finite matrix (an
+    optimiser's bad step has no spectrum: it is unstable)."""
+    out = np.full(len(F), np.inf)
+    finite = np.all(np.isfinite(F), axis=(1, 2))
+    if np.any(finite):
+        out[finite] = np.max(np.abs(np.linalg.eigvals(F[finite])), axis=-1)
+    return out
 
 
 def growth_flags(separation, eps: float = PROBE_EPS) -> jax.Array:
@@ -211,10 +215,29 @@ def loop_radius(plant, gain, effectiveness, input_delay, state_delay, batch_shap
         if 25.0 * N ** 3 * len(first) > budget:
             return None
         u = {k: v[first] for k, v in a.items()}
-        F = delayed_loop_matrix(u["Phi"], u["Gamma_u"], u["K"], input_delay=u["d_in"],
-                                effectiveness=u["E"], Gamma_d=u.get("Gamma_d"),
-                                state_delay=u.get("d_st"))
-        return jnp.asarray(spectral_radius(F)[inv.reshape(-1)])
+        # samples grouped by the history their own delays reach: a sample delayed 5 steps in
+        # a sweep up to 30 gets an (n + 5 m)-square matrix, not (n + 30 m) (the extra ring
+        # slots only add zero eigenvalues), a fifth of the eigenvalue work for uniform delays
+        reach = np.stack([np.ceil(u[k] - 1e-9) if k in u else np.zeros(len(first))
+                          for k in ("d_in", "d_st")], axis=1)
+        groups, which = np.unique(reach, axis=0, return_inverse=True)
+        parts = [np.flatnonzero(which.reshape(-1) == g) for g in range(len(groups))]
+
+        def group_radius(ix):
+            F = delayed_loop_matrix(u["Phi"][ix], u["Gamma_u"][ix], u["K"][ix],
+                                    input_delay=u["d_in"][ix], effectiveness=u["E"][ix],
+                                    Gamma_d=u["Gamma_d"][ix] if "Gamma_d" in u else None,
+                                    state_delay=u["d_st"][ix] if "d_st" in u else None)
+            return _radius(F)   # the samples are distinct already: no second np.unique
+
+        rad = np.empty(len(first))
+        # LAPACK releases the GIL: groups (or halves of one group) side by side on the CPUs
+        chunks = [c for ix in parts for c in np.array_split(ix, max(1, min(
+            os.cpu_count() or 1, len(ix) // 64)))]
+        with concurrent.futures.ThreadPoolExecutor(os.cpu_count() or 1) as ex:
+            for ix, r in zip(chunks, ex.map(group_radius, chunks)):
+                rad[ix] = r
+        return jnp.asarray(rad[inv.reshape(-1)])
     if 48.0 * N ** 3 * B > budget:
         return None
     # traced (jit, a sharded Monte-Carlo chunk): the same matrix in XLA, and its radius by

@@ -3,7 +3,7 @@
  * against it on the machine it runs on, not quoted.
  *
  * Per sample (batch-last arrays, the sample index fastest) and step k:
- *   cmd_k = K x_k;  u_k = clip(cmd_{k - off[k]}, -u_max, u_max) (0 before t = 0)
+ *   cmd_k = K x_k;  u_k = eff * clip(cmd_{k - off[k]}, -u_max, u_max) (0 before t = 0)
  *   z_k = C x_k + D_u u_k + D_w w_k: sum of squares, peak and bound violations while alive;
  *   x_{k+1} = Phi x_k + G_u u_k + G_w w_k; |x_i| > div_bound or NaN: diverged, frozen.
  * Blocks of 16 samples with the lane loop innermost (GCC vectorises it for the machine's
@@ -23,8 +23,9 @@
 static void block(int64_t n, int64_t m, int64_t q, int64_t p, int64_t B, int64_t T, int64_t cap,
                   const float *Phi, const float *Gu, const float *Gw, const float *C,
                   const float *Du, const float *Dw, const float *K, const float *w,
-                  const int32_t *off, float u_max, float div_bound, const float *bounds,
-                  float *sum_sq, float *peak, int32_t *n_viol, int32_t *diverged, int64_t b0) {
+                  const int32_t *off, const float *eff, float u_max, float div_bound,
+                  const float *bounds, float *sum_sq, float *peak, int32_t *n_viol,
+                  int32_t *diverged, int64_t b0) {
   float x[NMAX][L], xn[NMAX][L], u[MMAX][L], ss[PMAX][L], pk[PMAX][L], nv[PMAX][L];
   int32_t dead[L];
   float *ring = calloc((size_t)(cap * m * L), sizeof(float));
@@ -46,7 +47,7 @@ static void block(int64_t n, int64_t m, int64_t q, int64_t p, int64_t B, int64_t
       const int64_t j = s - off[s * B + b0 + l];
       for (int64_t a = 0; a < m; ++a) {
         float v = j < 0 ? 0.0f : ring[((j % cap) * m + a) * L + l];
-        u[a][l] = v < -u_max ? -u_max : (v > u_max ? u_max : v);
+        u[a][l] = AT(eff, a, l) * (v < -u_max ? -u_max : (v > u_max ? u_max : v));
       }
     }
     const float *wk = w + s * q * B + b0;
@@ -97,18 +98,18 @@ static void block(int64_t n, int64_t m, int64_t q, int64_t p, int64_t B, int64_t
 
 /* Shapes (B a multiple of 16): Phi (n, n, B), Gu (n, m, B), Gw (n, q, B), C (p, n, B),
  * Du (p, m, B), Dw (p, q, B), K (m, n, B), w (T, q, B), off (T, B) int32 in [0, cap),
- * bounds (p, B); outputs sum_sq, peak, n_viol (p, B), diverged (B,). Returns 0, or -1 for
+ * eff (m, B), bounds (p, B); outputs sum_sq, peak, n_viol (p, B), diverged (B,). Returns 0, or -1 for
  * sizes above n 16, m 4, q 4, p 16. */
 int jaxsusp_bench_ref_f32(int64_t n, int64_t m, int64_t q, int64_t p, int64_t B, int64_t T,
                           int64_t cap, const float *Phi, const float *Gu, const float *Gw,
                           const float *C, const float *Du, const float *Dw, const float *K,
-                          const float *w, const int32_t *off, float u_max, float div_bound,
-                          const float *bounds, float *sum_sq, float *peak, int32_t *n_viol,
-                          int32_t *diverged) {
+                          const float *w, const int32_t *off, const float *eff, float u_max,
+                          float div_bound, const float *bounds, float *sum_sq, float *peak,
+                          int32_t *n_viol, int32_t *diverged) {
   if (n > NMAX || m > MMAX || q > QMAX || p > PMAX || B % L) return -1;
 #pragma omp parallel for schedule(static)
   for (int64_t b0 = 0; b0 < B; b0 += L)
-    block(n, m, q, p, B, T, cap, Phi, Gu, Gw, C, Du, Dw, K, w, off, u_max, div_bound, bounds,
-          sum_sq, peak, n_viol, diverged, b0);
+    block(n, m, q, p, B, T, cap, Phi, Gu, Gw, C, Du, Dw, K, w, off, eff, u_max, div_bound,
+          bounds, sum_sq, peak, n_viol, diverged, b0);
   return 0;
 }
