@@ -6,6 +6,7 @@ All functions accept leading batch axes (``S``) on the matrices and are ``jit``-
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import ClassVar
 
 import jax
@@ -189,16 +190,24 @@ def discretize(plant: LinearPlant, dt: float, *, disturbance_hold: str = "zoh") 
         if M is not None and is_concrete(M) and not np.all(np.isfinite(np.asarray(M))):
             raise ValueError(f"plant.{name} has NaN or inf entries; build the plant from finite "
                              "parameters")
-    m = plant.n_inputs
-    B = jnp.concatenate([plant.B_u, plant.B_w] + ([plant.A_d] if plant.A_d is not None else []),
-                        axis=-1)
-    Phi, Gam = zoh(plant.A, B, dt)
-    q = plant.n_disturbances
-    Gamma_u, Gamma_w = Gam[..., :m], Gam[..., m : m + q]
-    Gamma_d = Gam[..., m + q :] if plant.A_d is not None else None
-    Gamma_w1 = None
-    if disturbance_hold == "foh":
-        _, G0, G1 = foh(plant.A, plant.B_w, dt)
-        Gamma_w, Gamma_w1 = G0 - G1, G1
+    _check_AB(plant.A, plant.B_u)
+    Phi, Gamma_u, Gamma_w, Gamma_w1, Gamma_d = _sampled(plant.A, plant.B_u, plant.B_w,
+                                                        plant.A_d, dt, disturbance_hold)
     return DiscretePlant(Phi, Gamma_u, Gamma_w, plant.C_z, plant.D_zu, plant.D_zw, plant.bounds,
                          Gamma_w1, Gamma_d, dt, plant.output_names, plant.bounded)
+
+
+# one compiled program per plant shape, step and hold: op by op, a first discretisation of
+# a new batch size compiled a dozen small programs besides the expm (0.3 s)
+@functools.partial(jax.jit, static_argnums=(4, 5))
+def _sampled(A, B_u, B_w, A_d, dt, disturbance_hold):
+    m, q = B_u.shape[-1], B_w.shape[-1]
+    B = jnp.concatenate([B_u, B_w] + ([A_d] if A_d is not None else []), axis=-1)
+    Phi, Gam = zoh(A, B, dt)
+    Gamma_u, Gamma_w = Gam[..., :m], Gam[..., m : m + q]
+    Gamma_d = Gam[..., m + q :] if A_d is not None else None
+    Gamma_w1 = None
+    if disturbance_hold == "foh":
+        _, G0, G1 = foh(A, B_w, dt)
+        Gamma_w, Gamma_w1 = G0 - G1, G1
+    return Phi, Gamma_u, Gamma_w, Gamma_w1, Gamma_d

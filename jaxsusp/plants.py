@@ -277,8 +277,28 @@ def half_car(
     _check_half_car(ms, Iy, muf, mur, a, b, kf, kr, cf, cr, ktf, ktr)
     _check("z_max", z_max, "deflection")
     _check_force_bound("u_max", u_max)
-    p, S = _broadcast(ms=ms, Iy=Iy, muf=muf, mur=mur, a=a, b=b, kf=kf, kr=kr, cf=cf, cr=cr,
-                      ktf=ktf, ktr=ktr, z_max=z_max, u_max=u_max)
+    A, B_u, B_w, C_z, D_zu, D_zw, bounds = _half_car_matrices(dict(
+        ms=ms, Iy=Iy, muf=muf, mur=mur, a=a, b=b, kf=kf, kr=kr, cf=cf, cr=cr, ktf=ktf, ktr=ktr,
+        z_max=z_max, u_max=u_max))
+    inf = jnp.inf
+    return LinearPlant(
+        A, B_u, B_w, C_z, D_zu, D_zw, bounds,
+        bounded=_is_bounded(inf, inf, z_max, z_max, 1.0, 1.0, u_max, u_max),
+        state_names=("defl_front", "defl_rear", "body_vel_front", "body_vel_rear",
+                     "tyre_defl_front", "tyre_defl_rear", "wheel_vel_front", "wheel_vel_rear"),
+        input_names=("force_front", "force_rear"),
+        disturbance_names=("road_vel_front", "road_vel_rear"),
+        output_names=("body_acc", "pitch_acc", "defl_front", "defl_rear", "tyre_load_front",
+                      "tyre_load_rear", "force_front", "force_rear"),
+        model="half_car",
+    )
+
+
+# the array work of a constructor as one compiled program per batch shape: op by op, a first
+# half car of a new batch size compiled some thirty small programs (0.4 s)
+@jax.jit
+def _half_car_matrices(params):
+    p, S = _broadcast(**params)
     ms, Iy, muf, mur, a, b = (p[k] for k in ("ms", "Iy", "muf", "mur", "a", "b"))
     kf, kr, cf, cr, ktf, ktr = (p[k] for k in ("kf", "kr", "cf", "cr", "ktf", "ktr"))
     t11 = 1 / ms + a**2 / Iy
@@ -320,17 +340,7 @@ def half_car(
     F_tr = (a * ms * G + (a + b) * mur * G) / (a + b)
     inf = jnp.inf
     bounds = _vec([inf, inf, p["z_max"], p["z_max"], F_tf, F_tr, p["u_max"], p["u_max"]], S)
-    return LinearPlant(
-        A, B_u, B_w, C_z, D_zu, D_zw, bounds,
-        bounded=_is_bounded(inf, inf, z_max, z_max, 1.0, 1.0, u_max, u_max),
-        state_names=("defl_front", "defl_rear", "body_vel_front", "body_vel_rear",
-                     "tyre_defl_front", "tyre_defl_rear", "wheel_vel_front", "wheel_vel_rear"),
-        input_names=("force_front", "force_rear"),
-        disturbance_names=("road_vel_front", "road_vel_rear"),
-        output_names=("body_acc", "pitch_acc", "defl_front", "defl_rear", "tyre_load_front",
-                      "tyre_load_rear", "force_front", "force_rear"),
-        model="half_car",
-    )
+    return A, B_u, B_w, C_z, D_zu, D_zw, bounds
 
 
 def half_car_appendix(ms, Iy, muf, mur, a, b, kf, kr, cf, cr, ktf, ktr):

@@ -386,6 +386,27 @@ def _run_compiled(ops, cfg: _ScanConfig):
     return _run(ops, cfg)
 
 
+@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+def _outcome(acc, radius, bounds_b, S, test, eps):
+    """The loop's accumulators (batch-last) as :class:`SimResult` fields of batch shape ``S``,
+    with the verdict of ``test`` (``"spectral"``: ``radius`` ``(B,)``; ``"growth"``: the
+    probe's windows; ``"trajectory"``: divergence only). One compiled program: op by op, a
+    new batch size compiled a dozen small ones."""
+    back = lambda a: _from_batch_last(a, S)  # noqa: E731
+    diverged = back(acc["diverged"])
+    rad = jnp.full(S, jnp.nan)
+    if test == "spectral":
+        rad = radius.reshape(S)
+        unstable = diverged | (rad > 1.0 + _stability.RADIUS_TOL)
+    elif test == "growth":
+        unstable = diverged | back(_stability.growth_flags(acc["win_d"], eps))
+    else:
+        unstable = diverged
+    return dict(sum_sq=back(acc["sum_sq"]), peak=back(acc["peak"]),
+                n_violations=back(acc["n_viol"]), bounds=back(bounds_b), diverged=diverged,
+                diverged_at=back(acc["diverged_at"]), unstable=unstable, spectral_radius=rad)
+
+
 def _per_sample_operands(plant_b, ctrl_b, act_b, w_per_sample, in_off, st_off):
     """Which leaves of the operands ``(plant_b, ctrl_b, act_b, x_init, w_b, in_off, st_off,
     bounds_b)`` carry the batch last, in ``tree_leaves`` order: what the plant, controller
@@ -690,25 +711,10 @@ def simulate(
         acc, zs, us, xs_saved = _run_compiled(ops, cfg)
 
     back = lambda a: _from_batch_last(a, S)  # noqa: E731
-    diverged = back(acc["diverged"])
-    if radius is not None:
-        unstable = diverged | (radius.reshape(S) > 1.0 + _stability.RADIUS_TOL)
-        rad, test = radius.reshape(S), "spectral"
-    elif growth:
-        unstable = diverged | back(_stability.growth_flags(acc["win_d"],
-                                                           _stability.probe_eps(dtype)))
-        rad, test = jnp.full(S, jnp.nan), "growth"
-    else:
-        unstable, rad, test = diverged, jnp.full(S, jnp.nan), "trajectory"
+    test = "spectral" if radius is not None else "growth" if growth else "trajectory"
+    out = _outcome(acc, radius, bounds_b, S, test, float(_stability.probe_eps(dtype)))
     res = SimResult(
-        sum_sq=back(acc["sum_sq"]),
-        peak=back(acc["peak"]),
-        n_violations=back(acc["n_viol"]),
-        bounds=back(bounds_b),
-        diverged=diverged,
-        diverged_at=back(acc["diverged_at"]),
-        unstable=jnp.asarray(unstable),
-        spectral_radius=jnp.asarray(rad),
+        **out,
         n_steps=n_steps,
         dt=dt,
         output_names=tuple(getattr(plant, "output_names", ())),
