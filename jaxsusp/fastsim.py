@@ -316,12 +316,8 @@ def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, d
         d, cap, off = int(in_off), int(in_cap), None
     else:
         d, cap, off = -1, int(in_cap), jnp.asarray(in_off, jnp.int32)
-    if growth:
-        n_win = stability.GROWTH_WINDOWS
-        g_start = T - (T // 2 // n_win) * n_win
-        g_len = max(1, (T - g_start) // n_win)
-    else:
-        n_win, g_start, g_len = 1, 0, 1
+    n_win, (g_start, g_len) = (stability.GROWTH_WINDOWS, stability.growth_windows(T)) \
+        if growth else (1, (0, 1))
     dt_ = jnp.dtype(dtype)
     # 0: the kernel uses the CPUs it may run on (decided at run time, not compiled in)
     statics = (dt_.name, d, cap, float(bound), int(n_threads or 0), int(growth), g_start,

@@ -283,8 +283,7 @@ def _run(ops, cfg: _ScanConfig):
         # a probe: the same loop from a state perturbed by PROBE_EPS, same disturbance and
         # delays; the peak of the separation per window of the last half of the horizon
         n_x = x_init.shape[0]
-        g_start = n_steps - (n_steps // 2 // _stability.GROWTH_WINDOWS) * _stability.GROWTH_WINDOWS
-        g_len = max(1, (n_steps - g_start) // _stability.GROWTH_WINDOWS)
+        g_start, g_len = _stability.growth_windows(n_steps)
         sign = jnp.where(jnp.arange(n_x) % 2 == 0, 1.0, -1.0).astype(dtype)[:, None]
         x2_init = x_init + _stability.probe_eps(dtype) * sign
         acc0["probe"] = (x2_init, ctrl_state0, ubuf0,

@@ -57,6 +57,13 @@ PROBE_EPS = 1e-6
 float64; float32 runs use :func:`probe_eps` (1e-3), far enough above rounding."""
 
 
+def growth_windows(n_steps: int) -> tuple[int, int]:
+    """``(first step, steps per window)`` of the :data:`GROWTH_WINDOWS` windows the growth
+    test cuts the last half of an ``n_steps`` horizon into (the last window takes the rest)."""
+    start = n_steps - (n_steps // 2 // GROWTH_WINDOWS) * GROWTH_WINDOWS
+    return start, max(1, (n_steps - start) // GROWTH_WINDOWS)
+
+
 def probe_eps(dtype) -> float:
     """The probe offset for a computation dtype."""
     return PROBE_EPS if jnp.dtype(dtype) == jnp.float64 else 1e-3
