@@ -53,7 +53,6 @@ import numpy as np
 from jaxsusp.discretize import DiscretePlant
 from jaxsusp.plants import LinearPlant
 from jaxsusp import stability
-from jaxsusp._checks import check_range, check_signal
 
 __all__ = ["available", "simulate_lti", "KernelUnavailable", "vector_bytes", "kernel_misfit"]
 
@@ -139,8 +138,6 @@ def vector_bytes() -> int:
 
 # sizes the kernel takes (its NMAX, MMAX, QMAX, PMAX)
 _LIMITS = {"n": 16, "m": 4, "q": 4, "p": 16}
-_OPERANDS = ("K", "Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw", "w", "bounds", "u_max",
-             "effectiveness", "x0")
 _announced: list = []
 
 
@@ -154,20 +151,21 @@ def _transformed(leaf) -> bool:
     return False
 
 
-def kernel_misfit(plant, controller, *, sizes: dict, dtype, fractional: bool, save_every: int,
-                  state_delay: bool, operands=()) -> str | None:
+def kernel_misfit(plant, controller, *, dtype, fractional: bool = False, save_every: int = 0,
+                  state_delay: bool = False, operands=(), gain=None) -> str | None:
     """Why the loop cannot run through the kernel (a sentence), or ``None`` when it can.
 
     Args:
-        plant: the sampled plant ``simulate`` runs (after discretisation).
+        plant: the sampled plant ``simulate`` runs (after discretisation); the loop's sizes
+            are read from it.
         controller: the controller.
-        sizes: ``{"n": .., "m": .., "q": .., "p": ..}`` of the loop.
         dtype: computation dtype.
         fractional: interpolated delay reads.
         save_every: ``> 0`` when trajectories are saved.
         state_delay: the loop has a state delay.
         operands: pytrees whose leaves may be traced (forward mode and ``vmap`` take the
             ``lax.scan`` path).
+        gain: ``controller.state_gain(n)`` when the caller has it already (else computed).
     """
     from jaxsusp.protocols import LinearController
 
@@ -177,7 +175,11 @@ def kernel_misfit(plant, controller, *, sizes: dict, dtype, fractional: bool, sa
         return "the disturbance is held first-order (disturbance_hold='foh')"
     if state_delay or plant.Gamma_d is not None:
         return "the loop has a state delay"
-    if not isinstance(controller, LinearController) or controller.state_gain(sizes["n"]) is None:
+    n, m = plant.Gamma_u.shape[-2:]
+    sizes = dict(n=n, m=m, q=plant.Gamma_w.shape[-1], p=plant.C_z.shape[-2])
+    if gain is None and isinstance(controller, LinearController):
+        gain = controller.state_gain(n)
+    if gain is None:
         return (f"the controller ({type(controller).__name__}) is not a static linear law "
                 "(a LinearController whose state_gain is not None)")
     if fractional:
@@ -287,7 +289,8 @@ def _core_bwd(statics, res, ct):
 _core.defvjp(_core_fwd, _core_bwd, symbolic_zeros=True)
 
 
-def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, dt: float,
+def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, batch_shape,
+               dt: float,
                bound: float, dtype, growth: bool, n_threads: int | None = None) -> dict:
     """The loop of :func:`jaxsusp.simulate.simulate` through the kernel, on its batch-last
     operands (batch ``B = x_init.shape[-1]``).
@@ -295,13 +298,15 @@ def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, d
     Args:
         plant_b: batch-last :class:`~jaxsusp.discretize.DiscretePlant` (``(n, n, B)`` or
             shared ``(n, n)`` matrices).
-        gain: ``(m, n)`` shared or ``(m, n, B)`` per-sample gain on the full state.
+        gain: ``(m, n)`` shared or ``S' + (m, n)`` per-sample gain on the full state, ``S'``
+            broadcasting to ``batch_shape`` (what the controller's ``state_gain`` gives).
         act_b: batch-last :class:`~jaxsusp.controllers.Actuator` or ``None``.
         x_init: ``(n, B)`` initial states.
         w_b: ``(T, q, 1)`` shared or ``(T, q, B)`` per-sample disturbance.
         in_off: ``None``, a scalar, ``(B,)`` or ``(T, B)`` int32 delay offsets [steps].
         in_cap: ring-buffer slots (0 without a delay).
         bounds_b: ``(p, B)`` output bounds.
+        batch_shape: ``S``, the loop's batch shape (``prod(S) = B``).
         dt: step [s]; bound: divergence bound; dtype: float32 / float64; growth: run the
             growth probe; n_threads: CPU threads (default: the CPUs the process may use).
 
@@ -325,7 +330,7 @@ def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, d
     # the custom-VJP call stays outside the compiled layout programs: inside a jit that is
     # differentiated, its forward would be traced twice with different residual structures
     out = _core(statics, *_kernel_operands(statics, plant_b, gain, act_b, x_init, w_b, off,
-                                           bounds_b, B))
+                                           bounds_b, tuple(batch_shape)))
     return _kernel_results(out, B, bool(growth))
 
 
@@ -340,11 +345,12 @@ def _kernel_results(out, B, growth):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 8))
-def _kernel_operands(statics, plant_b, gain, act_b, x_init, w_b, off, bounds_b, B):
+def _kernel_operands(statics, plant_b, gain, act_b, x_init, w_b, off, bounds_b, S):
     """:func:`run_kernel`'s layout work (padding to whole blocks, batch-last broadcasting) as
     one compiled program per configuration and shapes; op by op, a new batch size compiled
     dozens of small programs. Returns ``_core``'s operands."""
     n, m = x_init.shape[0], plant_b.Gamma_u.shape[1]
+    B = math.prod(S)
     Bp = -(-B // _PAD) * _PAD
     dt_ = jnp.dtype(statics[0])
 
@@ -358,6 +364,10 @@ def _kernel_operands(statics, plant_b, gain, act_b, x_init, w_b, off, bounds_b, 
 
     mats = [lanes(getattr(plant_b, f), getattr(plant_b, f).shape[:2])
             for f in ("Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw")]
+    gain = jnp.asarray(gain)
+    if gain.ndim > 2:  # S' + (m, n) -> (m, n, B)
+        gain = jnp.broadcast_to(gain, S + gain.shape[-2:]).reshape((B,) + gain.shape[-2:])
+        gain = jnp.moveaxis(gain, 0, -1)
     K = lanes(gain, gain.shape[:2])
     if act_b is None:
         umax, eff = jnp.full((m, Bp), jnp.inf, dt_), jnp.ones((m, Bp), dt_)
@@ -422,21 +432,11 @@ def simulate_lti(plant, K, w, *, dt: float | None = None, input_delay=0.0,
     from jaxsusp.simulate import simulate
 
     _load()
-    dtype = jnp.dtype(dtype)
-    if dtype not in _TARGETS:
-        raise ValueError(f"dtype must be float32 or float64, got {dtype}")
     if isinstance(plant, LinearPlant) and plant.A_d is not None:
         raise ValueError("simulate_lti has no state delay: plant.A_d must be None")
-    if isinstance(plant, DiscretePlant) and (plant.Gamma_w1 is not None
-                                             or plant.Gamma_d is not None):
-        raise ValueError("simulate_lti supports zero-order hold of w and no state delay")
     if not isinstance(plant, (LinearPlant, DiscretePlant)):
         raise TypeError(f"plant must be a LinearPlant or DiscretePlant, got {type(plant)}")
-    check_range("u_max", u_max, lo=0.0, allow_inf=True, unit="N or rad", why="inf: none")
-    if isinstance(input_delay, (int, float, np.floating, np.integer)):
-        check_range("input_delay", input_delay, lo=0.0, lo_open=False, unit="s")
-        input_delay = None if float(input_delay) == 0.0 else float(input_delay)
-    check_signal("w", w)
+    # u_max, the delay, w and dtype are checked by actuator() and simulate, with their names
     return simulate(plant, controllers.StateFeedback(jnp.asarray(K)), w, dt=dt,
                     input_delay=input_delay, actuator=controllers.actuator(u_max),
                     delay_rounding=delay_rounding, divergence_bound=divergence_bound,

@@ -454,7 +454,7 @@ def _run_blocked(ops, cfg: _ScanConfig, B, bs):
 _STABILITY_TESTS = ("auto", "growth", "trajectory")
 
 
-def _use_kernel(engine, plant, controller, actuator, w, x0, n, m, p, dtype, fractional,
+def _use_kernel(engine, plant, controller, gain, actuator, w, x0, dtype, fractional,
                 save_every, state_delay) -> bool:
     """Whether the loop runs through :mod:`jaxsusp.fastsim`'s kernel (``engine="auto"``: where
     it fits; ``"kernel"``: always, else ``ValueError`` with the reason; ``"scan"``: never)."""
@@ -463,10 +463,8 @@ def _use_kernel(engine, plant, controller, actuator, w, x0, n, m, p, dtype, frac
     from jaxsusp import fastsim
 
     why = fastsim.kernel_misfit(
-        plant, controller, sizes=dict(n=n, m=m, q=plant.Gamma_w.shape[-1] if isinstance(
-            plant, DiscretePlant) else 0, p=p), dtype=dtype, fractional=fractional,
-        save_every=save_every, state_delay=state_delay,
-        operands=(plant, controller, actuator, w, x0))
+        plant, controller, dtype=dtype, fractional=fractional, save_every=save_every,
+        state_delay=state_delay, operands=(plant, controller, actuator, w, x0), gain=gain)
     if why is not None and engine == "kernel":
         raise ValueError(f"engine='kernel' cannot run this loop: {why}; use engine='auto' "
                          "(the kernel where it fits, else lax.scan) or engine='scan'")
@@ -675,12 +673,12 @@ def simulate(
     if st_off is not None and fractional_delay:
         st_off = st_off.astype(dtype)
 
-    gain = None
-    if (stability_test == "auto" and isinstance(plant, DiscretePlant) and not in_var
-            and not st_var and isinstance(controller, LinearController)):
-        gain = controller.state_gain(n)
+    # the equivalent state gain (None for a law that is not static linear), computed once for
+    # the spectral verdict and the kernel
+    gain = controller.state_gain(n) if isinstance(controller, LinearController) else None
     radius = None
-    if gain is not None:
+    if (gain is not None and stability_test == "auto" and isinstance(plant, DiscretePlant)
+            and not in_var and not st_var):
         radius = _stability.loop_radius(
             plant, gain, None if actuator is None else actuator.effectiveness, in_off,
             st_off, S, max_steps_in=max(in_cap - 1, 0), max_steps_st=max(st_cap - 1, 0))
@@ -695,13 +693,12 @@ def simulate(
         block=block,
         per_sample=_per_sample_operands(plant_b, ctrl_b, act_b, w.ndim > 2, in_off, st_off)
         if block else ())
-    if _use_kernel(ex.engine, plant, controller, actuator, w, x0, n, m, bounds_b.shape[0],
-                   dtype, fractional_delay, save_every, st_off is not None):
+    if _use_kernel(ex.engine, plant, controller, gain, actuator, w, x0, dtype, fractional_delay,
+                   save_every, st_off is not None):
         from jaxsusp import fastsim
 
-        gain_b = _to_batch_last(jnp.asarray(controller.state_gain(n)), S, 2).astype(dtype)
-        acc = fastsim.run_kernel(plant_b, gain_b, act_b, x_init, w_b, in_off, in_cap, bounds_b,
-                                 dt=dt, bound=divergence_bound, dtype=dtype, growth=growth,
+        acc = fastsim.run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b,
+                                 batch_shape=S, dt=dt, bound=divergence_bound, dtype=dtype, growth=growth,
                                  n_threads=ex.threads)
         zs = us = xs_saved = None
     else:

@@ -260,12 +260,7 @@ void run_block(const Problem<T>& P, int64_t b0,
     dead |= ~ok;
     for (int i = 0; i < n; ++i) x[i] = dead ? x[i] : xn[i];
     if (G) {  // the probe's step (same w, delays, saturation), then its separation
-      V* slot2 = &ring2[(s % cap) * m];
-      for (int a = 0; a < m; ++a) {
-        V acc = zero;
-        for (int j = 0; j < n; ++j) acc += k[a * n + j] * x2[j];
-        slot2[a] = acc;
-      }
+      matvec_rows(k, x2, m, n, &ring2[(s % cap) * m]);
       V u2[MA];
       read_delayed(P, ring2.data(), m, s, b0, u2);
       for (int a = 0; a < m; ++a) {
@@ -273,15 +268,13 @@ void run_block(const Problem<T>& P, int64_t b0,
         V v = u2[a] < lo ? lo : u2[a];
         u2[a] = eff[a] * (v > hi ? hi : v);
       }
+      matvec_rows(phi, x2, n, n, x2n);
+      add_matvec_rows(gu, u2, n, m, x2n);
+      add_matvec_rows(gw, wk, n, q, x2n);
       V sep = zero;
       M finite = M{} * 0 - 1;
       for (int i = 0; i < n; ++i) {
-        V acc = zero;
-        for (int j = 0; j < n; ++j) acc += phi[i * n + j] * x2[j];
-        for (int a = 0; a < m; ++a) acc += gu[i * m + a] * u2[a];
-        for (int r = 0; r < q; ++r) acc += gw[i * q + r] * wk[r];
-        x2n[i] = acc;
-        const V d = acc - x[i];
+        const V d = x2n[i] - x[i];
         const V ad = d < zero ? -d : d;
         finite &= (ad == ad) & (ad < zero + std::numeric_limits<T>::infinity());
         sep = ad > sep ? ad : sep;
