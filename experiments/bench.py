@@ -286,11 +286,13 @@ def _c_reference():
     return None
 
 
-def bench_c(fn, dp, K, w, off, cap, u_max, eff=None):
+def bench_c(fn, dp, K, w, off, cap, u_max, eff=None, x0=None, soff=None, scap=1):
     """The C reference on given arrays: ``dp`` a :class:`~jaxsusp.discretize.DiscretePlant`
-    with batch ``(B,)``, ``K`` ``(B, m, n)``, ``w`` ``(B, T, q)`` or ``(T, q)``, ``off``
-    ``(T, B)`` or ``(B,)`` int delay offsets [steps] below ``cap``, ``u_max`` [N] scalar,
-    ``eff`` ``(B, m)`` or ``None``. Returns ``(sample-steps/s, sum_sq (B, p))``."""
+    with batch ``(B,)`` (its ``Gamma_d`` with a state delay), ``K`` ``(B, m, n)``, ``w``
+    ``(B, T, q)`` or ``(T, q)``, ``off`` ``(T, B)`` or ``(B,)`` int delay offsets [steps]
+    below ``cap``, ``u_max`` [N] scalar, ``eff`` ``(B, m)`` or ``None``, ``x0`` ``(B, n)`` or
+    ``None``, ``soff`` the state delay's offsets (as ``off``) below ``scap``. Returns
+    ``(sample-steps/s, sum_sq (B, p))``."""
     import ctypes
 
     B, m, n = np.shape(K)
@@ -309,6 +311,12 @@ def bench_c(fn, dp, K, w, off, cap, u_max, eff=None):
     eb = last(np.ones((B, m)) if eff is None else np.broadcast_to(eff, (B, m)))
     bounds = last(np.broadcast_to(np.asarray(dp.bounds), (B, mats[3].shape[0])))
     p = bounds.shape[0]
+    xb = last(np.zeros((B, n)) if x0 is None else np.broadcast_to(x0, (B, n)))
+    if dp.Gamma_d is None:
+        gd, sb = None, None
+    else:
+        gd = last(np.broadcast_to(dp.Gamma_d, (B, n, n)))
+        sb = np.ascontiguousarray(pad(np.broadcast_to(np.asarray(soff, np.int32), (T, B))))
     out = [np.zeros((p, Bp), np.float32), np.zeros((p, Bp), np.float32),
            np.zeros((p, Bp), np.int32), np.zeros((Bp,), np.int32)]
     ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
@@ -318,7 +326,8 @@ def bench_c(fn, dp, K, w, off, cap, u_max, eff=None):
     def call():
         r = fn(I(n), I(m), I(q), I(p), I(Bp), I(T), I(cap), *map(ptr, mats), ptr(Kb), ptr(wb),
                ptr(ob), ptr(eb), ctypes.c_float(u_max), ctypes.c_float(1e3), ptr(bounds),
-               *map(ptr, out))
+               None if gd is None else ptr(gd), None if sb is None else ptr(sb), I(scap),
+               ptr(xb), *map(ptr, out))
         if r != 0:
             raise RuntimeError("bench_ref refused the sizes")
 
@@ -412,6 +421,24 @@ def _seed_configurations(batch: int, steps: int):
              actuator=controllers.actuator(3000.0, eff)),
         dict(K=np.asarray(pdc.state_gain(6)), off=np.zeros((batch,), np.int32), cap=1,
              u_max=3000.0, eff=np.asarray(eff)))
+    # seed 004: bicycle lateral model with its 80 ms state delay, per-sample speed and
+    # cornering stiffness, a yaw-rate/side-slip gain on the AFS angle, the driver's steering
+    # a per-sample sine, released from a side-slip/yaw-rate initial state
+    vx = jax.random.uniform(k3, (batch,), minval=8.0, maxval=28.0)
+    cf = jax.random.uniform(k4, (batch,), minval=0.8, maxval=1.2)
+    bike, _ = presets.build("lateral_jin2015_30kmh", vx=vx, Cf=cf * 25325.0)
+    t = np.arange(steps) * DT
+    f = np.asarray(jax.random.uniform(k1, (batch, 1), minval=0.2, maxval=1.5))
+    steer = (0.02 * np.sin(2 * np.pi * f * t))[..., None].astype(np.float32)   # (B, T, 1) rad
+    K4 = np.asarray([[0.05, -0.4]])
+    x04 = np.asarray([0.02, 0.1])
+    sd = round(0.08 / DT)
+    out["seed004 state delay 80 ms"] = (
+        dict(plant=bike, controller=controllers.StateFeedback(jnp.asarray(K4)),
+             w=jnp.asarray(steer), state_delay=0.08, x0=x04,
+             actuator=controllers.actuator(0.1)),
+        dict(K=np.broadcast_to(K4, (batch, 1, 2)), off=np.zeros((batch,), np.int32), cap=1,
+             u_max=0.1, x0=x04, soff=np.full((batch,), sd, np.int32), scap=sd + 1))
     return out
 
 
@@ -426,7 +453,8 @@ def _seed_rows(records: list, quick: bool, cref) -> None:
         plant = kw.pop("plant")
         dp = discretize(plant, DT)
         c_rate, c_ss = bench_c(cref, dp, c["K"], kw["w"], c["off"], c["cap"], c["u_max"],
-                               c.get("eff")) if cref else (None, None)
+                               c.get("eff"), c.get("x0"), c.get("soff"),
+                               c.get("scap", 1)) if cref else (None, None)
         for st in ("auto", "trajectory"):
             first, best, ss = _first_and_best(lambda: jax.block_until_ready(simulate(
                 dp, kw["controller"], kw["w"], stability_test=st,
@@ -440,8 +468,6 @@ def _seed_rows(records: list, quick: bool, cref) -> None:
             _record(records, "seed", "float32", batch, steps, batch * steps / best, **extra)
         if c_rate:
             _record(records, "c_ref", "float32", batch, steps, c_rate, config=name)
-    print("(seed 004's linear loop has a state delay: the kernel does not take it, it runs "
-          "through lax.scan)")
 
 
 def _user_workload(records: list, quick: bool) -> None:

@@ -295,9 +295,15 @@ def _stochastic_offsets(proc, n_updates: int, batch_shape, key, dt, n_steps):
     keys = as_key(key, name="key", batch=True)
     S = tuple(batch_shape)
     if keys.shape == ():
-        return _finish(proc, dt, n_steps, proc._draws(keys, n_updates, S))
+        fast = _compiled_draws(proc, n_updates * math.prod(S), keys[None], (n_updates,) + S)
+        return _finish(proc, dt, n_steps,
+                       proc._draws(keys, n_updates, S) if fast is None else fast)
     check_key_shape("key", keys.shape, S)
     n, K = math.prod(keys.shape), keys.shape
+    shape = (n_updates,) + (1,) * (len(S) - len(K)) + K
+    fast = _compiled_draws(proc, n_updates, keys.reshape(-1), shape) if n else None
+    if fast is not None:
+        return jnp.broadcast_to(_finish(proc, dt, n_steps, fast), (n_steps,) + S)
     if n == 0 or not _hashable(proc):  # a process holding arrays cannot be static: op by op
         draws = jax.vmap(lambda k: proc._draws(k, n_updates, ()))(keys.reshape(-1))
     else:
@@ -307,8 +313,7 @@ def _stochastic_offsets(proc, n_updates: int, batch_shape, key, dt, n_steps):
         draws = _draws_per_key(proc, n_updates, _pad_keys(keys, size))
     # (prod K, n_updates) -> (n_updates,) + K: the float arithmetic of _finish then runs
     # elementwise as for one key, so a sample's delays equal its lone draw to the last bit
-    out = _finish(proc, dt, n_steps,
-                  _per_key_layout(draws, n, (n_updates,) + (1,) * (len(S) - len(K)) + K))
+    out = _finish(proc, dt, n_steps, _per_key_layout(draws, n, shape))
     return jnp.broadcast_to(out, out.shape[:1] + S)
 
 
@@ -339,6 +344,74 @@ def _per_key_layout(draws, n, shape):
 
 
 _MIN_KEYS = 8
+
+
+# --------------------------------------------------------------------------------------
+# jax.random's numbers from compiled threefry (jaxsusp/_kernels/threefry.cc)
+#
+# A Bernoulli delay per step and sample draws two streams of n_steps x B numbers; XLA's CPU
+# threefry (a rolled loop per element) took longer than the closed loop itself. The kernel
+# library computes the same threefry2x32 hash vectorised over keys, and the draws are made
+# from its words exactly as jax.random.bernoulli and jax.random.uniform make them. Before the
+# first use (per dtype, kernel build and JAX version; the answer is kept in the kernel's cache)
+# a sample is compared bit for bit with jax.random; on any difference (a JAX version that
+# changed its generator) jax.random draws everything.
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 5))
+def _bernoulli_compiled(beta, n, p_dtype, u_dtype, keys, shape):
+    """:meth:`BernoulliTwoInterval._draws` ``(bernoulli(kb, beta), uniform(ku))`` of every key
+    of ``keys`` ``(N,)`` (``kb, ku = split(key)``), ``n`` each, time-major ``(n, N)``
+    reshaped to ``shape`` (in the same program: no copy)."""
+    from jaxsusp import fastsim
+
+    data = jax.random.key_data(jax.vmap(jax.random.split)(keys))           # (N, 2, 2)
+    # beta as jax.random.bernoulli converts it: to p_dtype
+    p = float(np.asarray(beta, p_dtype))
+    return (fastsim._threefry_draws(data[:, 0], n, p_dtype, p).reshape(shape),
+            fastsim._threefry_draws(data[:, 1], n, u_dtype).reshape(shape))
+
+
+_AGREES: dict = {}
+
+
+def _compiled_draws(proc, n, keys, shape):
+    """``proc._draws`` of every key in ``keys`` ``(N,)`` (``n`` draws each, time-major
+    ``(n, N)``, reshaped to ``shape``) through the compiled threefry, or ``None`` where it
+    does not apply (then
+    ``jax.random`` draws them: a process other than :class:`BernoulliTwoInterval`, traced
+    keys, another PRNG implementation or counter scheme, no kernel, a non-CPU backend)."""
+    if type(proc) is not BernoulliTwoInterval or isinstance(keys, jax.core.Tracer):
+        return None
+    if not (jax.config.jax_threefry_partitionable and jax.default_backend() == "cpu"
+            and "threefry2x32" in str(jax.random.key_impl(keys))):
+        return None
+    p_dt, u_dt = jnp.asarray(proc.beta).dtype, jnp.zeros((), float).dtype
+    if not jnp.issubdtype(p_dt, jnp.floating):
+        return None  # jax.random.bernoulli's own error
+    from jaxsusp import fastsim
+
+    if not fastsim.available():
+        return None
+    tag = (p_dt, u_dt, bool(jax.config.jax_enable_x64))
+    if tag not in _AGREES:  # once per machine, kernel build and JAX version (0.7 s)
+        _AGREES[tag] = fastsim._remembered(f"threefry bernoulli {tag}",
+                                           lambda: _compiled_agree(p_dt, u_dt))
+    if not _AGREES[tag]:
+        return None
+    return _bernoulli_compiled(proc.beta, int(n), p_dt, u_dt, keys, tuple(shape))
+
+
+def _compiled_agree(p_dt, u_dt, beta=0.37) -> bool:
+    """Whether the compiled draws equal jax.random's, bit for bit, on a sample (three keys, a
+    length that is not a multiple of the vector width). Kept to a few small programs: it runs
+    in the first call of a process (tests/test_keys.py compares large draws, and one key's
+    draws over a batch)."""
+    ref = BernoulliTwoInterval(beta, 0.0, 1.0)
+    keys = jax.random.split(jax.random.key(20261222), 3)
+    got = [np.asarray(g) for g in _bernoulli_compiled(beta, 37, p_dt, u_dt, keys, (37, 3))]
+    return all(np.array_equal(g[:, i], np.asarray(w))
+               for i, k in enumerate(keys) for g, w in zip(got, ref._draws(k, 37, ())))
 
 
 def _hashable(obj) -> bool:
@@ -373,6 +446,10 @@ class BernoulliTwoInterval:
     def __post_init__(self):
         if not 0.0 <= float(self.beta) <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta!r}")
+        # Python floats: a float32 beta compared equal to its float64 neighbour, so the two
+        # processes shared one compiled draw (of the dtype of the first)
+        for f in ("beta", "phi_l", "phi_u"):
+            object.__setattr__(self, f, float(getattr(self, f)))
         if not 0.0 <= float(self.phi_l) <= float(self.phi_u) or not math.isfinite(self.phi_u):
             raise ValueError(f"need 0 <= phi_l <= phi_u < inf seconds, got phi_l={self.phi_l!r}, "
                              f"phi_u={self.phi_u!r}")

@@ -1,11 +1,11 @@
 """Compiled CPU kernel for every linear sampled-data loop :func:`jaxsusp.simulate.simulate` runs.
 
 A linear plant (a :class:`~jaxsusp.plants.LinearPlant`, discretised, or a
-:class:`~jaxsusp.discretize.DiscretePlant`; zero-order hold of ``w``, no state delay) closed
-by a static linear law (any :class:`~jaxsusp.protocols.LinearController`: state feedback,
-output feedback on measured rows, per-sample gains, fuzzy gains scheduled by a plant
-parameter) with any input delay (none, fixed, per-sample, time-varying, Bernoulli, Markov;
-whole steps), saturation and actuator effectiveness (shared or per sample), shared or
+:class:`~jaxsusp.discretize.DiscretePlant`; zero-order hold of ``w``) closed by a static
+linear law (any :class:`~jaxsusp.protocols.LinearController`: state feedback, output feedback
+on measured rows, per-sample gains, fuzzy gains scheduled by a plant parameter) with any
+input delay and any state delay (none, fixed, per-sample, time-varying, Bernoulli, Markov;
+whole steps; the state's history before t = 0 is ``x0``), saturation and actuator effectiveness (shared or per sample), shared or
 per-sample disturbances and online metrics only is run by ``simulate`` in C++
 (``jaxsusp/_kernels/lti_sim.cc``) through the XLA FFI when the kernel is available
 (:func:`available`), and by ``lax.scan`` otherwise: the same loop, the same step order, the
@@ -57,9 +57,13 @@ from jaxsusp import stability
 __all__ = ["available", "simulate_lti", "KernelUnavailable", "vector_bytes", "kernel_misfit"]
 
 _SRC = Path(__file__).resolve().parent / "_kernels" / "lti_sim.cc"
+# built into the same library: jax.random's threefry bits for many keys (jaxsusp.delays)
+_SRCS = (_SRC, _SRC.with_name("threefry.cc"))
 _PAD = 16  # the batch is padded to a multiple of this (the kernel's kBatchMultiple)
 _TARGETS = {jnp.dtype(jnp.float32): "jaxsusp_lti_sim_f32",
             jnp.dtype(jnp.float64): "jaxsusp_lti_sim_f64"}
+_DRAWS = {(kind, bits): f"jaxsusp_threefry_{kind}{bits}"
+          for kind in ("uniform", "bernoulli") for bits in (32, 64)}
 _LOCK = threading.Lock()
 _STATE: dict = {}
 
@@ -72,28 +76,35 @@ def _compiler() -> str | None:
     return os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
 
 
+def _cache() -> Path:
+    """``$JAXSUSP_CACHE`` (default ``~/.cache/jaxsusp``; a per-user temporary directory where
+    that is read-only): the built kernel and what was learnt about it."""
+    cache = Path(os.environ.get("JAXSUSP_CACHE", Path.home() / ".cache" / "jaxsusp"))
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        cache = Path(tempfile.gettempdir()) / f"jaxsusp-{os.getuid()}"
+        cache.mkdir(parents=True, exist_ok=True)
+    return cache
+
+
 def _build() -> Path:
     cxx = _compiler()
     if cxx is None:
         raise KernelUnavailable("no C++ compiler found (set $CXX or install g++)")
     flags = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-pthread"]
     ver = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
-    tag = hashlib.sha256(b"\0".join([_SRC.read_bytes(), ver.encode(), " ".join(flags).encode(),
+    tag = hashlib.sha256(b"\0".join([*(f.read_bytes() for f in _SRCS), ver.encode(),
+                                     " ".join(flags).encode(),
                                      jax.lib.__version__.encode() if hasattr(jax.lib, "__version__")
                                      else jax.__version__.encode()])).hexdigest()[:16]
-    cache = Path(os.environ.get("JAXSUSP_CACHE", Path.home() / ".cache" / "jaxsusp"))
-    try:
-        cache.mkdir(parents=True, exist_ok=True)
-    except OSError:  # read-only home: a per-user temporary directory
-        cache = Path(tempfile.gettempdir()) / f"jaxsusp-{os.getuid()}"
-        cache.mkdir(parents=True, exist_ok=True)
-    lib = cache / f"lti_sim_{tag}.so"
+    lib = _cache() / f"lti_sim_{tag}.so"
     if lib.is_file():
         return lib
     # build to a temporary name, then rename: concurrent first uses never load half a file
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
     os.close(fd)
-    cmd = [cxx, *flags, "-I", jax.ffi.include_dir(), str(_SRC), "-o", tmp]
+    cmd = [cxx, *flags, "-I", jax.ffi.include_dir(), *map(str, _SRCS), "-o", tmp]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         os.unlink(tmp)
@@ -109,15 +120,20 @@ def _load() -> None:
         if "lib" in _STATE:
             return
         try:
-            lib = ctypes.cdll.LoadLibrary(str(_build()))
+            path = _build()
+            lib = ctypes.cdll.LoadLibrary(str(path))
             lib.jaxsusp_vector_bytes.restype = ctypes.c_int
             for sym, dt in (("LtiSimF32", jnp.float32), ("LtiSimF64", jnp.float64)):
                 jax.ffi.register_ffi_target(_TARGETS[jnp.dtype(dt)],
                                             jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
+            for (kind, bits), target in _DRAWS.items():
+                sym = f"Threefry{kind.capitalize()}{bits}"
+                jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, sym)),
+                                            platform="cpu")
         except (KernelUnavailable, OSError, AttributeError) as e:  # AttributeError: no jax.ffi
             _STATE["error"] = str(e)
             raise KernelUnavailable(str(e)) from e
-        _STATE["lib"] = lib
+        _STATE["lib"], _STATE["path"] = lib, path
 
 
 def available() -> bool:
@@ -152,7 +168,7 @@ def _transformed(leaf) -> bool:
 
 
 def kernel_misfit(plant, controller, *, dtype, fractional: bool = False, save_every: int = 0,
-                  state_delay: bool = False, operands=(), gain=None) -> str | None:
+                  operands=(), gain=None) -> str | None:
     """Why the loop cannot run through the kernel (a sentence), or ``None`` when it can.
 
     Args:
@@ -162,7 +178,6 @@ def kernel_misfit(plant, controller, *, dtype, fractional: bool = False, save_ev
         dtype: computation dtype.
         fractional: interpolated delay reads.
         save_every: ``> 0`` when trajectories are saved.
-        state_delay: the loop has a state delay.
         operands: pytrees whose leaves may be traced (forward mode and ``vmap`` take the
             ``lax.scan`` path).
         gain: ``controller.state_gain(n)`` when the caller has it already (else computed).
@@ -173,8 +188,6 @@ def kernel_misfit(plant, controller, *, dtype, fractional: bool = False, save_ev
         return f"the plant ({type(plant).__name__}) is not a linear sampled plant"
     if plant.Gamma_w1 is not None:
         return "the disturbance is held first-order (disturbance_hold='foh')"
-    if state_delay or plant.Gamma_d is not None:
-        return "the loop has a state delay"
     n, m = plant.Gamma_u.shape[-2:]
     sizes = dict(n=n, m=m, q=plant.Gamma_w.shape[-1], p=plant.C_z.shape[-2])
     if gain is None and isinstance(controller, LinearController):
@@ -205,12 +218,48 @@ def kernel_misfit(plant, controller, *, dtype, fractional: bool = False, save_ev
     return None
 
 
+def _threefry_draws(key_data, n: int, dtype, p=None):
+    """``jax.random.uniform(key, (n,), dtype)`` (``p`` None) or ``jax.random.bernoulli(key,
+    p, (n,))`` with ``p`` of ``dtype`` for each key, computed by the kernel library:
+    ``key_data`` ``(N, 2)`` uint32 (``jax.random.key_data`` of threefry2x32 keys) -> ``(n, N)``
+    (time-major) ``dtype`` or bool, under JAX's partitionable threefry (the caller checks that
+    flag, and :mod:`jaxsusp.delays` compares a sample with ``jax.random`` before relying on
+    it). Call only after :func:`available` returned True."""
+    bits = jnp.finfo(dtype).bits
+    kind = "uniform" if p is None else "bernoulli"
+    out = jax.ShapeDtypeStruct((n, key_data.shape[0]), jnp.dtype(dtype) if p is None else bool)
+    attrs = dict(n=np.int64(n)) if p is None else dict(n=np.int64(n), p=np.float64(p))
+    return jax.ffi.ffi_call(_DRAWS[(kind, bits)], out, vmap_method="sequential")(key_data,
+                                                                                 **attrs)
+
+
+def _remembered(name: str, check) -> bool:
+    """``check()`` (a bool) for this kernel build and JAX version, computed once per machine:
+    the answer is kept in the cache beside the library (written atomically)."""
+    key = hashlib.sha256(f"{_STATE['path'].name}|{jax.__version__}|{name}".encode()).hexdigest()
+    mark = _cache() / f"fact_{key[:16]}.txt"
+    try:
+        return mark.read_text() == "1"
+    except OSError:
+        pass
+    ok = bool(check())
+    try:
+        fd, tmp = tempfile.mkstemp(dir=mark.parent)
+        with os.fdopen(fd, "w") as f:
+            f.write("1" if ok else "0")
+        os.replace(tmp, mark)
+    except OSError:  # a read-only cache: checked again next time
+        pass
+    return ok
+
+
 def _call(statics, ops, g_ss, g_pk, adjoint):
     """The FFI call on batch-last, padded operands: ``(sum_sq, peak, n_viol, diverged,
     diverged_at, win, dK)``; ``dK`` only with ``adjoint`` (reverse mode for the cotangents
     ``g_ss`` of ``sum_sq`` and ``g_pk`` of ``peak``)."""
-    dtype, d, cap, div_bound, n_threads, growth, g_start, g_len, eps, n_win, _dt = statics
-    K, Phi, Gu, Gw, C, Du, Dw, w, bounds, umax, eff, x0, off = ops
+    dtype, d, cap, div_bound, n_threads, growth, g_start, g_len, eps, n_win, _dt, sd, scap, Br = \
+        statics
+    K, Phi, Gu, Gw, C, Du, Dw, w, bounds, umax, eff, x0, off, Gd, soff = ops
     (p, _, Bp), (m, n, _) = C.shape, K.shape
     dt = jnp.dtype(dtype)
     out_types = (jax.ShapeDtypeStruct((p, Bp), dt), jax.ShapeDtypeStruct((p, Bp), dt),
@@ -218,8 +267,9 @@ def _call(statics, ops, g_ss, g_pk, adjoint):
                  jax.ShapeDtypeStruct((Bp,), jnp.int32), jax.ShapeDtypeStruct((n_win, Bp), dt),
                  jax.ShapeDtypeStruct((m, n, Bp), dt))
     return jax.ffi.ffi_call(_TARGETS[dt], out_types, vmap_method="sequential")(
-        Phi, Gu, Gw, C, Du, Dw, K, w, bounds, umax, eff, x0, off, g_ss, g_pk,
-        delay_steps=np.int64(d), capacity=np.int64(cap), div_bound=np.float64(div_bound),
+        Phi, Gu, Gw, C, Du, Dw, K, w, bounds, umax, eff, x0, off, g_ss, g_pk, Gd, soff,
+        n_real=np.int64(Br), delay_steps=np.int64(d), capacity=np.int64(cap), st_delay_steps=np.int64(sd),
+        st_capacity=np.int64(scap), div_bound=np.float64(div_bound),
         n_threads=np.int64(n_threads), adjoint=np.int64(adjoint), growth=np.int64(growth),
         g_start=np.int64(g_start), g_len=np.int64(g_len), probe_eps=np.float64(eps))
 
@@ -231,17 +281,26 @@ def _reference(statics, *ops):
     from jaxsusp import simulate as sim
     from jaxsusp.controllers import Actuator, StateFeedback
 
-    dtype, d, cap, div_bound, _, _, _, _, _, _, dt = statics
-    K, Phi, Gu, Gw, C, Du, Dw, w, bounds, umax, eff, x0, off = ops
-    plant_b = DiscretePlant(Phi, Gu, Gw, C, Du, Dw, bounds, dt=dt)
+    dtype, d, cap, div_bound, _, _, _, _, _, _, dt, sd, scap, _ = statics
+    K, Phi, Gu, Gw, C, Du, Dw, w, bounds, umax, eff, x0, off, Gd, soff = ops
+    Bp = x0.shape[-1]
+    pad = lambda a: a if a.shape[-1] == Bp else jnp.concatenate(  # noqa: E731
+        [a, jnp.broadcast_to(a[..., -1:], a.shape[:-1] + (Bp - a.shape[-1],))], -1)
+    # the kernel's unpadded batch-first road and offsets -> the scan's padded batch-last ones
+    w = pad(jnp.moveaxis(w, 0, -1)) if w.ndim == 3 else w[..., None]
+    off, soff = pad(off), pad(soff)
+    plant_b = DiscretePlant(Phi, Gu, Gw, C, Du, Dw, bounds, Gamma_d=None if sd == -2 else Gd,
+                            dt=dt)
     in_off = None if (d == 0 and cap == 1) else (jnp.int32(d) if d >= 0 else off)
+    st_off = None if sd == -2 else (jnp.int32(sd) if sd >= 0 else soff)
     cfg = sim._ScanConfig(
-        dt=dt, n_steps=int(w.shape[0]), in_var=d < 0 and off.ndim == 2, st_var=False,
-        in_cap=cap if in_off is not None else 0, st_cap=0, fractional=False, foh=False,
+        dt=dt, n_steps=int(w.shape[0]), in_var=d < 0 and off.ndim == 2,
+        st_var=sd == -1 and soff.ndim == 2, in_cap=cap if in_off is not None else 0,
+        st_cap=scap if st_off is not None else 0, fractional=False, foh=False,
         save_every=0, remat=True, unroll=1, bound=div_bound, dtype=jnp.dtype(dtype),
         growth=False)
-    acc, *_ = sim._run((plant_b, StateFeedback(K), Actuator(umax, eff), x0,
-                        w if w.ndim == 3 else w[..., None], in_off, None, bounds), cfg)
+    acc, *_ = sim._run((plant_b, StateFeedback(K), Actuator(umax, eff), x0, w, in_off, st_off,
+                        bounds), cfg)
     return acc["sum_sq"], acc["peak"]
 
 
@@ -277,7 +336,9 @@ def _core_bwd(statics, res, ct):
         dK = jnp.where(out[3].astype(bool)[None, None, :], jnp.nan, out[6])
         return (dK,) + (None,) * (len(vals) - 1)
     # anything else (plant, road, actuator, x0): reverse mode through lax.scan
-    diff = [0] + [i + 1 for i, mk in enumerate(marks) if mk is not None and i + 1 != 12]
+    # (the delay offsets, 12 and 14, are integers: no cotangent)
+    diff = [0] + [i + 1 for i, mk in enumerate(marks) if mk is not None
+                  and i + 1 not in (12, 14)]
     ss_pk = lambda *d: _reference(statics, *[d[diff.index(i)] if i in diff else v  # noqa: E731
                                             for i, v in enumerate(vals)])
     _, vjp = jax.vjp(ss_pk, *[vals[i] for i in diff])
@@ -290,8 +351,8 @@ _core.defvjp(_core_fwd, _core_bwd, symbolic_zeros=True)
 
 
 def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, batch_shape,
-               dt: float,
-               bound: float, dtype, growth: bool, n_threads: int | None = None) -> dict:
+               dt: float, bound: float, dtype, growth: bool, st_off=None, st_cap: int = 0,
+               n_threads: int | None = None) -> dict:
     """The loop of :func:`jaxsusp.simulate.simulate` through the kernel, on its batch-last
     operands (batch ``B = x_init.shape[-1]``).
 
@@ -302,10 +363,13 @@ def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, b
             broadcasting to ``batch_shape`` (what the controller's ``state_gain`` gives).
         act_b: batch-last :class:`~jaxsusp.controllers.Actuator` or ``None``.
         x_init: ``(n, B)`` initial states.
-        w_b: ``(T, q, 1)`` shared or ``(T, q, B)`` per-sample disturbance.
+        w_b: ``(T, q)`` shared or ``(B, T, q)`` per-sample disturbance (batch-first, as the
+            caller has it: the kernel reads each sample's row along time; no transposed copy).
         in_off: ``None``, a scalar, ``(B,)`` or ``(T, B)`` int32 delay offsets [steps].
         in_cap: ring-buffer slots (0 without a delay).
         bounds_b: ``(p, B)`` output bounds.
+        st_off, st_cap: the state delay's offsets (as ``in_off``; ``None``: no state delay,
+            then ``plant_b.Gamma_d`` is ``None``) and ring slots.
         batch_shape: ``S``, the loop's batch shape (``prod(S) = B``).
         dt: step [s]; bound: divergence bound; dtype: float32 / float64; growth: run the
             growth probe; n_threads: CPU threads (default: the CPUs the process may use).
@@ -314,23 +378,31 @@ def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, b
         The scan's accumulators: ``sum_sq``, ``peak``, ``n_viol`` ``(p, B)``, ``diverged``,
         ``diverged_at`` ``(B,)``, and ``win_d`` ``(W, B)`` with ``growth``.
     """
-    T, B = w_b.shape[0], x_init.shape[-1]
-    if in_off is None:
-        d, cap, off = 0, 1, None
-    elif jnp.ndim(in_off) == 0 and not isinstance(in_off, jax.core.Tracer):
-        d, cap, off = int(in_off), int(in_cap), None
-    else:
-        d, cap, off = -1, int(in_cap), jnp.asarray(in_off, jnp.int32)
+    B = x_init.shape[-1]
+    def steps(o, c):  # (uniform delay or -1 for the offsets array, slots, offsets or None)
+        if jnp.ndim(o) == 0 and not isinstance(o, jax.core.Tracer):
+            return int(o), int(c), None
+        return -1, int(c), jnp.asarray(o, jnp.int32)
+
+    d, cap, off = (0, 1, None) if in_off is None else steps(in_off, in_cap)
+    sd, scap, soff = (-2, 1, None) if st_off is None else steps(st_off, st_cap)
+    T = w_b.shape[-2]
     n_win, (g_start, g_len) = (stability.GROWTH_WINDOWS, stability.growth_windows(T)) \
         if growth else (1, (0, 1))
     dt_ = jnp.dtype(dtype)
     # 0: the kernel uses the CPUs it may run on (decided at run time, not compiled in)
     statics = (dt_.name, d, cap, float(bound), int(n_threads or 0), int(growth), g_start,
-               g_len, stability.probe_eps(dt_), n_win, float(dt))
+               g_len, stability.probe_eps(dt_), n_win, float(dt), sd, scap, B)
     # the custom-VJP call stays outside the compiled layout programs: inside a jit that is
     # differentiated, its forward would be traced twice with different residual structures
-    out = _core(statics, *_kernel_operands(statics, plant_b, gain, act_b, x_init, w_b, off,
-                                           bounds_b, tuple(batch_shape)))
+    # the road and the delay offsets go to the kernel as they are (unpadded): through a
+    # compiled program they would be copied (hundreds of MB for a sweep's per-sample roads)
+    K, mats, bnds, umax, eff, x0, Gd = _kernel_operands(statics, plant_b, gain, act_b, x_init,
+                                                        bounds_b, tuple(batch_shape))
+    w_k = jnp.asarray(w_b, dt_)
+    offsets = lambda o: jnp.zeros((1,), jnp.int32) if o is None else (  # noqa: E731
+        jnp.broadcast_to(o, (B,)) if o.ndim == 0 else o)
+    out = _core(statics, K, *mats, w_k, bnds, umax, eff, x0, offsets(off), Gd, offsets(soff))
     return _kernel_results(out, B, bool(growth))
 
 
@@ -344,11 +416,12 @@ def _kernel_results(out, B, growth):
     return acc
 
 
-@functools.partial(jax.jit, static_argnums=(0, 8))
-def _kernel_operands(statics, plant_b, gain, act_b, x_init, w_b, off, bounds_b, S):
-    """:func:`run_kernel`'s layout work (padding to whole blocks, batch-last broadcasting) as
-    one compiled program per configuration and shapes; op by op, a new batch size compiled
-    dozens of small programs. Returns ``_core``'s operands."""
+@functools.partial(jax.jit, static_argnums=(0, 6))
+def _kernel_operands(statics, plant_b, gain, act_b, x_init, bounds_b, S):
+    """:func:`run_kernel`'s layout work on the small operands (padding to whole blocks,
+    batch-last broadcasting) as one compiled program per configuration and shapes; op by op,
+    a new batch size compiled dozens of small programs. Returns ``(K, plant matrices, bounds,
+    u_max, effectiveness, x0, Gamma_d)``."""
     n, m = x_init.shape[0], plant_b.Gamma_u.shape[1]
     B = math.prod(S)
     Bp = -(-B // _PAD) * _PAD
@@ -362,8 +435,8 @@ def _kernel_operands(statics, plant_b, gain, act_b, x_init, w_b, off, bounds_b, 
         return a if Bp == B else jnp.concatenate(
             [a, jnp.broadcast_to(a[..., -1:], tuple(event) + (Bp - B,))], -1)
 
-    mats = [lanes(getattr(plant_b, f), getattr(plant_b, f).shape[:2])
-            for f in ("Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw")]
+    mats = tuple(lanes(getattr(plant_b, f), getattr(plant_b, f).shape[:2])
+                 for f in ("Phi", "Gamma_u", "Gamma_w", "C_z", "D_zu", "D_zw"))
     gain = jnp.asarray(gain)
     if gain.ndim > 2:  # S' + (m, n) -> (m, n, B)
         gain = jnp.broadcast_to(gain, S + gain.shape[-2:]).reshape((B,) + gain.shape[-2:])
@@ -376,17 +449,9 @@ def _kernel_operands(statics, plant_b, gain, act_b, x_init, w_b, off, bounds_b, 
 
         umax, eff = (lanes(jnp.broadcast_to(batched_field(act_b, f), (m, B)), (m,))
                      for f in ("u_max", "effectiveness"))
-    # a shared road stays (T, q): the kernel broadcasts it, no (T, q, B) copy
-    w = w_b[:, :, 0].astype(dt_) if w_b.shape[-1] == 1 else lanes(w_b, w_b.shape[:2])
-    if off is None:
-        off = jnp.zeros((1,), jnp.int32)
-    else:
-        off = jnp.broadcast_to(off, (B,)) if off.ndim == 0 else off
-        if Bp != B:
-            off = jnp.concatenate([off, jnp.broadcast_to(off[..., -1:], off.shape[:-1] + (
-                Bp - B,))], -1)
-    return (K, *mats, w, lanes(bounds_b, bounds_b.shape[:1]), umax, eff, lanes(x_init, (n,)),
-            off)
+    Gd = jnp.zeros((1, 1, 1), dt_) if plant_b.Gamma_d is None else lanes(
+        plant_b.Gamma_d, plant_b.Gamma_d.shape[:2])
+    return K, mats, lanes(bounds_b, bounds_b.shape[:1]), umax, eff, lanes(x_init, (n,)), Gd
 
 
 def simulate_lti(plant, K, w, *, dt: float | None = None, input_delay=0.0,

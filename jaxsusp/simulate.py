@@ -151,11 +151,12 @@ def _delay_setup(delay, dt, n_steps, batch_shape, key, fractional, rounding, cap
     return off, varying, cap
 
 
-@functools.partial(jax.jit, static_argnums=(5, 6, 7))
-def _layout(plant, controller, actuator, x0, w, S, dtype, n):
+@functools.partial(jax.jit, static_argnums=(5, 6, 7, 8))
+def _layout(plant, controller, actuator, x0, w, S, dtype, n, kernel=False):
     """The operands in the loop's batch-last layout, floats cast to ``dtype``: ``plant_b``,
     ``ctrl_b``, ``act_b`` (their per-sample fields ``event + (B,)``), ``x_init`` ``(n, B)``,
-    ``w_b`` ``(n_steps, q, B or 1)``, ``bounds_b`` ``(p, B)``. One compiled program per
+    ``w_b`` ``(n_steps, q, B or 1)`` (``None`` for the kernel, which reads ``w`` as given),
+    ``bounds_b`` ``(p, B)``. One compiled program per
     configuration and shapes: op by op, a new batch size compiled some fifty small programs
     (seconds of a first call)."""
     B = math.prod(S)
@@ -167,7 +168,8 @@ def _layout(plant, controller, actuator, x0, w, S, dtype, n):
     act_b = cast(batch_last(actuator, S)) if actuator is not None else None
     x_init = jnp.zeros((n, B), dtype) if x0 is None else jnp.broadcast_to(
         _to_batch_last(jnp.asarray(x0, dtype), S, 1), (n, B))
-    w_b = _to_batch_last(w, S, 2).astype(dtype) if w.ndim > 2 else w.astype(dtype)[..., None]
+    w_b = None if kernel else (_to_batch_last(w, S, 2).astype(dtype) if w.ndim > 2
+                               else w.astype(dtype)[..., None])
     bounds = jnp.asarray(plant_b.bounds)
     bounds_b = jnp.broadcast_to(bounds if bounds.ndim > 1 else bounds[:, None],
                                 (bounds.shape[0], B)).astype(dtype)
@@ -455,7 +457,7 @@ _STABILITY_TESTS = ("auto", "growth", "trajectory")
 
 
 def _use_kernel(engine, plant, controller, gain, actuator, w, x0, dtype, fractional,
-                save_every, state_delay) -> bool:
+                save_every) -> bool:
     """Whether the loop runs through :mod:`jaxsusp.fastsim`'s kernel (``engine="auto"``: where
     it fits; ``"kernel"``: always, else ``ValueError`` with the reason; ``"scan"``: never)."""
     if engine == "scan":
@@ -464,7 +466,7 @@ def _use_kernel(engine, plant, controller, gain, actuator, w, x0, dtype, fractio
 
     why = fastsim.kernel_misfit(
         plant, controller, dtype=dtype, fractional=fractional, save_every=save_every,
-        state_delay=state_delay, operands=(plant, controller, actuator, w, x0), gain=gain)
+        operands=(plant, controller, actuator, w, x0), gain=gain)
     if why is not None and engine == "kernel":
         raise ValueError(f"engine='kernel' cannot run this loop: {why}; use engine='auto' "
                          "(the kernel where it fits, else lax.scan) or engine='scan'")
@@ -661,8 +663,13 @@ def simulate(
         raise ValueError(f"w has shape {w.shape}: {math.prod(w.shape[:-2])} samples of one step "
                          "each. Is it time-first? w is laid out batch-first, S + (n_steps, q)")
 
+    # the equivalent state gain (None for a law that is not static linear), computed once for
+    # the spectral verdict and the kernel
+    gain = controller.state_gain(n) if isinstance(controller, LinearController) else None
+    kernel = _use_kernel(ex.engine, plant, controller, gain, actuator, w, x0, dtype,
+                         fractional_delay, save_every)
     plant_b, ctrl_b, act_b, x_init, w_b, bounds_b = _layout(plant, controller, actuator, x0, w,
-                                                            S, dtype, n)
+                                                            S, dtype, n, bool(kernel))
     keys = _delay_keys(key)
     in_off, in_var, in_cap = _delay_setup(input_delay, dt, n_steps, S, keys[0], fractional_delay,
                                           delay_rounding, delay_capacity, "input_delay")
@@ -673,9 +680,6 @@ def simulate(
     if st_off is not None and fractional_delay:
         st_off = st_off.astype(dtype)
 
-    # the equivalent state gain (None for a law that is not static linear), computed once for
-    # the spectral verdict and the kernel
-    gain = controller.state_gain(n) if isinstance(controller, LinearController) else None
     radius = None
     if (gain is not None and stability_test == "auto" and isinstance(plant, DiscretePlant)
             and not in_var and not st_var):
@@ -693,12 +697,17 @@ def simulate(
         block=block,
         per_sample=_per_sample_operands(plant_b, ctrl_b, act_b, w.ndim > 2, in_off, st_off)
         if block else ())
-    if _use_kernel(ex.engine, plant, controller, gain, actuator, w, x0, dtype, fractional_delay,
-                   save_every, st_off is not None):
+    if kernel:
         from jaxsusp import fastsim
 
-        acc = fastsim.run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b,
-                                 batch_shape=S, dt=dt, bound=divergence_bound, dtype=dtype, growth=growth,
+        # per-sample roads batch-first, as given (a reshape, no copy): the kernel reads each
+        # sample's row along time
+        w_k = w if w.ndim == 2 else (w.reshape((B,) + w.shape[-2:]) if w.shape[:-2] == S else
+                                     jnp.broadcast_to(w, S + w.shape[-2:]).reshape(
+                                         (B,) + w.shape[-2:]))
+        acc = fastsim.run_kernel(plant_b, gain, act_b, x_init, w_k, in_off, in_cap, bounds_b,
+                                 batch_shape=S, dt=dt, bound=divergence_bound, dtype=dtype,
+                                 growth=growth, st_off=st_off, st_cap=st_cap,
                                  n_threads=ex.threads)
         zs = us = xs_saved = None
     else:

@@ -146,6 +146,89 @@ def test_unstable_samples_are_flagged_the_same_way():
         assert 0 < u.sum() < B, kw   # both verdicts occur, so both are compared
 
 
+def _delayed_plant(plant, scale=1.0):
+    """``_plant`` with a state-delay matrix [1/s]: a delayed feedback of the first mass's
+    position and velocity onto its acceleration and onto the third state, per sample."""
+    Ad = np.zeros((B, 3, 3))
+    Ad[:, 1, 0] = -np.linspace(50.0, 150.0, B)
+    Ad[:, 1, 1] = -2.0
+    Ad[:, 2, 0] = 5.0
+    return LinearPlant(plant.A, plant.B_u, plant.B_w, plant.C_z, plant.D_zu, plant.D_zw,
+                       plant.bounds, A_d=jnp.asarray(Ad) * scale,
+                       output_names=plant.output_names)
+
+
+STATE_DELAYS = {
+    "undelayed": dict(state_delay=0.0),
+    "fixed": dict(state_delay=0.017),
+    "per_sample": dict(state_delay=np.round(np.linspace(0.0, 0.025, B), 3)),
+    "time_varying": dict(state_delay=delays.TimeVarying(
+        np.round(0.012 + 0.01 * np.cos(np.arange(T) * DT * 25.0), 3), max_seconds=0.022)),
+    "bernoulli": dict(state_delay=delays.BernoulliTwoInterval(0.6, 0.004, 0.02), key=11,
+                      delay_rounding="nearest"),
+}
+
+
+@pytest.mark.parametrize("delay", list(STATE_DELAYS))
+@pytest.mark.parametrize("input_delay", ["none", "per_sample", "bernoulli"])
+def test_state_delay_agrees_across_engines(delay, input_delay):
+    """A state delay (``A_d x(t - tau)``) of every kind beside input delays, a non-zero x0
+    (the state's history before t = 0 is x0 on both paths), saturation. rtol 1e-10 (f64)."""
+    kw = {**DELAYS[input_delay], **STATE_DELAYS[delay]}
+    if "key" in DELAYS[input_delay] and "key" in STATE_DELAYS[delay]:
+        kw["key"] = 5
+    a, b = _both(_delayed_plant(_plant()), controllers.StateFeedback(jnp.asarray(_gain())),
+                 _w(), actuator=controllers.actuator(np.array([40.0, np.inf])),
+                 x0=np.array([0.02, 0.1, -0.005]), **kw)
+    _assert_same(a, b)
+    ref = simulate(_plant(), controllers.StateFeedback(jnp.asarray(_gain())), _w(), dt=DT,
+                   actuator=controllers.actuator(np.array([40.0, np.inf])),
+                   x0=np.array([0.02, 0.1, -0.005]),
+                   **{k: v for k, v in kw.items() if k != "state_delay"})
+    # the delayed term acts: without A_d the outputs differ
+    assert np.max(np.abs(np.asarray(ref.sum_sq) / np.asarray(a.sum_sq) - 1)) > 1e-3
+
+
+def test_state_delay_instability_is_flagged_the_same_way():
+    """A delayed feedback strong enough to destabilise part of the batch: the spectral
+    verdict (fixed delay) and the growth probe (random delay) agree across engines."""
+    plant = _delayed_plant(_plant(), scale=np.linspace(0.0, 200.0, B)[:, None, None])
+    K = controllers.StateFeedback(jnp.asarray(_gain()))
+    for kw in (dict(state_delay=0.01),
+               dict(state_delay=delays.BernoulliTwoInterval(0.5, 0.008, 0.012), key=2,
+                    delay_rounding="nearest")):
+        a, b = _both(plant, K, _w(), divergence_bound=np.inf, **kw)
+        _assert_same(a, b)
+        assert 0 < int(np.sum(np.asarray(a.unstable))) < B, kw
+
+
+@pytest.mark.parametrize("delay", ["fixed", "per_sample", "bernoulli"])
+def test_state_delay_gradients_match_scan_autodiff(delay):
+    """Reverse mode with a state delay: in the gain through the adjoint kernel (the delayed
+    states' cotangents collected in a ring) and in the plant's A_d through the fallback,
+    against jax.grad through lax.scan."""
+    plant, w = _plant(), _w()
+    kw = STATE_DELAYS[delay]
+
+    def loss(engine):
+        def f(K, scale):
+            res = simulate(_delayed_plant(plant, scale), controllers.StateFeedback(K), w, dt=DT,
+                           actuator=controllers.actuator(np.array([40.0, np.inf])),
+                           input_delay=0.004, stability_test="trajectory", **kw,
+                           execution=Execution(dtype=jnp.float64, engine=engine))
+            return jnp.mean(res.sum_sq[:, 3]) + jnp.mean(res.peak[:, 1])
+        return f
+
+    K = jnp.asarray(_gain())
+    for argnums in (0, (0, 1)):
+        ref = jax.grad(loss("scan"), argnums=argnums)(K, 1.0)
+        got = jax.grad(loss("kernel"), argnums=argnums)(K, 1.0)
+        for r, g in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
+            r, g = np.asarray(r), np.asarray(g)
+            assert np.max(np.abs(r)) > 0
+            np.testing.assert_allclose(g, r, rtol=1e-8, atol=1e-10 * np.max(np.abs(r)))
+
+
 def _rms_loss(engine, delay_kw, peak=False):
     plant, w = _plant(), _w()
     act = controllers.actuator(np.array([40.0, np.inf]), np.array([1.0, 0.8]))

@@ -230,3 +230,49 @@ def test_a_per_sample_delay_history_is_batch_first_and_sets_the_batch():
                  input_delay=delays.TimeVarying(np.zeros((N_STEPS, 2))))
     with pytest.raises(ValueError, match="state_delay is None"):
         simulate(PLANT, C.StateFeedback(K), W, dt=DT, input_delay=0.004)
+
+
+@pytest.mark.parametrize("x64", [True, False])
+def test_compiled_bernoulli_draws_equal_jax_random_bit_for_bit(x64, monkeypatch):
+    """A Bernoulli delay's draws come from the kernel library's threefry (vectorised over
+    keys) where it is built: per-sample keys and one key over a batch give exactly
+    jax.random.bernoulli's and jax.random.uniform's numbers (with and without 64-bit mode:
+    the 64- and 32-bit constructions), so the delays do not depend on which generator ran."""
+    from jaxsusp import fastsim
+
+    if not fastsim.available():
+        pytest.fail("no C++ compiler: the compiled draws cannot be tested")
+    with jax.enable_x64(x64):
+        _compare_compiled_draws(monkeypatch)
+    # the first-use comparison with jax.random passes, and a failed one sends every draw
+    # back to jax.random
+    monkeypatch.setattr(delays, "_AGREES", dict.fromkeys(delays._AGREES, False))
+    proc = delays.BernoulliTwoInterval(0.37, 0.004, 0.02)
+    assert delays._compiled_draws(proc, 10, jax.random.split(jax.random.key(1), 3),
+                                  (10, 3)) is None
+    # a float32 beta is the same process as its float64 value (one compiled draw each)
+    assert delays.BernoulliTwoInterval(np.float32(0.37), 0.0, 1.0).beta == float(
+        np.float32(0.37))
+
+
+def _compare_compiled_draws(monkeypatch):
+    dt = jnp.zeros((), float).dtype          # float64, or float32 without 64-bit mode
+    assert delays._compiled_agree(dt, dt)
+    proc = delays.BernoulliTwoInterval(0.37, 0.004, 0.02)
+    keys = jax.random.split(jax.random.key(99), 203)        # not a multiple of the lanes
+    got = delays._compiled_draws(proc, 1001, keys, (1001, 203))
+    assert got is not None                                   # the compiled path ran
+    want = jax.vmap(lambda k: proc._draws(k, 1001, ()))(keys)
+    for g, w in zip(got, want):
+        assert g.dtype == w.dtype and g.shape == w.T.shape
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w).T)
+    assert 0.3 < float(np.mean(np.asarray(got[0]))) < 0.44   # Bernoulli(0.37)
+    one = delays._compiled_draws(proc, 300 * 7, keys[5][None], (300, 7))
+    for g, w in zip(one, proc._draws(keys[5], 300, (7,))):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    # and through the process's offsets, as simulate draws them (per-sample keys, one key)
+    fast = [proc.offsets(DT, 500, (203,), k)[0] for k in (keys, keys[0])]
+    monkeypatch.setattr(delays, "_compiled_draws", lambda *a: None)
+    for f, k in zip(fast, (keys, keys[0])):
+        np.testing.assert_array_equal(np.asarray(f), np.asarray(proc.offsets(DT, 500, (203,),
+                                                                               k)[0]))

@@ -7,20 +7,26 @@
 // Per sample and step k (exactly jaxsusp.simulate's order):
 //   cmd_k = K x_k;  u_k = eff * clip(cmd_{k-d_k}, -u_max, u_max) (0 for k < d_k)
 //   z_k = C x_k + D_u u_k + D_w w_k;  if alive: sum_sq += z^2, peak = max|z|, n_viol += |z| > bound
-//   x_{k+1} = Phi x_k + G_u u_k + G_w w_k; a non-finite or |x_i| > div_bound state marks the
-//   sample diverged at k and freezes it.
+//   x_{k+1} = Phi x_k + G_u u_k + G_w w_k (+ G_d x_{k-e_k}); a non-finite or |x_i| > div_bound
+//   state marks the sample diverged at k and freezes it.
 // The delay d_k is one number for the batch (delay_steps >= 0) or read per sample from an
 // int32 array (delay_steps = -1): (B,) fixed per sample, or (T, B) per step (time-varying and
 // stochastic delays, drawn by jax.random on the Python side).
+// A state delay e_k (st_delay_steps >= 0 for the batch, -1 per sample from soff, -2 none)
+// reads a ring of states whose history before t = 0 is x0 (jaxsusp.simulate's ring buffer).
 // With growth = 1 a probe (the same loop from x0 + eps*(+1, -1, ...), not frozen) runs beside
 // it and the peak separation per window of the last half of the horizon is returned (the
 // growth test of jaxsusp.stability).
-// Arrays are batch-last (the sample index is the fastest axis), shapes in fastsim.py.
+// Matrices are batch-last (the sample index is the fastest axis) and padded to whole blocks;
+// per-sample disturbances are batch-first (B_real, T, q) and delay offsets (B_real,) or
+// (T, B_real), as the caller has them: the padding lanes repeat the last sample (no copy of
+// the large arrays). Shapes in fastsim.py.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <string>
 #include <thread>
 #include <vector>
 
@@ -50,12 +56,17 @@ constexpr int kBatchMultiple = 16;  // the batch is padded to this (fastsim._PAD
 template <typename T>
 struct Problem {
   int64_t n, m, q, p, B, steps, d, cap;  // d: uniform delay in steps, -1: per sample (off)
-  int64_t off_tstride;                   // 0: off is (B,), B: off is (T, B)
+  int64_t Br;                            // the real batch (B is padded to whole blocks)
+  int64_t off_tstride;                   // 0: off is (Br,), Br: off is (T, Br)
+  int64_t sd = -2, scap = 1, soff_tstride = 0;  // the state delay, as d, cap, off_tstride
+  bool st = false;                              // a state delay (G_d x_{k-e_k})
   bool w_per_sample, growth;
   int64_t g_start, g_len, n_win;
   T div_bound, eps;
   const T *Phi, *Gu, *Gw, *C, *Du, *Dw, *K, *w, *bounds, *umax, *eff, *x0;
   const int32_t* off;
+  const T* Gd = nullptr;        // (n, n, B) with a state delay
+  const int32_t* soff = nullptr;  // (B,) or (T, B) state-delay offsets (sd = -1)
   T *sum_sq, *peak, *win;
   int32_t *n_viol, *diverged, *diverged_at;
   const T* g_ss = nullptr;  // adjoint only: cotangent of sum_sq, (p, B)
@@ -88,6 +99,7 @@ struct BlockMatrices {
                        PA = PT ? PT : PMAX;
   const int n, m, q, p;
   V phi[NA * NA], gu[NA * MA], gw[NA * QA], c[PA * NA], du[PA * MA], dw[PA * QA], k[MA * NA];
+  V gd[NA * NA];  // loaded with a state delay only
   V umax[MA], eff[MA];
   BlockMatrices(const Problem<T>& P, int64_t b0)
       : n(NT ? NT : static_cast<int>(P.n)), m(MT ? MT : static_cast<int>(P.m)),
@@ -101,8 +113,15 @@ struct BlockMatrices {
     load(P.K, m, n, P.B, b0, k);
     load(P.umax, m, 1, P.B, b0, umax);
     load(P.eff, m, 1, P.B, b0, eff);
+    if (P.st) load(P.Gd, n, n, P.B, b0, gd);
   }
 };
+
+// the sample of lane l of the block at b0 in the unpadded per-sample arrays
+template <typename T>
+inline int64_t lane(const Problem<T>& P, int64_t b0, int l) {
+  return std::min<int64_t>(b0 + l, P.Br - 1);
+}
 
 // The delayed command of every lane: cmd_{s - d} (0 before t = 0) into ud[0..m), from a ring
 // of cap slots of m lane vectors (slot of command j: j % cap).
@@ -120,21 +139,45 @@ inline void read_delayed(const Problem<T>& P, const V* ring, int m, int64_t s, i
     }
     return;
   }
-  const int32_t* o = P.off + s * P.off_tstride + b0;
+  const int32_t* o = P.off + s * P.off_tstride;
   for (int a = 0; a < m; ++a) ud[a] = zero;
   for (int l = 0; l < L; ++l) {
-    const int64_t j = s - o[l];
+    const int64_t j = s - o[lane(P, b0, l)];
     if (j < 0) continue;
     const V* src = &ring[(j % P.cap) * m];
     for (int a = 0; a < m; ++a) ud[a][l] = src[a][l];
   }
 }
 
+// The delayed state of every lane, x_{s - e} into xd[0..n), from a ring of scap slots of n
+// lane vectors filled with x0 at the start: a read before t = 0 lands on a slot not yet
+// written (scap > e), so it is the history x0, as in jaxsusp.simulate.
+template <typename T, typename V>
+inline void read_state(const Problem<T>& P, const V* ring, int n, int64_t s, int64_t b0,
+                       V* xd) {
+  constexpr int L = Lanes<T>::L;
+  const int64_t cap = P.scap;
+  if (P.sd >= 0) {
+    const V* src = &ring[(((s - P.sd) % cap + cap) % cap) * n];
+    for (int i = 0; i < n; ++i) xd[i] = src[i];
+    return;
+  }
+  const int32_t* o = P.soff + s * P.soff_tstride;
+  for (int l = 0; l < L; ++l) {
+    const V* src = &ring[(((s - o[lane(P, b0, l)]) % cap + cap) % cap) * n];
+    for (int i = 0; i < n; ++i) xd[i][l] = src[i][l];
+  }
+}
+
 template <typename T, typename V>
 inline void load_w(const Problem<T>& P, int q, int64_t s, int64_t b0, V* wk) {
   const V zero = V{} * T(0);
-  if (P.w_per_sample) {
-    for (int r = 0; r < q; ++r) std::memcpy(&wk[r], P.w + (s * q + r) * P.B + b0, sizeof(V));
+  if (P.w_per_sample) {  // (Br, T, q): one row per lane, read in order along time
+    constexpr int L = Lanes<T>::L;
+    for (int l = 0; l < L; ++l) {
+      const T* src = P.w + (lane(P, b0, l) * P.steps + s) * q;
+      for (int r = 0; r < q; ++r) wk[r][l] = src[r];
+    }
   } else {
     for (int r = 0; r < q; ++r) wk[r] = zero + P.w[s * q + r];
   }
@@ -186,7 +229,7 @@ void run_block(const Problem<T>& P, int64_t b0,
             p = PT ? PT : mats.p;
   const int64_t B = P.B, cap = P.cap;
   auto &phi = mats.phi, &gu = mats.gu, &gw = mats.gw, &c = mats.c, &du = mats.du,
-       &dw = mats.dw, &k = mats.k, &umax = mats.umax, &eff = mats.eff;
+       &dw = mats.dw, &k = mats.k, &umax = mats.umax, &eff = mats.eff, &gd = mats.gd;
   V bnd[PA];
   load(P.bounds, p, 1, B, b0, bnd);
   const V zero = V{} * T(0);
@@ -198,6 +241,10 @@ void run_block(const Problem<T>& P, int64_t b0,
   M dead = M{} * 0;  // all-ones lanes: diverged
   M dead_at = M{} * 0 + static_cast<I>(P.steps);
   std::vector<V> ring(cap * m, zero);
+  // the state ring (a state delay): every slot x0, the history before t = 0
+  std::vector<V> xring(P.st ? P.scap * n : 0);
+  for (int64_t j = 0; j < (P.st ? P.scap : 0); ++j)
+    for (int i = 0; i < n; ++i) xring[j * n + i] = x[i];
   const V bound = zero + P.div_bound;
   // the probe (G): its own state and command ring; the peak separation per window
   V x2[NA], x2n[NA];
@@ -205,6 +252,9 @@ void run_block(const Problem<T>& P, int64_t b0,
   std::vector<V> win(G ? P.n_win : 0, zero);
   if (G)
     for (int i = 0; i < n; ++i) x2[i] = x[i] + (i % 2 == 0 ? P.eps : -P.eps);
+  std::vector<V> xring2(G && P.st ? P.scap * n : 0);
+  for (int64_t j = 0; j < (G && P.st ? P.scap : 0); ++j)
+    for (int i = 0; i < n; ++i) xring2[j * n + i] = x2[i];
   for (int64_t s = 0; s < P.steps; ++s) {
     V* slot = &ring[(s % cap) * m];
     matvec_rows(k, x, m, n, slot);
@@ -251,6 +301,12 @@ void run_block(const Problem<T>& P, int64_t b0,
     matvec_rows(phi, x, n, n, xn);  // state update
     add_matvec_rows(gu, u, n, m, xn);
     add_matvec_rows(gw, wk, n, q, xn);
+    if (P.st) {  // push x_s, then read x_{s - e_s} (e_s = 0: x_s itself)
+      std::memcpy(&xring[(s % P.scap) * n], x, n * sizeof(V));
+      V xd[NA];
+      read_state(P, xring.data(), n, s, b0, xd);
+      add_matvec_rows(gd, xd, n, n, xn);
+    }
     for (int i = 0; i < n; ++i) {
       const V ax = xn[i] < zero ? -xn[i] : xn[i];
       ok &= (ax <= bound);
@@ -271,6 +327,12 @@ void run_block(const Problem<T>& P, int64_t b0,
       matvec_rows(phi, x2, n, n, x2n);
       add_matvec_rows(gu, u2, n, m, x2n);
       add_matvec_rows(gw, wk, n, q, x2n);
+      if (P.st) {
+        std::memcpy(&xring2[(s % P.scap) * n], x2, n * sizeof(V));
+        V xd[NA];
+        read_state(P, xring2.data(), n, s, b0, xd);
+        add_matvec_rows(gd, xd, n, n, x2n);
+      }
       V sep = zero;
       M finite = M{} * 0 - 1;
       for (int i = 0; i < n; ++i) {
@@ -309,9 +371,12 @@ void run_block(const Problem<T>& P, int64_t b0,
 // (lambda_k = dL/dx_k):
 //   e_k = 2 g_ss z_k (+ g_pk sign(z_k) at the peak's step),  ubar_k = G_u' lambda_{k+1} + D_u' e_k,
 //   cbar_{k-d_k} += eff ubar_k where |cmd_{k-d_k}| < u_max (0 where saturated),
-//   lambda_k = Phi' lambda_{k+1} + C' e_k + K' cbar_k,  dK += cbar_k x_k'.
+//   xbar_{k-e_k} += G_d' lambda_{k+1} (a state delay),
+//   lambda_k = Phi' lambda_{k+1} + C' e_k + K' cbar_k + xbar_k,  dK += cbar_k x_k'.
 // Command j is read by steps j .. j + cap - 1 only, so a ring of cap slots collects cbar_j;
 // once the sweep reaches step j the slot is complete, used, and cleared for command j - cap.
+// The delayed states' cotangents xbar_j are collected the same way in a ring of scap slots
+// (reads of the history before t = 0 are x0's, not K's: dropped).
 // Samples that diverged get garbage here; the Python side replaces their gradient by NaN.
 template <typename T, int NT, int MT, int QT, int PT>
 void adjoint_block(const Problem<T>& P, int64_t b0) {
@@ -337,7 +402,7 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
   Tape<V, M> tape{xs.data(), uds.data(), msks.data(), kmax, peak_rows, n_peak};
   run_block<T, NT, MT, QT, PT, false>(P, b0, &tape);
   auto &phi = mats.phi, &gu = mats.gu, &c = mats.c, &du = mats.du, &dw = mats.dw,
-       &k = mats.k, &umax = mats.umax, &eff = mats.eff;
+       &k = mats.k, &umax = mats.umax, &eff = mats.eff, &gd = mats.gd;
   V g[PA];
   load(P.g_ss, p, 1, B, b0, g);
   const V zero = V{} * T(0);
@@ -353,6 +418,7 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
   for (int i = 0; i < n; ++i) lam[i] = zero;
   for (int i = 0; i < m * n; ++i) dk[i] = zero;
   std::vector<V> cring(cap * m, zero);
+  std::vector<V> xbar(P.st ? P.scap * n : 0, zero);
   for (int64_t s = steps - 1; s >= 0; --s) {
     const V* x = &xs[s * n];
     const V* msk = &msks[s * m];
@@ -383,12 +449,30 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
       if (s >= P.d)
         for (int a = 0; a < m; ++a) cring[((s - P.d) % cap) * m + a] += gc[a];
     } else {
-      const int32_t* o = P.off + s * P.off_tstride + b0;
+      const int32_t* o = P.off + s * P.off_tstride;
       for (int l = 0; l < L; ++l) {
-        const int64_t j = s - o[l];
+        const int64_t j = s - o[lane(P, b0, l)];
         if (j < 0) continue;
         V* dst = &cring[(j % cap) * m];
         for (int a = 0; a < m; ++a) dst[a][l] += gc[a][l];
+      }
+    }
+    if (P.st) {  // x_{s+1} read x_{s - e_s} through G_d
+      V gx[NA];
+      for (int i = 0; i < n; ++i) gx[i] = gd[i] * lam[0];
+      for (int r = 1; r < n; ++r)
+        for (int i = 0; i < n; ++i) gx[i] += gd[r * n + i] * lam[r];
+      if (P.sd >= 0) {
+        if (s >= P.sd)
+          for (int i = 0; i < n; ++i) xbar[((s - P.sd) % P.scap) * n + i] += gx[i];
+      } else {
+        const int32_t* o = P.soff + s * P.soff_tstride;
+        for (int l = 0; l < L; ++l) {
+          const int64_t j = s - o[lane(P, b0, l)];
+          if (j < 0) continue;
+          V* dst = &xbar[(j % P.scap) * n];
+          for (int i = 0; i < n; ++i) dst[i][l] += gx[i][l];
+        }
       }
     }
     V cb[MA];
@@ -409,6 +493,13 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
       for (int i = 0; i < n; ++i) nl[i] += c[rows[ii] * n + i] * e[rows[ii]];
     for (int a = 0; a < m; ++a)
       for (int i = 0; i < n; ++i) nl[i] += k[a * n + i] * cb[a];
+    if (P.st) {
+      V* xo = &xbar[(s % P.scap) * n];
+      for (int i = 0; i < n; ++i) {
+        nl[i] += xo[i];
+        xo[i] = zero;
+      }
+    }
     for (int i = 0; i < n; ++i) lam[i] = nl[i];
   }
   for (int i = 0; i < m * n; ++i) std::memcpy(P.dK + i * B + b0, &dk[i], sizeof(V));
@@ -457,14 +548,34 @@ void run(const Problem<T>& P, int64_t n_threads) {
   for (auto& th : pool) th.join();
 }
 
+// An int32 offsets array, (Br,) or (T, Br), every entry in [0, cap) (checked on the Python
+// side, enforced here): its data and time stride (0 or Br), or the reason it is refused.
+inline const char* offsets(const ffi::AnyBuffer& a, int64_t steps, int64_t Br, int64_t cap,
+                           const int32_t*& data, int64_t& tstride) {
+  if (a.element_type() != ffi::DataType::S32) return "must be int32";
+  const auto d = a.dimensions();
+  if (d.size() == 1 && d[0] == Br) {
+    tstride = 0;
+  } else if (d.size() == 2 && d[0] == steps && d[1] == Br) {
+    tstride = Br;
+  } else {
+    return "must be (n_real,) or (T, n_real)";
+  }
+  data = reinterpret_cast<const int32_t*>(a.untyped_data());
+  const int64_t n = tstride ? steps * Br : Br;
+  for (int64_t i = 0; i < n; ++i)
+    if (data[i] < 0 || data[i] >= cap) return "an offset is outside [0, capacity)";
+  return nullptr;
+}
+
 template <ffi::DataType DT>
 ffi::Error Impl(ffi::Buffer<DT, 3> Phi, ffi::Buffer<DT, 3> Gu, ffi::Buffer<DT, 3> Gw,
                 ffi::Buffer<DT, 3> C, ffi::Buffer<DT, 3> Du, ffi::Buffer<DT, 3> Dw,
                 ffi::Buffer<DT, 3> K, ffi::AnyBuffer w, ffi::Buffer<DT, 2> bounds,
                 ffi::Buffer<DT, 2> umax, ffi::Buffer<DT, 2> eff, ffi::Buffer<DT, 2> x0,
                 ffi::AnyBuffer off, ffi::Buffer<DT, 2> g_ss, ffi::Buffer<DT, 2> g_pk,
-                int64_t delay_steps,
-                int64_t capacity, double div_bound, int64_t n_threads, int64_t adjoint,
+                ffi::Buffer<DT, 3> Gd, ffi::AnyBuffer soff, int64_t n_real, int64_t delay_steps,
+                int64_t capacity, int64_t st_delay_steps, int64_t st_capacity, double div_bound, int64_t n_threads, int64_t adjoint,
                 int64_t growth, int64_t g_start, int64_t g_len, double probe_eps,
                 ffi::ResultBuffer<DT, 2> sum_sq, ffi::ResultBuffer<DT, 2> peak,
                 ffi::ResultBuffer<ffi::DataType::S32, 2> n_viol,
@@ -473,7 +584,7 @@ ffi::Error Impl(ffi::Buffer<DT, 3> Phi, ffi::Buffer<DT, 3> Gu, ffi::Buffer<DT, 3
                 ffi::ResultBuffer<DT, 2> win, ffi::ResultBuffer<DT, 3> dK) {
   using T = ffi::NativeType<DT>;
   auto pd = Phi.dimensions(), gud = Gu.dimensions(), gwd = Gw.dimensions(),
-       cd = C.dimensions(), wd = w.dimensions(), od = off.dimensions();
+       cd = C.dimensions(), wd = w.dimensions();
   Problem<T> P;
   P.n = pd[0];
   P.B = pd[2];
@@ -482,38 +593,45 @@ ffi::Error Impl(ffi::Buffer<DT, 3> Phi, ffi::Buffer<DT, 3> Gu, ffi::Buffer<DT, 3
   P.p = cd[0];
   P.d = delay_steps;
   P.cap = capacity;
+  P.Br = n_real;
   if (P.B % kBatchMultiple != 0)
     return ffi::Error::InvalidArgument("batch must be a multiple of 16");
+  if (n_real < 1 || n_real > P.B || P.B - n_real >= kBatchMultiple)
+    return ffi::Error::InvalidArgument("n_real must be the batch before padding");
   if (delay_steps < -1) return ffi::Error::InvalidArgument("delay_steps must be >= -1");
   if (capacity < 1 || (delay_steps >= 0 && capacity < delay_steps + 1))
     return ffi::Error::InvalidArgument("capacity must exceed the delay");
   if (P.n > NMAX || P.m > MMAX || P.q > QMAX || P.p > PMAX)
     return ffi::Error::InvalidArgument("sizes above n 16, m 4, q 4, p 16");
   if (w.element_type() != DT) return ffi::Error::InvalidArgument("w: dtype mismatch");
-  if (wd.size() == 3) {
+  if (wd.size() == 3 && wd[0] == P.Br && wd[2] == P.q) {
     P.w_per_sample = true;
-  } else if (wd.size() == 2) {
+    P.steps = wd[1];
+  } else if (wd.size() == 2 && wd[1] == P.q) {
     P.w_per_sample = false;
+    P.steps = wd[0];
   } else {
-    return ffi::Error::InvalidArgument("w must be (T, q) or (T, q, B)");
+    return ffi::Error::InvalidArgument("w must be (T, q) or (n_real, T, q)");
   }
-  P.steps = wd[0];
-  if (off.element_type() != ffi::DataType::S32)
-    return ffi::Error::InvalidArgument("off must be int32");
-  P.off = reinterpret_cast<const int32_t*>(off.untyped_data());
   if (delay_steps < 0) {
-    if (od.size() == 1 && od[0] == P.B) {
-      P.off_tstride = 0;
-    } else if (od.size() == 2 && od[0] == P.steps && od[1] == P.B) {
-      P.off_tstride = P.B;
-    } else {
-      return ffi::Error::InvalidArgument("off must be (B,) or (T, B)");
+    const auto e = offsets(off, P.steps, P.Br, capacity, P.off, P.off_tstride);
+    if (e) return ffi::Error::InvalidArgument(std::string("off: ") + e);
+  }
+  P.st = st_delay_steps != -2;
+  if (P.st) {
+    P.sd = st_delay_steps;
+    P.scap = st_capacity;
+    auto gdd = Gd.dimensions();
+    if (gdd[0] != P.n || gdd[1] != P.n || gdd[2] != P.B)
+      return ffi::Error::InvalidArgument("Gd must be (n, n, B)");
+    if (st_delay_steps < -1 || st_capacity < 1 ||
+        (st_delay_steps >= 0 && st_capacity < st_delay_steps + 1))
+      return ffi::Error::InvalidArgument("st_capacity must exceed the state delay");
+    P.Gd = Gd.typed_data();
+    if (st_delay_steps == -1) {
+      const auto e = offsets(soff, P.steps, P.Br, st_capacity, P.soff, P.soff_tstride);
+      if (e) return ffi::Error::InvalidArgument(std::string("soff: ") + e);
     }
-    // every offset must fit the ring: checked on the Python side, enforced here
-    const int64_t n_off = P.off_tstride ? P.steps * P.B : P.B;
-    for (int64_t i = 0; i < n_off; ++i)
-      if (P.off[i] < 0 || P.off[i] >= capacity)
-        return ffi::Error::InvalidArgument("a delay offset is outside [0, capacity)");
   }
   P.growth = growth != 0;
   P.g_start = g_start;
@@ -565,8 +683,13 @@ ffi::Error Impl(ffi::Buffer<DT, 3> Phi, ffi::Buffer<DT, 3> Gu, ffi::Buffer<DT, 3
       .Arg<ffi::AnyBuffer>()                              \
       .Arg<ffi::Buffer<DT, 2>>()                          \
       .Arg<ffi::Buffer<DT, 2>>()                          \
+      .Arg<ffi::Buffer<DT, 3>>()                          \
+      .Arg<ffi::AnyBuffer>()                              \
+      .Attr<int64_t>("n_real")                            \
       .Attr<int64_t>("delay_steps")                       \
       .Attr<int64_t>("capacity")                          \
+      .Attr<int64_t>("st_delay_steps")                    \
+      .Attr<int64_t>("st_capacity")                       \
       .Attr<double>("div_bound")                          \
       .Attr<int64_t>("n_threads")                         \
       .Attr<int64_t>("adjoint")                           \
