@@ -375,24 +375,77 @@ def _bernoulli_compiled(beta, n, p_dtype, u_dtype, keys, shape):
 _AGREES: dict = {}
 
 
+def _compiled_usable(proc, keys) -> bool:
+    """The conditions of the compiled threefry for ``proc``'s draws from ``keys``."""
+    if type(proc) is not BernoulliTwoInterval or isinstance(keys, jax.core.Tracer):
+        return False
+    if not (jax.config.jax_threefry_partitionable and jax.default_backend() == "cpu"
+            and "threefry2x32" in str(jax.random.key_impl(keys))):
+        return False
+    from jaxsusp import fastsim
+
+    return fastsim.available()
+
+
+def _generated(proc, keys, batch_shape):
+    """The input delay as the kernel generates it while it runs (``fastsim._Generated``: no
+    ``(n_steps, B)`` arrays), or ``None`` (then the offsets are drawn as arrays): only a
+    :class:`BernoulliTwoInterval` with one key per sample (``keys`` of shape ``batch_shape``),
+    whole steps rounded to nearest, 64-bit floats, and where the kernel's offsets were found
+    equal to this module's (checked once per machine, kernel build and JAX version)."""
+    from jaxsusp import fastsim
+
+    if not _compiled_usable(proc, keys) or tuple(keys.shape) != tuple(batch_shape) \
+            or not batch_shape or jnp.zeros((), float).dtype != jnp.float64:
+        return None
+    if "generated" not in _AGREES:
+        _AGREES["generated"] = fastsim._remembered("bernoulli offsets generated",
+                                                   _generated_agree)
+    return _generator(proc, keys.reshape(-1)) if _AGREES["generated"] else None
+
+
+def _generator(proc, keys):
+    """``fastsim._Generated`` of ``proc`` for per-sample keys ``(B,)``: each key split as
+    :meth:`BernoulliTwoInterval._draws` splits it, as ``(B, 4)`` uint32 words."""
+    from jaxsusp import fastsim
+
+    return fastsim._Generated(_split_words(keys), proc.beta, proc.phi_l, proc.phi_u,
+                              int(proc.update_every))
+
+
+@jax.jit
+def _split_words(keys):
+    return jax.random.key_data(jax.vmap(jax.random.split)(keys)).reshape(-1, 4)
+
+
+def _generated_agree() -> bool:
+    """Whether the kernel's generated Bernoulli offsets equal :meth:`BernoulliTwoInterval.
+    offsets` rounded to whole steps, on a sample (update every step and every third step,
+    two steps sizes)."""
+    from jaxsusp import fastsim
+    from jaxsusp.simulate import _whole_steps
+
+    keys = jax.random.split(jax.random.key(20261223), 11)
+    for proc, dt in ((BernoulliTwoInterval(0.37, 0.004, 0.023), 1e-3),
+                     (BernoulliTwoInterval(0.8, 0.035, 0.095, 3), 5e-4)):
+        want = np.asarray(_whole_steps(proc.offsets(dt, 97, (11,), keys)[0]))
+        got = fastsim._generated_offsets(_generator(proc, keys), 97, dt)
+        if not np.array_equal(np.asarray(got), want):
+            return False
+    return True
+
+
 def _compiled_draws(proc, n, keys, shape):
     """``proc._draws`` of every key in ``keys`` ``(N,)`` (``n`` draws each, time-major
     ``(n, N)``, reshaped to ``shape``) through the compiled threefry, or ``None`` where it
-    does not apply (then
-    ``jax.random`` draws them: a process other than :class:`BernoulliTwoInterval`, traced
-    keys, another PRNG implementation or counter scheme, no kernel, a non-CPU backend)."""
-    if type(proc) is not BernoulliTwoInterval or isinstance(keys, jax.core.Tracer):
+    does not apply (then ``jax.random`` draws them: a process other than
+    :class:`BernoulliTwoInterval`, traced keys, another PRNG implementation or counter
+    scheme, no kernel, a non-CPU backend, draws that differed from ``jax.random``'s)."""
+    if not _compiled_usable(proc, keys):
         return None
-    if not (jax.config.jax_threefry_partitionable and jax.default_backend() == "cpu"
-            and "threefry2x32" in str(jax.random.key_impl(keys))):
-        return None
-    p_dt, u_dt = jnp.asarray(proc.beta).dtype, jnp.zeros((), float).dtype
-    if not jnp.issubdtype(p_dt, jnp.floating):
-        return None  # jax.random.bernoulli's own error
     from jaxsusp import fastsim
 
-    if not fastsim.available():
-        return None
+    p_dt, u_dt = jnp.asarray(proc.beta).dtype, jnp.zeros((), float).dtype
     tag = (p_dt, u_dt, bool(jax.config.jax_enable_x64))
     if tag not in _AGREES:  # once per machine, kernel build and JAX version (0.7 s)
         _AGREES[tag] = fastsim._remembered(f"threefry bernoulli {tag}",
@@ -405,8 +458,8 @@ def _compiled_draws(proc, n, keys, shape):
 def _compiled_agree(p_dt, u_dt, beta=0.37) -> bool:
     """Whether the compiled draws equal jax.random's, bit for bit, on a sample (three keys, a
     length that is not a multiple of the vector width). Kept to a few small programs: it runs
-    in the first call of a process (tests/test_keys.py compares large draws, and one key's
-    draws over a batch)."""
+    in the first call on a new machine (tests/test_keys.py compares large draws, and one
+    key's draws over a batch)."""
     ref = BernoulliTwoInterval(beta, 0.0, 1.0)
     keys = jax.random.split(jax.random.key(20261222), 3)
     got = [np.asarray(g) for g in _bernoulli_compiled(beta, 37, p_dt, u_dt, keys, (37, 3))]

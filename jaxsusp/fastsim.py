@@ -11,8 +11,11 @@ per-sample disturbances and online metrics only is run by ``simulate`` in C++
 (:func:`available`), and by ``lax.scan`` otherwise: the same loop, the same step order, the
 same :class:`~jaxsusp.simulate.SimResult`, agreeing to rounding (tested to 1e-10 in float64).
 ``simulate(..., engine="scan")`` or ``engine="kernel"`` forces a path
-(:class:`~jaxsusp.options.Execution`). Delays drawn at random are drawn by ``jax.random`` in
-Python exactly as for the scan and streamed to the kernel as offsets (``(n_steps, B)`` int32).
+(:class:`~jaxsusp.options.Execution`). A Bernoulli delay with one key per sample is generated
+by the kernel as it runs, from each sample's key with ``jax.random``'s threefry and the
+arithmetic of :mod:`jaxsusp.delays` (the same offsets, memory O(B); checked against the
+array path once per machine); other delays drawn at random are drawn in Python exactly as
+for the scan and streamed to the kernel as offsets (``(n_steps, B)`` int32).
 
 Blocks of samples run the whole horizon with their matrices in L1 and their states in vector
 registers; the lane width follows the machine the kernel is built on (64-byte vectors with
@@ -45,6 +48,7 @@ import subprocess
 import tempfile
 import threading
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -59,6 +63,7 @@ __all__ = ["available", "simulate_lti", "KernelUnavailable", "vector_bytes", "ke
 _SRC = Path(__file__).resolve().parent / "_kernels" / "lti_sim.cc"
 # built into the same library: jax.random's threefry bits for many keys (jaxsusp.delays)
 _SRCS = (_SRC, _SRC.with_name("threefry.cc"))
+_HEADERS = (_SRC.with_name("threefry.h"),)
 _PAD = 16  # the batch is padded to a multiple of this (the kernel's kBatchMultiple)
 _TARGETS = {jnp.dtype(jnp.float32): "jaxsusp_lti_sim_f32",
             jnp.dtype(jnp.float64): "jaxsusp_lti_sim_f64"}
@@ -94,7 +99,7 @@ def _build() -> Path:
         raise KernelUnavailable("no C++ compiler found (set $CXX or install g++)")
     flags = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-pthread"]
     ver = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
-    tag = hashlib.sha256(b"\0".join([*(f.read_bytes() for f in _SRCS), ver.encode(),
+    tag = hashlib.sha256(b"\0".join([*(f.read_bytes() for f in _SRCS + _HEADERS), ver.encode(),
                                      " ".join(flags).encode(),
                                      jax.lib.__version__.encode() if hasattr(jax.lib, "__version__")
                                      else jax.__version__.encode()])).hexdigest()[:16]
@@ -130,6 +135,8 @@ def _load() -> None:
                 sym = f"Threefry{kind.capitalize()}{bits}"
                 jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, sym)),
                                             platform="cpu")
+            jax.ffi.register_ffi_target("jaxsusp_bernoulli_offsets",
+                                        jax.ffi.pycapsule(lib.BernoulliOffsets), platform="cpu")
         except (KernelUnavailable, OSError, AttributeError) as e:  # AttributeError: no jax.ffi
             _STATE["error"] = str(e)
             raise KernelUnavailable(str(e)) from e
@@ -233,6 +240,29 @@ def _threefry_draws(key_data, n: int, dtype, p=None):
                                                                                  **attrs)
 
 
+class _Generated(NamedTuple):
+    """A :class:`~jaxsusp.delays.BernoulliTwoInterval` input delay with per-sample keys that
+    the kernel generates as it runs (no ``(n_steps, B)`` arrays): ``keys`` ``(B, 4)`` uint32,
+    each sample's input-delay key split as the process splits it (its Bernoulli key's two
+    words, then its uniform key's); the process's ``beta``, ``phi_l``, ``phi_u`` [s] and
+    ``update_every`` [steps]."""
+
+    keys: jax.Array
+    beta: float
+    phi_l: float
+    phi_u: float
+    every: int
+
+
+def _generated_offsets(gen: _Generated, n_steps: int, dt: float):
+    """``(n_steps, B)`` int32 offsets of ``gen``, computed by the same code as the kernel's."""
+    return jax.ffi.ffi_call("jaxsusp_bernoulli_offsets",
+                            jax.ShapeDtypeStruct((n_steps, gen.keys.shape[0]), jnp.int32),
+                            vmap_method="sequential")(
+        gen.keys, n=np.int64(n_steps), every=np.int64(gen.every), beta=np.float64(gen.beta),
+        phi_l=np.float64(gen.phi_l), phi_u=np.float64(gen.phi_u), dt=np.float64(dt))
+
+
 def _remembered(name: str, check) -> bool:
     """``check()`` (a bool) for this kernel build and JAX version, computed once per machine:
     the answer is kept in the cache beside the library (written atomically)."""
@@ -257,8 +287,9 @@ def _call(statics, ops, g_ss, g_pk, adjoint):
     """The FFI call on batch-last, padded operands: ``(sum_sq, peak, n_viol, diverged,
     diverged_at, win, dK)``; ``dK`` only with ``adjoint`` (reverse mode for the cotangents
     ``g_ss`` of ``sum_sq`` and ``g_pk`` of ``peak``)."""
-    dtype, d, cap, div_bound, n_threads, growth, g_start, g_len, eps, n_win, _dt, sd, scap, Br = \
-        statics
+    (dtype, d, cap, div_bound, n_threads, growth, g_start, g_len, eps, n_win, step, sd, scap,
+     Br, gen) = statics
+    beta, lo, hi, every = gen or (0.0, 0.0, 0.0, 1)
     K, Phi, Gu, Gw, C, Du, Dw, w, bounds, umax, eff, x0, off, Gd, soff = ops
     (p, _, Bp), (m, n, _) = C.shape, K.shape
     dt = jnp.dtype(dtype)
@@ -269,7 +300,9 @@ def _call(statics, ops, g_ss, g_pk, adjoint):
     return jax.ffi.ffi_call(_TARGETS[dt], out_types, vmap_method="sequential")(
         Phi, Gu, Gw, C, Du, Dw, K, w, bounds, umax, eff, x0, off, g_ss, g_pk, Gd, soff,
         n_real=np.int64(Br), delay_steps=np.int64(d), capacity=np.int64(cap), st_delay_steps=np.int64(sd),
-        st_capacity=np.int64(scap), div_bound=np.float64(div_bound),
+        st_capacity=np.int64(scap), g_beta=np.float64(beta), g_lo=np.float64(lo),
+        g_hi=np.float64(hi), g_dt=np.float64(step), g_every=np.int64(every),
+        div_bound=np.float64(div_bound),
         n_threads=np.int64(n_threads), adjoint=np.int64(adjoint), growth=np.int64(growth),
         g_start=np.int64(g_start), g_len=np.int64(g_len), probe_eps=np.float64(eps))
 
@@ -281,9 +314,11 @@ def _reference(statics, *ops):
     from jaxsusp import simulate as sim
     from jaxsusp.controllers import Actuator, StateFeedback
 
-    dtype, d, cap, div_bound, _, _, _, _, _, _, dt, sd, scap, _ = statics
+    dtype, d, cap, div_bound, _, _, _, _, _, _, dt, sd, scap, _, gen = statics
     K, Phi, Gu, Gw, C, Du, Dw, w, bounds, umax, eff, x0, off, Gd, soff = ops
     Bp = x0.shape[-1]
+    if d == -3:  # generated in the kernel: the same offsets as an array, for the scan
+        off, d = _generated_offsets(_Generated(off, *gen), int(w.shape[-2]), dt), -1
     pad = lambda a: a if a.shape[-1] == Bp else jnp.concatenate(  # noqa: E731
         [a, jnp.broadcast_to(a[..., -1:], a.shape[:-1] + (Bp - a.shape[-1],))], -1)
     # the kernel's unpadded batch-first road and offsets -> the scan's padded batch-last ones
@@ -365,7 +400,8 @@ def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, b
         x_init: ``(n, B)`` initial states.
         w_b: ``(T, q)`` shared or ``(B, T, q)`` per-sample disturbance (batch-first, as the
             caller has it: the kernel reads each sample's row along time; no transposed copy).
-        in_off: ``None``, a scalar, ``(B,)`` or ``(T, B)`` int32 delay offsets [steps].
+        in_off: ``None``, a scalar, ``(B,)`` or ``(T, B)`` int32 delay offsets [steps], or a
+            Bernoulli delay the kernel generates (``_Generated``).
         in_cap: ring-buffer slots (0 without a delay).
         bounds_b: ``(p, B)`` output bounds.
         st_off, st_cap: the state delay's offsets (as ``in_off``; ``None``: no state delay,
@@ -384,7 +420,12 @@ def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, b
             return int(o), int(c), None
         return -1, int(c), jnp.asarray(o, jnp.int32)
 
-    d, cap, off = (0, 1, None) if in_off is None else steps(in_off, in_cap)
+    gen = None
+    if isinstance(in_off, _Generated):  # -3: generated as the loop runs, from the keys
+        d, cap, off = -3, int(in_cap), in_off.keys
+        gen = (in_off.beta, in_off.phi_l, in_off.phi_u, in_off.every)
+    else:
+        d, cap, off = (0, 1, None) if in_off is None else steps(in_off, in_cap)
     sd, scap, soff = (-2, 1, None) if st_off is None else steps(st_off, st_cap)
     T = w_b.shape[-2]
     n_win, (g_start, g_len) = (stability.GROWTH_WINDOWS, stability.growth_windows(T)) \
@@ -392,7 +433,7 @@ def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, b
     dt_ = jnp.dtype(dtype)
     # 0: the kernel uses the CPUs it may run on (decided at run time, not compiled in)
     statics = (dt_.name, d, cap, float(bound), int(n_threads or 0), int(growth), g_start,
-               g_len, stability.probe_eps(dt_), n_win, float(dt), sd, scap, B)
+               g_len, stability.probe_eps(dt_), n_win, float(dt), sd, scap, B, gen)
     # the custom-VJP call stays outside the compiled layout programs: inside a jit that is
     # differentiated, its forward would be traced twice with different residual structures
     # the road and the delay offsets go to the kernel as they are (unpadded): through a

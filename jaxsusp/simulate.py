@@ -112,8 +112,13 @@ def _from_batch_last(a, batch_shape, lead=0):
     return a.reshape(tuple(batch_shape) + a.shape[1:])
 
 
-def _delay_setup(delay, dt, n_steps, batch_shape, key, fractional, rounding, capacity, name):
+def _delay_setup(delay, dt, n_steps, batch_shape, key, fractional, rounding, capacity, name,
+                 generate=False):
     """Offsets in steps (scalar, ``(B,)`` or ``(n_steps, B)``) and a static buffer size.
+
+    With ``generate`` (the loop runs through the kernel), a delay the kernel can generate as it
+    runs (:func:`jaxsusp.delays._generated`) comes back as that generator instead of an
+    ``(n_steps, B)`` array: the same offsets, memory O(B).
 
     Refuses, before tracing, a delay at or beyond the horizon (the loop would never see a
     command: silently passive), one that is not a whole number of steps when neither
@@ -137,6 +142,11 @@ def _delay_setup(delay, dt, n_steps, batch_shape, key, fractional, rounding, cap
     if proc.random and key is None:
         raise ValueError(f"{type(proc).__name__} needs a jax.random key: key= an int seed, a "
                          "jax.random.key(...) or per-sample keys of the batch shape")
+    if generate and type(proc) is _delays.BernoulliTwoInterval and not fractional \
+            and rounding == "nearest":
+        gen = _delays._generated(proc, as_key(key, name="key", batch=True), batch_shape)
+        if gen is not None:
+            return gen, True, cap
     off, varying = proc.offsets(dt, n_steps, batch_shape, key if proc.random else None)
     if not fractional and rounding == "exact":
         _check_whole_steps(off, dt, name)
@@ -672,7 +682,8 @@ def simulate(
                                                             S, dtype, n, bool(kernel))
     keys = _delay_keys(key)
     in_off, in_var, in_cap = _delay_setup(input_delay, dt, n_steps, S, keys[0], fractional_delay,
-                                          delay_rounding, delay_capacity, "input_delay")
+                                          delay_rounding, delay_capacity, "input_delay",
+                                          generate=bool(kernel))
     st_off, st_var, st_cap = _delay_setup(state_delay, dt, n_steps, S, keys[1], fractional_delay,
                                           delay_rounding, delay_capacity, "state_delay")
     if in_off is not None and fractional_delay:
@@ -688,15 +699,6 @@ def simulate(
             st_off, S, max_steps_in=max(in_cap - 1, 0), max_steps_st=max(st_cap - 1, 0))
     growth = stability_test != "trajectory" and radius is None
 
-    ops = (plant_b, ctrl_b, act_b, x_init, w_b, in_off, st_off, bounds_b)
-    block = int(block_size) if block_size and B > block_size else 0
-    cfg = _ScanConfig(
-        dt=dt, n_steps=n_steps, in_var=in_var, st_var=st_var, in_cap=in_cap, st_cap=st_cap,
-        fractional=fractional_delay, foh=disturbance_hold == "foh", save_every=int(save_every),
-        remat=remat, unroll=unroll, bound=divergence_bound, dtype=dtype, growth=growth,
-        block=block,
-        per_sample=_per_sample_operands(plant_b, ctrl_b, act_b, w.ndim > 2, in_off, st_off)
-        if block else ())
     if kernel:
         from jaxsusp import fastsim
 
@@ -711,6 +713,15 @@ def simulate(
                                  n_threads=ex.threads)
         zs = us = xs_saved = None
     else:
+        ops = (plant_b, ctrl_b, act_b, x_init, w_b, in_off, st_off, bounds_b)
+        block = int(block_size) if block_size and B > block_size else 0
+        cfg = _ScanConfig(
+            dt=dt, n_steps=n_steps, in_var=in_var, st_var=st_var, in_cap=in_cap, st_cap=st_cap,
+            fractional=fractional_delay, foh=disturbance_hold == "foh",
+            save_every=int(save_every), remat=remat, unroll=unroll, bound=divergence_bound,
+            dtype=dtype, growth=growth, block=block,
+            per_sample=_per_sample_operands(plant_b, ctrl_b, act_b, w.ndim > 2, in_off, st_off)
+            if block else ())
         # one compiled loop per configuration and operand shapes: an eager call would trace
         # and compile the scan body afresh every time (a new closure each call)
         acc, zs, us, xs_saved = _run_compiled(ops, cfg)

@@ -94,6 +94,10 @@ DELAYS = {
         np.round(0.01 + 0.008 * np.sin(np.arange(T) * DT * 40.0), 3), max_seconds=0.02)),
     "bernoulli": dict(input_delay=delays.BernoulliTwoInterval(0.4, 0.01, 0.03),
                       key=7, delay_rounding="nearest"),
+    # per-sample keys: the kernel generates these delays as it runs (no offsets array)
+    "bernoulli_per_sample_keys": dict(
+        input_delay=delays.BernoulliTwoInterval(0.6, 0.004, 0.025, update_every=2),
+        key=jax.random.split(jax.random.key(8), B), delay_rounding="nearest"),
     "markov": dict(input_delay=delays.MarkovChain((0.0, 0.005, 0.02),
                                                   ((0.8, 0.2, 0.0), (0.1, 0.8, 0.1),
                                                    (0.0, 0.3, 0.7)), update_every=5),
@@ -246,7 +250,23 @@ def _rms_loss(engine, delay_kw, peak=False):
     return loss
 
 
-@pytest.mark.parametrize("delay", ["fixed", "per_sample", "bernoulli"])
+def test_bernoulli_delays_with_per_sample_keys_are_generated_in_the_kernel(monkeypatch):
+    """With one key per sample the kernel draws the Bernoulli delays itself, step by step
+    (memory O(B)): the simulate call hands it a generator, not an offsets array, and the
+    results equal the scan's, which reads the same draws from jax.random as an array."""
+    handed = []
+    real = fastsim.run_kernel
+    monkeypatch.setattr(fastsim, "run_kernel",
+                        lambda *a, **k: handed.append(type(a[5]).__name__) or real(*a, **k))
+    kw = DELAYS["bernoulli_per_sample_keys"]
+    a, b = _both(_plant(), controllers.StateFeedback(jnp.asarray(_gain())), _w(),
+                 actuator=controllers.actuator(np.array([40.0, np.inf])), **kw)
+    assert handed == ["_Generated"]
+    _assert_same(a, b)
+
+
+@pytest.mark.parametrize("delay", ["fixed", "per_sample", "bernoulli",
+                                   "bernoulli_per_sample_keys"])
 def test_gain_gradient_adjoint_matches_scan_autodiff(delay):
     """Reverse mode in per-sample gains through the adjoint kernel (per-sample and random
     delays, saturation, effectiveness) against jax.grad through lax.scan, and a plant

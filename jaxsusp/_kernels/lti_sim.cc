@@ -11,7 +11,9 @@
 //   state marks the sample diverged at k and freezes it.
 // The delay d_k is one number for the batch (delay_steps >= 0) or read per sample from an
 // int32 array (delay_steps = -1): (B,) fixed per sample, or (T, B) per step (time-varying and
-// stochastic delays, drawn by jax.random on the Python side).
+// stochastic delays, drawn by jax.random on the Python side), or generated as the loop runs
+// (delay_steps = -3: a Bernoulli delay per sample, from each sample's jax.random keys with
+// the arithmetic of jaxsusp.delays, threefry.h).
 // A state delay e_k (st_delay_steps >= 0 for the batch, -1 per sample from soff, -2 none)
 // reads a ring of states whose history before t = 0 is x0 (jaxsusp.simulate's ring buffer).
 // With growth = 1 a probe (the same loop from x0 + eps*(+1, -1, ...), not frozen) runs beside
@@ -31,6 +33,7 @@
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
+#include "threefry.h"
 
 #if defined(__linux__)
 #include <sched.h>
@@ -58,6 +61,10 @@ struct Problem {
   int64_t n, m, q, p, B, steps, d, cap;  // d: uniform delay in steps, -1: per sample (off)
   int64_t Br;                            // the real batch (B is padded to whole blocks)
   int64_t off_tstride;                   // 0: off is (Br,), Br: off is (T, Br)
+  // d = -3: the Bernoulli delay generated per step from gkeys (Br, 4)
+  const uint32_t* gkeys = nullptr;
+  double g_beta = 0, g_lo = 0, g_hi = 0, g_dt = 1;
+  int64_t g_every = 1;
   int64_t sd = -2, scap = 1, soff_tstride = 0;  // the state delay, as d, cap, off_tstride
   bool st = false;                              // a state delay (G_d x_{k-e_k})
   bool w_per_sample, growth;
@@ -123,10 +130,44 @@ inline int64_t lane(const Problem<T>& P, int64_t b0, int l) {
   return std::min<int64_t>(b0 + l, P.Br - 1);
 }
 
+// The generated delay's keys of one block's lanes (d = -3), in chunks of kKeys lanes
+template <typename T>
+struct BlockKeys {
+  static constexpr int L = Lanes<T>::L, C = (L + jaxsusp_rng::kKeys - 1) / jaxsusp_rng::kKeys;
+  jaxsusp_rng::SampleKeys chunk[C];
+  BlockKeys(const Problem<T>& P, int64_t b0) {
+    if (P.d != -3) return;
+    for (int c = 0; c < C; ++c) {
+      const uint32_t* rows[jaxsusp_rng::kKeys];
+      const int count = std::min(jaxsusp_rng::kKeys, L - c * jaxsusp_rng::kKeys);
+      for (int i = 0; i < count; ++i)
+        rows[i] = P.gkeys + 4 * lane(P, b0, c * jaxsusp_rng::kKeys + i);
+      chunk[c] = jaxsusp_rng::SampleKeys(rows, count);
+    }
+  }
+};
+
+// The input-delay offsets of the block's lanes at step s (d < 0): read from off, or generated
+template <typename T>
+inline void step_offsets(const Problem<T>& P, const BlockKeys<T>& keys, int64_t s, int64_t b0,
+                         int32_t* ol) {
+  constexpr int L = Lanes<T>::L;
+  if (P.d == -3) {
+    constexpr int K = jaxsusp_rng::kKeys;
+    for (int c = 0; c < BlockKeys<T>::C; ++c)
+      jaxsusp_rng::bernoulli_steps(keys.chunk[c], std::min(K, L - c * K),
+                                   static_cast<uint64_t>(s / P.g_every), P.g_beta, P.g_lo,
+                                   P.g_hi, P.g_dt, ol + c * K);
+    return;
+  }
+  const int32_t* o = P.off + s * P.off_tstride;
+  for (int l = 0; l < L; ++l) ol[l] = o[lane(P, b0, l)];
+}
+
 // The delayed command of every lane: cmd_{s - d} (0 before t = 0) into ud[0..m), from a ring
-// of cap slots of m lane vectors (slot of command j: j % cap).
+// of cap slots of m lane vectors (slot of command j: j % cap); ol: the lanes' offsets (d < 0).
 template <typename T, typename V>
-inline void read_delayed(const Problem<T>& P, const V* ring, int m, int64_t s, int64_t b0,
+inline void read_delayed(const Problem<T>& P, const V* ring, int m, int64_t s, const int32_t* ol,
                          V* ud) {
   constexpr int L = Lanes<T>::L;
   const V zero = V{} * T(0);
@@ -139,10 +180,9 @@ inline void read_delayed(const Problem<T>& P, const V* ring, int m, int64_t s, i
     }
     return;
   }
-  const int32_t* o = P.off + s * P.off_tstride;
   for (int a = 0; a < m; ++a) ud[a] = zero;
   for (int l = 0; l < L; ++l) {
-    const int64_t j = s - o[lane(P, b0, l)];
+    const int64_t j = s - ol[l];
     if (j < 0) continue;
     const V* src = &ring[(j % P.cap) * m];
     for (int a = 0; a < m; ++a) ud[a][l] = src[a][l];
@@ -241,6 +281,7 @@ void run_block(const Problem<T>& P, int64_t b0,
   M dead = M{} * 0;  // all-ones lanes: diverged
   M dead_at = M{} * 0 + static_cast<I>(P.steps);
   std::vector<V> ring(cap * m, zero);
+  const BlockKeys<T> gkeys(P, b0);
   // the state ring (a state delay): every slot x0, the history before t = 0
   std::vector<V> xring(P.st ? P.scap * n : 0);
   for (int64_t j = 0; j < (P.st ? P.scap : 0); ++j)
@@ -258,7 +299,9 @@ void run_block(const Problem<T>& P, int64_t b0,
   for (int64_t s = 0; s < P.steps; ++s) {
     V* slot = &ring[(s % cap) * m];
     matvec_rows(k, x, m, n, slot);
-    read_delayed(P, ring.data(), m, s, b0, ud);
+    int32_t ol[L];
+    if (P.d < 0) step_offsets(P, gkeys, s, b0, ol);
+    read_delayed(P, ring.data(), m, s, ol, ud);
     for (int a = 0; a < m; ++a) {
       const V lo = zero - umax[a], hi = umax[a];
       V v = ud[a] < lo ? lo : ud[a];
@@ -318,7 +361,7 @@ void run_block(const Problem<T>& P, int64_t b0,
     if (G) {  // the probe's step (same w, delays, saturation), then its separation
       matvec_rows(k, x2, m, n, &ring2[(s % cap) * m]);
       V u2[MA];
-      read_delayed(P, ring2.data(), m, s, b0, u2);
+      read_delayed(P, ring2.data(), m, s, ol, u2);
       for (int a = 0; a < m; ++a) {
         const V lo = zero - umax[a], hi = umax[a];
         V v = u2[a] < lo ? lo : u2[a];
@@ -418,6 +461,7 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
   for (int i = 0; i < n; ++i) lam[i] = zero;
   for (int i = 0; i < m * n; ++i) dk[i] = zero;
   std::vector<V> cring(cap * m, zero);
+  const BlockKeys<T> gkeys(P, b0);
   std::vector<V> xbar(P.st ? P.scap * n : 0, zero);
   for (int64_t s = steps - 1; s >= 0; --s) {
     const V* x = &xs[s * n];
@@ -449,9 +493,10 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
       if (s >= P.d)
         for (int a = 0; a < m; ++a) cring[((s - P.d) % cap) * m + a] += gc[a];
     } else {
-      const int32_t* o = P.off + s * P.off_tstride;
+      int32_t ol[L];
+      step_offsets(P, gkeys, s, b0, ol);
       for (int l = 0; l < L; ++l) {
-        const int64_t j = s - o[lane(P, b0, l)];
+        const int64_t j = s - ol[l];
         if (j < 0) continue;
         V* dst = &cring[(j % cap) * m];
         for (int a = 0; a < m; ++a) dst[a][l] += gc[a][l];
@@ -575,7 +620,8 @@ ffi::Error Impl(ffi::Buffer<DT, 3> Phi, ffi::Buffer<DT, 3> Gu, ffi::Buffer<DT, 3
                 ffi::Buffer<DT, 2> umax, ffi::Buffer<DT, 2> eff, ffi::Buffer<DT, 2> x0,
                 ffi::AnyBuffer off, ffi::Buffer<DT, 2> g_ss, ffi::Buffer<DT, 2> g_pk,
                 ffi::Buffer<DT, 3> Gd, ffi::AnyBuffer soff, int64_t n_real, int64_t delay_steps,
-                int64_t capacity, int64_t st_delay_steps, int64_t st_capacity, double div_bound, int64_t n_threads, int64_t adjoint,
+                int64_t capacity, int64_t st_delay_steps, int64_t st_capacity, double g_beta,
+                double g_lo, double g_hi, double g_dt, int64_t g_every, double div_bound, int64_t n_threads, int64_t adjoint,
                 int64_t growth, int64_t g_start, int64_t g_len, double probe_eps,
                 ffi::ResultBuffer<DT, 2> sum_sq, ffi::ResultBuffer<DT, 2> peak,
                 ffi::ResultBuffer<ffi::DataType::S32, 2> n_viol,
@@ -598,7 +644,8 @@ ffi::Error Impl(ffi::Buffer<DT, 3> Phi, ffi::Buffer<DT, 3> Gu, ffi::Buffer<DT, 3
     return ffi::Error::InvalidArgument("batch must be a multiple of 16");
   if (n_real < 1 || n_real > P.B || P.B - n_real >= kBatchMultiple)
     return ffi::Error::InvalidArgument("n_real must be the batch before padding");
-  if (delay_steps < -1) return ffi::Error::InvalidArgument("delay_steps must be >= -1");
+  if (delay_steps < -1 && delay_steps != -3)
+    return ffi::Error::InvalidArgument("delay_steps must be >= -1, or -3 (generated)");
   if (capacity < 1 || (delay_steps >= 0 && capacity < delay_steps + 1))
     return ffi::Error::InvalidArgument("capacity must exceed the delay");
   if (P.n > NMAX || P.m > MMAX || P.q > QMAX || P.p > PMAX)
@@ -613,9 +660,22 @@ ffi::Error Impl(ffi::Buffer<DT, 3> Phi, ffi::Buffer<DT, 3> Gu, ffi::Buffer<DT, 3
   } else {
     return ffi::Error::InvalidArgument("w must be (T, q) or (n_real, T, q)");
   }
-  if (delay_steps < 0) {
+  if (delay_steps == -1) {
     const auto e = offsets(off, P.steps, P.Br, capacity, P.off, P.off_tstride);
     if (e) return ffi::Error::InvalidArgument(std::string("off: ") + e);
+  } else if (delay_steps == -3) {
+    const auto od = off.dimensions();
+    if (off.element_type() != ffi::DataType::U32 || od.size() != 2 || od[0] != P.Br || od[1] != 4)
+      return ffi::Error::InvalidArgument("off: generated delays take (n_real, 4) uint32 keys");
+    if (!(g_dt > 0) || g_every < 1 || !(0 <= g_lo && g_lo <= g_hi) ||
+        std::nearbyint(g_hi / g_dt) >= static_cast<double>(capacity))
+      return ffi::Error::InvalidArgument("a generated delay does not fit [0, capacity)");
+    P.gkeys = reinterpret_cast<const uint32_t*>(off.untyped_data());
+    P.g_beta = g_beta;
+    P.g_lo = g_lo;
+    P.g_hi = g_hi;
+    P.g_dt = g_dt;
+    P.g_every = g_every;
   }
   P.st = st_delay_steps != -2;
   if (P.st) {
@@ -690,6 +750,11 @@ ffi::Error Impl(ffi::Buffer<DT, 3> Phi, ffi::Buffer<DT, 3> Gu, ffi::Buffer<DT, 3
       .Attr<int64_t>("capacity")                          \
       .Attr<int64_t>("st_delay_steps")                    \
       .Attr<int64_t>("st_capacity")                       \
+      .Attr<double>("g_beta")                             \
+      .Attr<double>("g_lo")                               \
+      .Attr<double>("g_hi")                               \
+      .Attr<double>("g_dt")                               \
+      .Attr<int64_t>("g_every")                           \
       .Attr<double>("div_bound")                          \
       .Attr<int64_t>("n_threads")                         \
       .Attr<int64_t>("adjoint")                           \

@@ -20,42 +20,12 @@
 #include <sched.h>
 #endif
 
+#include "threefry.h"
+
 namespace ffi = xla::ffi;
+using namespace jaxsusp_rng;
 
 namespace {
-
-#if defined(__AVX512F__)
-constexpr int kKeys = 16;
-#elif defined(__AVX__)
-constexpr int kKeys = 8;
-#else
-constexpr int kKeys = 4;
-#endif
-typedef uint32_t U __attribute__((vector_size(4 * kKeys)));
-
-inline U rotl(U v, int r) { return (v << r) | (v >> (32 - r)); }
-
-inline void rounds(U& x0, U& x1, const int (&rot)[4]) {
-  for (int r : rot) {
-    x0 += x1;
-    x1 = rotl(x1, r);
-    x1 ^= x0;
-  }
-}
-
-// threefry2x32 of counters (hi, lo) under keys (a, b), kKeys keys side by side
-inline void hash(U a, U b, U hi, U lo, U& o0, U& o1) {
-  static constexpr int r0[4] = {13, 15, 26, 6}, r1[4] = {17, 29, 16, 24};
-  const U ks[3] = {a, b, a ^ b ^ 0x1BD11BDAu};
-  U x0 = hi + a, x1 = lo + b;
-  for (int i = 0; i < 5; ++i) {  // five groups of four rounds, each closed by a key injection
-    rounds(x0, x1, i % 2 ? r1 : r0);
-    x0 += ks[(i + 1) % 3];
-    x1 += ks[(i + 2) % 3] + static_cast<uint32_t>(i + 1);
-  }
-  o0 = x0;
-  o1 = x1;
-}
 
 // the CPUs this process may run on, one thread per 65536 numbers at least
 inline int64_t usable_threads(int64_t work) {
@@ -65,31 +35,6 @@ inline int64_t usable_threads(int64_t work) {
   if (sched_getaffinity(0, sizeof cs, &cs) == 0) hw = std::max(1, CPU_COUNT(&cs));
 #endif
   return std::max<int64_t>(1, std::min<int64_t>(hw, work / (1 << 16)));
-}
-
-typedef uint64_t U64 __attribute__((vector_size(8 * kKeys)));
-typedef float F32 __attribute__((vector_size(4 * kKeys)));
-typedef double F64 __attribute__((vector_size(8 * kKeys)));
-
-// jax.random.uniform(key, shape, T) on [0, 1) from the hash's words: the top mantissa bits of
-// the draw in a float of [1, 2), minus 1 (exact), as jax.random makes it
-inline F32 uniform(U o0, U o1, float) {
-  const U m = ((o0 ^ o1) >> 9) | 0x3f800000u;
-  F32 f;
-  std::memcpy(&f, &m, sizeof f);
-  return f - 1.0f;
-}
-
-inline F64 uniform(U o0, U o1, double) {
-  U64 h, l;
-  for (int i = 0; i < kKeys; ++i) {
-    h[i] = o0[i];
-    l[i] = o1[i];
-  }
-  const U64 m = (((h << 32) | l) >> 12) | 0x3ff0000000000000ull;
-  F64 f;
-  std::memcpy(&f, &m, sizeof f);
-  return f - 1.0;
 }
 
 // out[t, k] for t < n and every key: the uniform draw (B = false) or uniform < p (B = true,
@@ -156,6 +101,35 @@ ffi::Error Bernoulli64(ffi::Buffer<ffi::DataType::U32, 2> keys, int64_t n, doubl
   return Draw<double, true>(keys, n, p, out->typed_data());
 }
 
+// delay offsets [steps] of a BernoulliTwoInterval per sample: keys (N, 4) (each sample's
+// split keys), out (n, N) int32 for steps 0 .. n - 1 (update s / every): what the loop in
+// lti_sim.cc generates as it goes, for the paths that need the array
+ffi::Error Offsets(ffi::Buffer<ffi::DataType::U32, 2> keys, int64_t n, int64_t every,
+                   double beta, double phi_l, double phi_u, double dt,
+                   ffi::ResultBuffer<ffi::DataType::S32, 2> out) {
+  const auto kd = keys.dimensions();
+  if (kd.size() != 2 || kd[1] != 4) return ffi::Error::InvalidArgument("keys must be (N, 4)");
+  if (every < 1) return ffi::Error::InvalidArgument("every must be >= 1");
+  const int64_t N = kd[0];
+  const uint32_t* kw = keys.typed_data();
+  int32_t* o = out->typed_data();
+  const int64_t n_threads = usable_threads(n * N);
+  std::vector<std::thread> pool;
+  for (int64_t th = 0; th < n_threads; ++th)
+    pool.emplace_back([&, th] {
+      const uint32_t* rows[kKeys];
+      for (int64_t s = n * th / n_threads; s < n * (th + 1) / n_threads; ++s)
+        for (int64_t k0 = 0; k0 < N; k0 += kKeys) {
+          const int count = static_cast<int>(std::min<int64_t>(kKeys, N - k0));
+          for (int i = 0; i < count; ++i) rows[i] = kw + 4 * (k0 + i);
+          bernoulli_steps(SampleKeys(rows, count), count, static_cast<uint64_t>(s / every), beta,
+                          phi_l, phi_u, dt, o + s * N + k0);
+        }
+    });
+  for (auto& t : pool) t.join();
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // (aliases: a comma inside the handler macro's arguments would split them)
@@ -163,6 +137,7 @@ using Keys = ffi::Buffer<ffi::DataType::U32, 2>;
 using OutF32 = ffi::Buffer<ffi::DataType::F32, 2>;
 using OutF64 = ffi::Buffer<ffi::DataType::F64, 2>;
 using OutBool = ffi::Buffer<ffi::DataType::PRED, 2>;
+using OutS32 = ffi::Buffer<ffi::DataType::S32, 2>;
 XLA_FFI_DEFINE_HANDLER_SYMBOL(ThreefryUniform32, Uniform32,
                               ffi::Ffi::Bind().Arg<Keys>().Attr<int64_t>("n").Ret<OutF32>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(ThreefryUniform64, Uniform64,
@@ -173,3 +148,13 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(ThreefryBernoulli32, Bernoulli32,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(ThreefryBernoulli64, Bernoulli64,
                               ffi::Ffi::Bind().Arg<Keys>().Attr<int64_t>("n").Attr<double>(
                                   "p").Ret<OutBool>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(BernoulliOffsets, Offsets,
+                              ffi::Ffi::Bind()
+                                  .Arg<Keys>()
+                                  .Attr<int64_t>("n")
+                                  .Attr<int64_t>("every")
+                                  .Attr<double>("beta")
+                                  .Attr<double>("phi_l")
+                                  .Attr<double>("phi_u")
+                                  .Attr<double>("dt")
+                                  .Ret<OutS32>());
