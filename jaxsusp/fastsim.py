@@ -5,8 +5,9 @@ A linear plant (a :class:`~jaxsusp.plants.LinearPlant`, discretised, or a
 linear law (any :class:`~jaxsusp.protocols.LinearController`: state feedback, output feedback
 on measured rows, per-sample gains, fuzzy gains scheduled by a plant parameter) with any
 input delay and any state delay (none, fixed, per-sample, time-varying, Bernoulli, Markov;
-whole steps; the state's history before t = 0 is ``x0``), saturation and actuator effectiveness (shared or per sample), shared or
-per-sample disturbances and online metrics only is run by ``simulate`` in C++
+whole steps; the state's history before t = 0 is ``x0``), saturation and actuator
+effectiveness (shared or per sample), shared or per-sample disturbances and online metrics
+only is run by ``simulate`` in C++
 (``jaxsusp/_kernels/lti_sim.cc``) through the XLA FFI when the kernel is available
 (:func:`available`), and by ``lax.scan`` otherwise: the same loop, the same step order, the
 same :class:`~jaxsusp.simulate.SimResult`, agreeing to rounding (tested to 1e-10 in float64).
@@ -284,7 +285,8 @@ def _remembered(name: str, check) -> bool:
 
 
 def _call(statics, ops, g_ss, g_pk, adjoint):
-    """The FFI call on batch-last, padded operands: ``(sum_sq, peak, n_viol, diverged,
+    """The FFI call on batch-last operands padded to whole blocks (the road batch-first and
+    the delay offsets or keys unpadded, ``Br`` samples): ``(sum_sq, peak, n_viol, diverged,
     diverged_at, win, dK)``; ``dK`` only with ``adjoint`` (reverse mode for the cotangents
     ``g_ss`` of ``sum_sq`` and ``g_pk`` of ``peak``)."""
     (dtype, d, cap, div_bound, n_threads, growth, g_start, g_len, eps, n_win, step, sd, scap,
@@ -299,11 +301,11 @@ def _call(statics, ops, g_ss, g_pk, adjoint):
                  jax.ShapeDtypeStruct((m, n, Bp), dt))
     return jax.ffi.ffi_call(_TARGETS[dt], out_types, vmap_method="sequential")(
         Phi, Gu, Gw, C, Du, Dw, K, w, bounds, umax, eff, x0, off, g_ss, g_pk, Gd, soff,
-        n_real=np.int64(Br), delay_steps=np.int64(d), capacity=np.int64(cap), st_delay_steps=np.int64(sd),
-        st_capacity=np.int64(scap), g_beta=np.float64(beta), g_lo=np.float64(lo),
-        g_hi=np.float64(hi), g_dt=np.float64(step), g_every=np.int64(every),
-        div_bound=np.float64(div_bound),
-        n_threads=np.int64(n_threads), adjoint=np.int64(adjoint), growth=np.int64(growth),
+        n_real=np.int64(Br), delay_steps=np.int64(d), capacity=np.int64(cap),
+        st_delay_steps=np.int64(sd), st_capacity=np.int64(scap), g_beta=np.float64(beta),
+        g_lo=np.float64(lo), g_hi=np.float64(hi), g_dt=np.float64(step),
+        g_every=np.int64(every), div_bound=np.float64(div_bound), n_threads=np.int64(n_threads),
+        adjoint=np.int64(adjoint), growth=np.int64(growth),
         g_start=np.int64(g_start), g_len=np.int64(g_len), probe_eps=np.float64(eps))
 
 
@@ -415,6 +417,7 @@ def run_kernel(plant_b, gain, act_b, x_init, w_b, in_off, in_cap, bounds_b, *, b
         ``diverged_at`` ``(B,)``, and ``win_d`` ``(W, B)`` with ``growth``.
     """
     B = x_init.shape[-1]
+
     def steps(o, c):  # (uniform delay or -1 for the offsets array, slots, offsets or None)
         if jnp.ndim(o) == 0 and not isinstance(o, jax.core.Tracer):
             return int(o), int(c), None

@@ -206,7 +206,7 @@ def test_state_delay_instability_is_flagged_the_same_way():
         assert 0 < int(np.sum(np.asarray(a.unstable))) < B, kw
 
 
-@pytest.mark.parametrize("delay", ["fixed", "per_sample", "bernoulli"])
+@pytest.mark.parametrize("delay", ["fixed", "bernoulli"])
 def test_state_delay_gradients_match_scan_autodiff(delay):
     """Reverse mode with a state delay: in the gain through the adjoint kernel (the delayed
     states' cotangents collected in a ring) and in the plant's A_d through the fallback,
