@@ -209,6 +209,16 @@ inline void read_state(const Problem<T>& P, const V* ring, int n, int64_t s, int
   }
 }
 
+// u = eff * clip(ud, -u_max, u_max), m lane vectors
+template <typename V>
+inline void actuate(const V* ud, const V* umax, const V* eff, int m, V* u) {
+  for (int a = 0; a < m; ++a) {
+    const V lo = -umax[a], hi = umax[a];
+    const V v = ud[a] < lo ? lo : ud[a];
+    u[a] = eff[a] * (v > hi ? hi : v);
+  }
+}
+
 template <typename T, typename V>
 inline void load_w(const Problem<T>& P, int q, int64_t s, int64_t b0, V* wk) {
   const V zero = V{} * T(0);
@@ -238,6 +248,17 @@ template <typename V>
 inline void add_matvec_rows(const V* A, const V* x, int rows, int cols, V* y) {
   for (int j = 0; j < cols; ++j)
     for (int i = 0; i < rows; ++i) y[i] += A[i * cols + j] * x[j];
+}
+
+// xn += G_d x_{s - e_s}: push x_s into the state ring, then read the delayed state (e_s = 0:
+// x_s itself)
+template <typename T, typename V>
+inline void add_delayed_state(const Problem<T>& P, const V* gd, const V* x, V* ring, int n,
+                              int64_t s, int64_t b0, V* xn) {
+  std::memcpy(&ring[(s % P.scap) * n], x, n * sizeof(V));
+  V xd[NMAX];
+  read_state(P, ring, n, s, b0, xd);
+  add_matvec_rows(gd, xd, n, n, xn);
 }
 
 // What the adjoint needs of the forward pass, per step: the state, the delayed command before
@@ -302,11 +323,7 @@ void run_block(const Problem<T>& P, int64_t b0,
     int32_t ol[L];
     if (P.d < 0) step_offsets(P, gkeys, s, b0, ol);
     read_delayed(P, ring.data(), m, s, ol, ud);
-    for (int a = 0; a < m; ++a) {
-      const V lo = zero - umax[a], hi = umax[a];
-      V v = ud[a] < lo ? lo : ud[a];
-      u[a] = eff[a] * (v > hi ? hi : v);
-    }
+    actuate(ud, umax, eff, m, u);
     load_w(P, q, s, b0, wk);
     if (tape) {
       for (int i = 0; i < n; ++i) tape->x[s * n + i] = x[i];
@@ -344,12 +361,7 @@ void run_block(const Problem<T>& P, int64_t b0,
     matvec_rows(phi, x, n, n, xn);  // state update
     add_matvec_rows(gu, u, n, m, xn);
     add_matvec_rows(gw, wk, n, q, xn);
-    if (P.st) {  // push x_s, then read x_{s - e_s} (e_s = 0: x_s itself)
-      std::memcpy(&xring[(s % P.scap) * n], x, n * sizeof(V));
-      V xd[NA];
-      read_state(P, xring.data(), n, s, b0, xd);
-      add_matvec_rows(gd, xd, n, n, xn);
-    }
+    if (P.st) add_delayed_state(P, gd, x, xring.data(), n, s, b0, xn);
     for (int i = 0; i < n; ++i) {
       const V ax = xn[i] < zero ? -xn[i] : xn[i];
       ok &= (ax <= bound);
@@ -360,22 +372,13 @@ void run_block(const Problem<T>& P, int64_t b0,
     for (int i = 0; i < n; ++i) x[i] = dead ? x[i] : xn[i];
     if (G) {  // the probe's step (same w, delays, saturation), then its separation
       matvec_rows(k, x2, m, n, &ring2[(s % cap) * m]);
-      V u2[MA];
-      read_delayed(P, ring2.data(), m, s, ol, u2);
-      for (int a = 0; a < m; ++a) {
-        const V lo = zero - umax[a], hi = umax[a];
-        V v = u2[a] < lo ? lo : u2[a];
-        u2[a] = eff[a] * (v > hi ? hi : v);
-      }
+      V ud2[MA], u2[MA];
+      read_delayed(P, ring2.data(), m, s, ol, ud2);
+      actuate(ud2, umax, eff, m, u2);
       matvec_rows(phi, x2, n, n, x2n);
       add_matvec_rows(gu, u2, n, m, x2n);
       add_matvec_rows(gw, wk, n, q, x2n);
-      if (P.st) {
-        std::memcpy(&xring2[(s % P.scap) * n], x2, n * sizeof(V));
-        V xd[NA];
-        read_state(P, xring2.data(), n, s, b0, xd);
-        add_matvec_rows(gd, xd, n, n, x2n);
-      }
+      if (P.st) add_delayed_state(P, gd, x2, xring2.data(), n, s, b0, x2n);
       V sep = zero;
       M finite = M{} * 0 - 1;
       for (int i = 0; i < n; ++i) {
@@ -466,11 +469,7 @@ void adjoint_block(const Problem<T>& P, int64_t b0) {
   for (int64_t s = steps - 1; s >= 0; --s) {
     const V* x = &xs[s * n];
     const V* msk = &msks[s * m];
-    for (int a = 0; a < m; ++a) {
-      const V ud = uds[s * m + a], lo = zero - umax[a], hi = umax[a];
-      V v = ud < lo ? lo : ud;
-      u[a] = eff[a] * (v > hi ? hi : v);
-    }
+    actuate(&uds[s * m], umax, eff, m, u);
     load_w(P, q, s, b0, wk);
     for (int ii = 0; ii < na; ++ii) {
       const int i = rows[ii];
