@@ -379,7 +379,9 @@ def _compiled_usable(proc, keys) -> bool:
     """The conditions of the compiled threefry for ``proc``'s draws from ``keys``."""
     if type(proc) is not BernoulliTwoInterval or isinstance(keys, jax.core.Tracer):
         return False
-    if not (jax.config.jax_threefry_partitionable and jax.default_backend() == "cpu"
+    # (a JAX without the flag: its counter scheme is unknown here, so jax.random draws)
+    if not (getattr(jax.config, "jax_threefry_partitionable", False)
+            and jax.default_backend() == "cpu"
             and "threefry2x32" in str(jax.random.key_impl(keys))):
         return False
     from jaxsusp import fastsim
